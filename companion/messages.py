@@ -1,0 +1,418 @@
+"""Wire messages on Zenoh: people's poses in, goals in.  Pure: no clocks, no sockets.
+
+Pose (key ``wary/humans/<id>/pose``, encoding ``application/json``), design brief::
+
+    {"v": 1, "id": "h0", "t": <s>, "seq": <int>, "frame": "room",
+     "p": [x, y, z], "q": [w, x, y, z] | null}
+
+Goal (key ``wary/drones/<id>/goal``)::
+
+    {"v": 1, "p": [x, y, z], "frame": "room"}
+
+``t`` is seconds on the receiver's wall clock (the bridge shifts the source time to "now", see
+docs/bridge.md); ``p`` is metres in the room frame (ENU); ``q`` an optional unit quaternion.
+
+Decoding is split in two so that every rule is testable without a clock:
+
+* :func:`decode_pose` checks what the bytes alone decide (JSON, schema, version, frame, finite
+  numbers) and raises :class:`MessageError` carrying a :class:`DropReason`.
+* :func:`check_pose` checks what depends on the receiver (room bounds, time against ``now_s``,
+  time order, speed against the person's last accepted pose, rate) given that state as arguments.
+* :class:`PoseValidator` keeps the per-person state and the per-reason counters, and is what a
+  daemon calls with each payload and the time it arrived.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import re
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.errors import InputError
+from companion.grid import Room
+
+SCHEMA_VERSION = 1
+FRAME = "room"
+ENCODING = "application/json"
+POSE_KEY_EXPR = "wary/humans/*/pose"
+GOAL_KEY_EXPR = "wary/drones/*/goal"
+MAX_PAYLOAD_BYTES = 4096
+_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def pose_key(person_id: str) -> str:
+    """The Zenoh key a person's poses are published on."""
+    _check_id(person_id, "person id")
+    return f"wary/humans/{person_id}/pose"
+
+
+def goal_key(drone_id: str) -> str:
+    """The Zenoh key a drone's goal is published on."""
+    _check_id(drone_id, "drone id")
+    return f"wary/drones/{drone_id}/goal"
+
+
+def id_from_key(key: str) -> str | None:
+    """``wary/humans/<id>/pose`` or ``wary/drones/<id>/goal`` -> ``<id>``; None if neither."""
+    parts = key.split("/")
+    if (
+        len(parts) == 4
+        and parts[0] == "wary"
+        and ((parts[1], parts[3]) in (("humans", "pose"), ("drones", "goal")))
+    ):
+        return parts[2] if _ID_RE.match(parts[2]) else None
+    return None
+
+
+def _check_id(value: str, what: str) -> None:
+    if not isinstance(value, str) or not _ID_RE.match(value):
+        raise InputError(f"{what} must be 1-64 characters of [A-Za-z0-9_.-], got {value!r}")
+
+
+class DropReason(enum.Enum):
+    """Why a received message was dropped.  ``value`` is the name logged and counted."""
+
+    NOT_JSON = "not_json"
+    BAD_SCHEMA = "bad_schema"
+    WRONG_VERSION = "wrong_version"
+    WRONG_FRAME = "wrong_frame"
+    NON_FINITE = "non_finite"
+    OUTSIDE_ROOM = "outside_room"
+    TIME_FAR_FROM_NOW = "time_far_from_now"
+    TIME_BACKWARDS = "time_backwards"
+    DUPLICATE = "duplicate"
+    TELEPORT = "teleport"
+    RATE_LIMIT = "rate_limit"
+    TOO_MANY_PEOPLE = "too_many_people"
+
+
+class MessageError(InputError):
+    """A message refused, with the reason it is counted under."""
+
+    def __init__(self, reason: DropReason, detail: str) -> None:
+        super().__init__(f"{reason.value}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class Drop:
+    """A dropped message: the reason and a one-line human detail."""
+
+    reason: DropReason
+    detail: str
+    person_id: str | None = None
+
+
+@dataclass(frozen=True)
+class PoseMessage:
+    """One decoded pose.  Position in the room frame (ENU), metres; time in seconds."""
+
+    person_id: str
+    t_s: float
+    seq: int
+    p_room_m: tuple[float, float, float]
+    q_wxyz: tuple[float, float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        _check_id(self.person_id, "person id")
+        if not math.isfinite(self.t_s):
+            raise MessageError(DropReason.NON_FINITE, f"t = {self.t_s}")
+        if len(self.p_room_m) != 3 or not all(math.isfinite(v) for v in self.p_room_m):
+            raise MessageError(DropReason.NON_FINITE, f"p = {self.p_room_m}")
+        if self.q_wxyz is not None and (
+            len(self.q_wxyz) != 4 or not all(math.isfinite(v) for v in self.q_wxyz)
+        ):
+            raise MessageError(DropReason.NON_FINITE, f"q = {self.q_wxyz}")
+        if self.seq < 0:
+            raise MessageError(DropReason.BAD_SCHEMA, f"seq must be >= 0, got {self.seq}")
+
+
+@dataclass(frozen=True)
+class GoalMessage:
+    """A goal for a drone, room frame (ENU), metres."""
+
+    p_room_m: tuple[float, float, float]
+
+
+def encode_pose(msg: PoseMessage) -> bytes:
+    """The pose as compact JSON bytes (the schema above)."""
+    obj = {
+        "v": SCHEMA_VERSION,
+        "id": msg.person_id,
+        "t": msg.t_s,
+        "seq": msg.seq,
+        "frame": FRAME,
+        "p": list(msg.p_room_m),
+        "q": None if msg.q_wxyz is None else list(msg.q_wxyz),
+    }
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def encode_goal(msg: GoalMessage) -> bytes:
+    obj = {"v": SCHEMA_VERSION, "p": list(msg.p_room_m), "frame": FRAME}
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _parse_object(data: bytes) -> dict[str, Any]:
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise MessageError(DropReason.NOT_JSON, f"payload is {type(data).__name__}, not bytes")
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise MessageError(
+            DropReason.BAD_SCHEMA, f"payload is {len(data)} bytes (limit {MAX_PAYLOAD_BYTES})"
+        )
+    try:
+        obj = json.loads(bytes(data).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise MessageError(DropReason.NOT_JSON, f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(obj, dict):
+        raise MessageError(
+            DropReason.BAD_SCHEMA, f"expected a JSON object, got {type(obj).__name__}"
+        )
+    if "v" not in obj:
+        raise MessageError(DropReason.BAD_SCHEMA, "missing key 'v'")
+    v = obj["v"]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise MessageError(DropReason.BAD_SCHEMA, f"'v' must be an integer, got {v!r}")
+    if v != SCHEMA_VERSION:
+        raise MessageError(DropReason.WRONG_VERSION, f"v = {v}, this receiver reads v = 1")
+    return obj
+
+
+def _number(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MessageError(DropReason.BAD_SCHEMA, f"{what} must be a number, got {value!r}")
+    f = float(value)
+    if not math.isfinite(f):
+        raise MessageError(DropReason.NON_FINITE, f"{what} = {value!r}")
+    return f
+
+
+def _vector(value: Any, n: int, what: str) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != n:
+        raise MessageError(DropReason.BAD_SCHEMA, f"{what} must be a list of {n} numbers")
+    return tuple(_number(v, f"{what}[{i}]") for i, v in enumerate(value))
+
+
+def _frame(obj: dict[str, Any]) -> None:
+    frame = obj.get("frame")
+    if not isinstance(frame, str):
+        raise MessageError(DropReason.BAD_SCHEMA, f"'frame' must be a string, got {frame!r}")
+    if frame != FRAME:
+        raise MessageError(DropReason.WRONG_FRAME, f"frame = {frame!r}, expected 'room'")
+
+
+def decode_pose(data: bytes) -> PoseMessage:
+    """Bytes -> :class:`PoseMessage`, or :class:`MessageError` with the reason.
+
+    Checks only what the bytes decide: JSON object, ``v == 1``, keys and types, ``frame == "room"``,
+    finite numbers.  The receiver-dependent checks are :func:`check_pose`.
+    """
+    obj = _parse_object(data)
+    for key in ("id", "t", "seq", "frame", "p"):
+        if key not in obj:
+            raise MessageError(DropReason.BAD_SCHEMA, f"missing key {key!r}")
+    pid = obj["id"]
+    if not isinstance(pid, str) or not _ID_RE.match(pid):
+        raise MessageError(
+            DropReason.BAD_SCHEMA, f"'id' must match [A-Za-z0-9_.-]{{1,64}}: {pid!r}"
+        )
+    seq = obj["seq"]
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise MessageError(DropReason.BAD_SCHEMA, f"'seq' must be an integer >= 0, got {seq!r}")
+    _frame(obj)
+    t_s = _number(obj["t"], "t")
+    p = _vector(obj["p"], 3, "p")
+    q_raw = obj.get("q")
+    q = None if q_raw is None else _vector(q_raw, 4, "q")
+    if q is not None:
+        norm = math.sqrt(sum(c * c for c in q))
+        if not 0.9 < norm < 1.1:
+            raise MessageError(
+                DropReason.BAD_SCHEMA, f"'q' must be a unit quaternion, |q| = {norm}"
+            )
+    return PoseMessage(
+        pid, t_s, seq, (p[0], p[1], p[2]), None if q is None else (q[0], q[1], q[2], q[3])
+    )
+
+
+def decode_goal(data: bytes, room: Room | None = None) -> GoalMessage:
+    """Bytes -> :class:`GoalMessage`; with a room, a goal outside it is ``outside_room``."""
+    obj = _parse_object(data)
+    if "p" not in obj or "frame" not in obj:
+        raise MessageError(DropReason.BAD_SCHEMA, "a goal needs keys 'p' and 'frame'")
+    _frame(obj)
+    p = _vector(obj["p"], 3, "p")
+    if room is not None and not (
+        room.contains_xy(p[0], p[1]) and room.z_min_m <= p[2] <= room.z_max_m
+    ):
+        raise MessageError(DropReason.OUTSIDE_ROOM, f"goal {p} is outside the room")
+    return GoalMessage((p[0], p[1], p[2]))
+
+
+@dataclass(frozen=True)
+class ValidatorSettings:
+    """Thresholds of :func:`check_pose`.
+
+    ``room_margin_m``: how far outside the room's floor (or its z range) a pose may be (mocap
+    volumes overhang walls).  ``max_time_offset_s``: |t - now| allowed (clock skew between the
+    bridge's and the receiver's machines plus transport delay).  ``max_speed_mps`` and
+    ``jump_allowance_m``: a pose is a teleport when it is further than
+    ``max_speed_mps * dt + jump_allowance_m`` from the person's last accepted pose (the allowance
+    absorbs mocap noise on tiny dt).  ``max_rate_hz``/``burst``: per-person token bucket on the
+    receiver's clock.  ``max_people``: distinct ids tracked (a flood of fresh ids cannot grow
+    memory).
+    """
+
+    room_margin_m: float = 1.0
+    max_time_offset_s: float = 2.0
+    max_speed_mps: float = 6.0
+    jump_allowance_m: float = 0.3
+    max_rate_hz: float = 400.0
+    burst: float = 40.0
+    max_people: int = 32
+
+    def __post_init__(self) -> None:
+        for name in ("room_margin_m", "max_time_offset_s", "max_speed_mps", "jump_allowance_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise InputError(f"validator {name} must be finite and >= 0, got {v}")
+        if not (self.max_rate_hz > 0 and self.burst >= 1 and self.max_people >= 1):
+            raise InputError("validator max_rate_hz > 0, burst >= 1, max_people >= 1 required")
+
+
+@dataclass
+class PersonState:
+    """What the receiver remembers of one person: last accepted pose and the rate bucket."""
+
+    last_t_s: float | None = None
+    last_p_room_m: tuple[float, float, float] | None = None
+    tokens: float = 0.0
+    bucket_now_s: float | None = None
+
+
+def take_token(state: PersonState, now_s: float, settings: ValidatorSettings) -> bool:
+    """Token bucket: refill ``max_rate_hz`` per receiver second, up to ``burst``; take one."""
+    if state.bucket_now_s is None:
+        state.tokens = settings.burst
+    else:
+        dt_s = max(0.0, now_s - state.bucket_now_s)
+        state.tokens = min(settings.burst, state.tokens + dt_s * settings.max_rate_hz)
+    state.bucket_now_s = now_s
+    if state.tokens >= 1.0:
+        state.tokens -= 1.0
+        return True
+    return False
+
+
+def check_pose(
+    msg: PoseMessage,
+    room: Room,
+    now_s: float,
+    last_t_s: float | None,
+    last_p_room_m: tuple[float, float, float] | None,
+    settings: ValidatorSettings = ValidatorSettings(),
+) -> Drop | None:
+    """The receiver-dependent checks; None when the pose is acceptable.
+
+    Order: outside_room, time_far_from_now, duplicate / time_backwards (against ``last_t_s``),
+    teleport (speed from the last accepted pose: |p - p_last| > v_max * (t - t_last) + allowance).
+    """
+    x, y, z = msg.p_room_m
+    m = settings.room_margin_m
+    if not (room.contains_xy(x, y, m) and room.z_min_m - m <= z <= room.z_max_m + m):
+        return Drop(DropReason.OUTSIDE_ROOM, f"p = {msg.p_room_m} (margin {m} m)", msg.person_id)
+    if abs(msg.t_s - now_s) > settings.max_time_offset_s:
+        return Drop(
+            DropReason.TIME_FAR_FROM_NOW,
+            f"t - now = {msg.t_s - now_s:+.3f} s (limit {settings.max_time_offset_s} s)",
+            msg.person_id,
+        )
+    if last_t_s is not None:
+        if msg.t_s == last_t_s:
+            return Drop(DropReason.DUPLICATE, f"t = {msg.t_s} repeats", msg.person_id)
+        if msg.t_s < last_t_s:
+            return Drop(
+                DropReason.TIME_BACKWARDS,
+                f"t went back {last_t_s - msg.t_s:.3f} s",
+                msg.person_id,
+            )
+        if last_p_room_m is not None:
+            dt_s = msg.t_s - last_t_s
+            dist_m = math.dist(msg.p_room_m[:2], last_p_room_m[:2])
+            allowed_m = settings.max_speed_mps * dt_s + settings.jump_allowance_m
+            if dist_m > allowed_m:
+                return Drop(
+                    DropReason.TELEPORT,
+                    f"moved {dist_m:.2f} m in {dt_s:.3f} s (allowed {allowed_m:.2f} m)",
+                    msg.person_id,
+                )
+    return None
+
+
+@dataclass
+class PoseValidator:
+    """Decode + check payloads for a daemon; keeps per-person state and per-reason counters.
+
+    Call :meth:`validate` with each payload and the receiver's time when it arrived.  A dropped
+    message changes no per-person state except the rate bucket, so garbage cannot move a person.
+    """
+
+    room: Room
+    settings: ValidatorSettings = field(default_factory=ValidatorSettings)
+    people: dict[str, PersonState] = field(default_factory=dict)
+    dropped: Counter[str] = field(default_factory=Counter)
+    accepted: int = 0
+
+    def validate(self, data: bytes, now_s: float, key: str | None = None) -> PoseMessage | Drop:
+        """One payload -> the accepted pose, or a :class:`Drop` (also counted in ``dropped``)."""
+        if not math.isfinite(now_s):
+            raise ValueError(f"receiver time must be finite, got {now_s}")
+        try:
+            msg = decode_pose(data)
+        except MessageError as exc:
+            return self._drop(Drop(exc.reason, exc.detail))
+        if key is not None and id_from_key(key) != msg.person_id:
+            return self._drop(
+                Drop(DropReason.BAD_SCHEMA, f"id {msg.person_id!r} does not match key {key!r}")
+            )
+        state = self.people.get(msg.person_id)
+        if state is None:
+            if len(self.people) >= self.settings.max_people:
+                return self._drop(
+                    Drop(
+                        DropReason.TOO_MANY_PEOPLE,
+                        f"already tracking {len(self.people)} people",
+                        msg.person_id,
+                    )
+                )
+            state = self.people[msg.person_id] = PersonState()
+        if not take_token(state, now_s, self.settings):
+            return self._drop(
+                Drop(
+                    DropReason.RATE_LIMIT,
+                    f"over {self.settings.max_rate_hz:g} Hz for {msg.person_id}",
+                    msg.person_id,
+                )
+            )
+        drop = check_pose(msg, self.room, now_s, state.last_t_s, state.last_p_room_m, self.settings)
+        if drop is not None:
+            return self._drop(drop)
+        state.last_t_s = msg.t_s
+        state.last_p_room_m = msg.p_room_m
+        self.accepted += 1
+        return msg
+
+    def _drop(self, drop: Drop) -> Drop:
+        self.dropped[drop.reason.value] += 1
+        return drop
+
+    def counters(self) -> dict[str, int]:
+        """Accepted count and every reason's count (zeros included), for logs and summaries."""
+        out = {"accepted": self.accepted}
+        out.update({r.value: self.dropped.get(r.value, 0) for r in DropReason})
+        return out
