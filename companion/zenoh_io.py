@@ -1,0 +1,248 @@
+"""Zenoh transport: sessions, a publisher and a subscriber.  No message logic lives here.
+
+Peer mode on loopback by default: no router is needed, and with multicast scouting off nothing
+leaves 127.0.0.1.  By convention the companion *listens* on ``tcp/127.0.0.1:7447`` and the bridge
+(and viewers) *connect* to it; zenoh keeps retrying a connect endpoint, so start order does not
+matter.  A site's deployment sets ``mode``/``connect``/``listen`` to join its routers and passes
+TLS (``transport/link/tls``) and access control (``access_control``) sections through untouched;
+see docs/companion.md.
+
+The subscriber stamps each sample with the receiver's clock on arrival and hands
+``(key, payload_bytes, receive_time_s)`` to a callback or a bounded :class:`ReceiveQueue`.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from companion.errors import InputError
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+MODES = ("peer", "client", "router")
+
+# Friendly names for the config sections a site passes through; any other zenoh config path
+# (slash-separated, as in zenoh's DEFAULT_CONFIG.json5) may be given in ``json5`` too.
+PASSTHROUGH_SECTIONS = {"tls": "transport/link/tls", "access_control": "access_control"}
+
+Handler = Callable[[str, bytes, float], None]
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How to open a session.
+
+    ``listen``/``connect``: zenoh endpoints such as ``tcp/127.0.0.1:7447`` or
+    ``tls/host:7447``.  ``multicast_scouting``: off by default so a default session stays on
+    loopback.  ``json5``: zenoh config path -> JSON-able value, inserted last (so it wins), e.g.
+    ``{"transport/link/tls": {...}, "access_control": {...}}``.  ``config_file``: a zenoh JSON5
+    config file to start from.
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    json5: Mapping[str, Any] = field(default_factory=dict)
+    config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise InputError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        for ep in (*self.listen, *self.connect):
+            if not isinstance(ep, str) or "/" not in ep:
+                raise InputError(f"zenoh endpoint must look like 'tcp/127.0.0.1:7447', got {ep!r}")
+
+    @staticmethod
+    def listening(endpoint: str = DEFAULT_ENDPOINT) -> ZenohSettings:
+        """Preset: a loopback peer that others connect to (the companion)."""
+        return ZenohSettings(listen=(endpoint,))
+
+    @staticmethod
+    def connecting(endpoint: str = DEFAULT_ENDPOINT) -> ZenohSettings:
+        """Preset: a loopback peer that connects to a listening one (bridge, viewers)."""
+        return ZenohSettings(connect=(endpoint,))
+
+    @staticmethod
+    def from_mapping(table: Mapping[str, Any], where: str = "[zenoh]") -> ZenohSettings:
+        """From a config table: mode, listen, connect, multicast_scouting, config_file, tls,
+        access_control, json5 (a table of zenoh config path -> value)."""
+        known = {"mode", "listen", "connect", "multicast_scouting", "config_file", "json5"}
+        known |= set(PASSTHROUGH_SECTIONS)
+        unknown = set(table) - known
+        if unknown:
+            raise InputError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+        json5: dict[str, Any] = {}
+        for name, path in PASSTHROUGH_SECTIONS.items():
+            if name in table:
+                if not isinstance(table[name], Mapping):
+                    raise InputError(f"{where}: '{name}' must be a table")
+                json5[path] = dict(table[name])
+        extra = table.get("json5", {})
+        if not isinstance(extra, Mapping):
+            raise InputError(f"{where}: 'json5' must be a table of zenoh config path -> value")
+        json5.update(extra)
+
+        def endpoints(key: str) -> tuple[str, ...]:
+            v = table.get(key, [])
+            if isinstance(v, str):
+                v = [v]
+            if not isinstance(v, list) or not all(isinstance(e, str) for e in v):
+                raise InputError(f"{where}: '{key}' must be a list of endpoint strings")
+            return tuple(v)
+
+        scouting = table.get("multicast_scouting", False)
+        if not isinstance(scouting, bool):
+            raise InputError(f"{where}: 'multicast_scouting' must be true or false")
+        cfile = table.get("config_file")
+        if cfile is not None and not isinstance(cfile, str):
+            raise InputError(f"{where}: 'config_file' must be a path string")
+        return ZenohSettings(
+            mode=str(table.get("mode", "peer")),
+            listen=endpoints("listen"),
+            connect=endpoints("connect"),
+            multicast_scouting=scouting,
+            json5=json5,
+            config_file=cfile,
+        )
+
+
+def build_config(settings: ZenohSettings) -> zenoh.Config:
+    """The zenoh Config for these settings; a bad path or value is an InputError."""
+    try:
+        config = (
+            zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+        )
+    except zenoh.ZError as exc:
+        raise InputError(f"zenoh config file {settings.config_file}: {exc}") from None
+    items: list[tuple[str, Any]] = [
+        ("mode", settings.mode),
+        ("listen/endpoints", list(settings.listen)),
+        ("connect/endpoints", list(settings.connect)),
+        ("scouting/multicast/enabled", settings.multicast_scouting),
+        *settings.json5.items(),
+    ]
+    for path, value in items:
+        try:
+            config.insert_json5(path, json.dumps(value))
+        except (zenoh.ZError, TypeError, ValueError) as exc:
+            raise InputError(f"zenoh config '{path}' = {value!r}: {exc}") from None
+    return config
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a zenoh session; failing to bind or parse is an InputError naming the endpoint."""
+    config = build_config(settings)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise InputError(
+            f"cannot open zenoh session (mode {settings.mode}, listen {list(settings.listen)}, "
+            f"connect {list(settings.connect)}): {exc}"
+        ) from None
+
+
+class Publisher:
+    """Puts JSON payloads on keys; one zenoh publisher per key, declared on first use."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session = session
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self.sent = 0
+
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+            self._publishers[key] = pub
+        pub.put(payload)
+        self.sent += 1
+
+    def close(self) -> None:
+        for pub in self._publishers.values():
+            pub.undeclare()
+        self._publishers.clear()
+
+
+class ReceiveQueue:
+    """A bounded, thread-safe queue of ``(key, payload, receive_time_s)``.
+
+    When full, the oldest entry is discarded and counted in ``overflowed`` (fresh poses matter more
+    than old ones), so a flood cannot grow memory or block zenoh's thread.
+    """
+
+    def __init__(self, maxlen: int = 4096) -> None:
+        if maxlen < 1:
+            raise ValueError(f"queue length must be >= 1, got {maxlen}")
+        self._items: deque[tuple[str, bytes, float]] = deque()
+        self._maxlen = maxlen
+        self._cond = threading.Condition()
+        self.overflowed = 0
+
+    def __call__(self, key: str, payload: bytes, receive_time_s: float) -> None:
+        with self._cond:
+            if len(self._items) >= self._maxlen:
+                self._items.popleft()
+                self.overflowed += 1
+            self._items.append((key, payload, receive_time_s))
+            self._cond.notify()
+
+    def get(self, timeout_s: float | None = None) -> tuple[str, bytes, float] | None:
+        """The oldest entry, waiting up to ``timeout_s``; None on timeout."""
+        with self._cond:
+            if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout_s):
+                return None
+            return self._items.popleft()
+
+    def drain(self) -> list[tuple[str, bytes, float]]:
+        """Everything queued now, oldest first, without waiting."""
+        with self._cond:
+            out = list(self._items)
+            self._items.clear()
+            return out
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+class Subscriber:
+    """Subscribes to a key expression; each sample -> ``handler(key, payload, receive_time_s)``.
+
+    ``clock`` (seconds) stamps arrival; default wall time, the clock pose ``t`` is compared with.
+    The handler runs on zenoh's thread: it must be quick (a :class:`ReceiveQueue` is).  An
+    exception in it is counted in ``handler_errors`` and the last one kept, never propagated.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        handler: Handler,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self._handler = handler
+        self._clock = clock
+        self.received = 0
+        self.handler_errors = 0
+        self.last_error: BaseException | None = None
+        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        now_s = self._clock()
+        self.received += 1
+        try:
+            self._handler(str(sample.key_expr), sample.payload.to_bytes(), now_s)
+        except Exception as exc:  # noqa: BLE001 - a bad handler must not kill zenoh's thread
+            self.handler_errors += 1
+            self.last_error = exc
+
+    def close(self) -> None:
+        self._sub.undeclare()
