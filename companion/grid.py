@@ -31,7 +31,9 @@ class Room:
             (self.z_min_m, self.z_max_m, "z"),
         ):
             if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
-                raise ValueError(f"room {axis} bounds must be finite with min < max, got [{lo}, {hi}]")
+                raise ValueError(
+                    f"room {axis} bounds must be finite with min < max, got [{lo}, {hi}]"
+                )
 
     def contains_xy(self, x_m: float, y_m: float, margin_m: float = 0.0) -> bool:
         return (

@@ -115,9 +115,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     start = _floats(_req(robot, "start", f"{source} [robot]"), 3, f"{source} [robot] start")
     goal = _floats(_req(robot, "goal", f"{source} [robot]"), 3, f"{source} [robot] goal")
     for what, p in (("start", start), ("goal", goal)):
-        if not (
-            room.contains_xy(p[0], p[1]) and room.z_min_m <= p[2] <= room.z_max_m
-        ):
+        if not (room.contains_xy(p[0], p[1]) and room.z_min_m <= p[2] <= room.z_max_m):
             raise InputError(f"{source} [robot] {what} = {list(p)} is outside the room")
     speed = _number(robot.get("speed_mps", 0.25), f"{source} [robot] speed_mps", 0.0, 10.0)
     safety = data.get("safety", {})

@@ -2,7 +2,7 @@
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 Modules are imported only when their subcommand runs, so ``wary --help`` stays fast.  Errors that
-users cause (bad files, bad flags) are raised as ``ValueError``/``OSError`` subclasses and printed as
+users cause (bad files, bad flags) are raised as ``ValueError``/``OSError`` subclasses, printed as
 one line with a non-zero exit; set ``WARY_DEBUG=1`` for the traceback.
 """
 
@@ -18,13 +18,13 @@ from collections.abc import Sequence
 # name -> (module, one-line summary).  A subcommand whose module is not present is not offered.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("tools.demo", "fly the whole system on this machine: SITL, companion, mocap bridge"),
-    "predict": ("tools.predict_cli", "replay a recorded walk through the confidence-aware predictor"),
-    "eval": ("tools.eval_cli", "closed-loop lockstep evaluation: the paper's study, faster than real time"),
-    "bench": ("tools.bench", "report median timings of the predictor and planner on fixed problems"),
-    "calibrate": ("calibration.cli", "compute the FaSTrack tracking-error bound E and its controller"),
+    "predict": ("tools.predict_cli", "replay a walk through the confidence-aware predictor"),
+    "eval": ("tools.eval_cli", "closed-loop lockstep evaluation: the paper's study"),
+    "bench": ("tools.bench", "median timings of the predictor and planner on fixed problems"),
+    "calibrate": ("calibration.cli", "compute the FaSTrack tracking-error bound E and controller"),
     "sitl": ("sitl.cli", "run the software-in-the-loop MAVLink quadrotor"),
-    "companion": ("companion.cli", "run the companion daemon: Zenoh poses in, MAVLink setpoints out"),
-    "mocap-bridge": ("tools.bridge_cli", "publish people's poses on Zenoh from recordings or mocap"),
+    "companion": ("companion.cli", "the companion daemon: Zenoh poses in, MAVLink setpoints out"),
+    "mocap-bridge": ("tools.bridge_cli", "publish poses on Zenoh from recordings or mocap"),
 }
 
 

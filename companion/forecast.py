@@ -1,0 +1,397 @@
+"""The occupancy forecast: propagate the person's position distribution through the policy.
+
+Paper eq. (pred_recursive), for each hypothesis (beta, g):
+    P(x^{k+1}) = sum_x sum_u 1{x^{k+1} = x + u} P(u | x; beta, g) P(x^k = x),
+then the forecast is the belief-weighted mixture over hypotheses.
+
+On the grid: the person stands at cell centres; a step of s = L / cell cells in heading theta lands
+between cells and its mass is split bilinearly over the four cells round the landing point.
+Actions whose landing point is outside the room are impossible there (the person cannot walk
+through walls): the policy is renormalised over the feasible ones, so no mass leaves the room.
+Merging all K + 1 actions' bilinear weights gives, per cell, a (2R + 1)^2 stencil (R = ceil(s)),
+precomputed once per (goal, beta, quantised speed) and reused until the speed estimate moves.
+
+Speed: from a known start the support grows by at most R cells a step, so each hypothesis works in
+a window that grows with k; edge rows and columns of the window whose mass falls below
+``trim_line_mass`` are pruned, hypotheses of negligible belief weight (together at most
+``drop_weight``) are skipped, and both are carried as *slack*: an upper bound, per step, on the
+forecast mass not shown.  Rectangle queries add the slack, so collision probabilities computed
+from the forecast remain upper bounds on the model's.
+
+Two implementations: a compiled kernel (numba) and a pure-numpy reference that tests compare it
+against.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.grid import Grid, Room
+from companion.human_model import action_directions, q_values
+from companion.occupancy import Occupancy
+
+
+@dataclass(frozen=True)
+class Stencils:
+    """Per-hypothesis, per-cell transition stencils.
+
+    weights[c, iy, ix, o] = P(next cell = (iy + dy[o], ix + dx[o]) | cell (iy, ix); hypothesis c),
+    hypotheses ordered goal-major: c = goal_index * n_beta + beta_index.
+    """
+
+    weights: NDArray[np.float32]  # (C, ny, nx, S)
+    gather: NDArray[np.float32]  # (C, S, ny, nx): gather[c, o, t] = weights[c, t - d_o, o]
+    dy: NDArray[np.int64]  # (S,)
+    dx: NDArray[np.int64]  # (S,)
+    radius: int
+    step_cells: float
+
+
+@numba.njit(cache=True)
+def _stencil_kernel(
+    q: np.ndarray,  # (G, ny, nx, A) Q in step lengths
+    feasible: np.ndarray,  # (ny, nx, A) bool
+    betas: np.ndarray,  # (B,)
+    corner_dx: np.ndarray,  # (A, 4) bilinear corner offsets of each action's landing point
+    corner_dy: np.ndarray,
+    corner_w: np.ndarray,  # (A, 4) bilinear weights
+    radius: int,
+    out: np.ndarray,  # (G*B, ny, nx, S) zero on entry
+) -> None:
+    n_g, ny, nx, n_a = q.shape
+    side = 2 * radius + 1
+    p = np.empty(n_a)
+    for g in range(n_g):
+        for b in range(betas.shape[0]):
+            c = g * betas.shape[0] + b
+            beta = betas[b]
+            for iy in range(ny):
+                for ix in range(nx):
+                    zmax = -1e300
+                    for a in range(n_a):
+                        if feasible[iy, ix, a]:
+                            zmax = max(zmax, beta * q[g, iy, ix, a])
+                    tot = 0.0
+                    for a in range(n_a):
+                        if feasible[iy, ix, a]:
+                            p[a] = math.exp(beta * q[g, iy, ix, a] - zmax)
+                            tot += p[a]
+                        else:
+                            p[a] = 0.0
+                    for a in range(n_a):
+                        pa = p[a] / tot
+                        if pa == 0.0:
+                            continue
+                        for n in range(4):
+                            w = corner_w[a, n]
+                            if w <= 1e-12:
+                                continue
+                            ty = min(max(iy + corner_dy[a, n], 0), ny - 1)
+                            tx = min(max(ix + corner_dx[a, n], 0), nx - 1)
+                            slot = (ty - iy + radius) * side + (tx - ix + radius)
+                            out[c, iy, ix, slot] += pa * w
+
+
+def build_stencils(
+    grid: Grid,
+    room: Room,
+    goals_m: NDArray[np.float64],
+    betas: NDArray[np.float64],
+    step_m: float,
+    n_headings: int,
+) -> Stencils:
+    """Precompute the stencils for every (goal, beta) at step length ``step_m``."""
+    if not step_m > 0:
+        raise ValueError(f"step length must be positive, got {step_m}")
+    s = step_m / grid.cell_m
+    radius = max(1, math.ceil(s - 1e-9))
+    side = 2 * radius + 1
+    oy, ox = np.divmod(np.arange(side * side), side)
+    dy, dx = oy - radius, ox - radius
+    dirs = action_directions(n_headings)
+    xc, yc = grid.centers_m()
+    # the person's position in a cell whose centre lies outside the room is the nearest room point
+    px = np.clip(xc, room.x_min_m, room.x_max_m)
+    py = np.clip(yc, room.y_min_m, room.y_max_m)
+    pos = np.stack([px, py], axis=-1)  # (ny, nx, 2)
+    # landing points and feasibility: stay is always feasible
+    land_x = px[..., None] + step_m * dirs[:, 0]
+    land_y = py[..., None] + step_m * dirs[:, 1]
+    tol = 1e-9
+    feasible = (
+        (land_x >= room.x_min_m - tol)
+        & (land_x <= room.x_max_m + tol)
+        & (land_y >= room.y_min_m - tol)
+        & (land_y <= room.y_max_m + tol)
+    )
+    feasible[..., 0] = True
+    # bilinear split of each action's landing point, in cell units relative to the source cell
+    n_a = dirs.shape[0]
+    corner_dx = np.zeros((n_a, 4), dtype=np.int64)
+    corner_dy = np.zeros((n_a, 4), dtype=np.int64)
+    corner_w = np.zeros((n_a, 4))
+    for a in range(n_a):
+        fx, fy = s * dirs[a, 0], s * dirs[a, 1]
+        x0, y0 = math.floor(fx + 1e-12), math.floor(fy + 1e-12)
+        ax, ay = fx - x0, fy - y0
+        corner_dx[a] = (x0, x0 + 1, x0, x0 + 1)
+        corner_dy[a] = (y0, y0, y0 + 1, y0 + 1)
+        corner_w[a] = ((1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay)
+    goals = np.atleast_2d(np.asarray(goals_m, dtype=np.float64))
+    q = np.stack([q_values(pos, g, step_m, dirs) for g in goals])  # (G, ny, nx, A)
+    betas_arr = np.asarray(betas, dtype=np.float64)
+    weights = np.zeros((goals.shape[0] * betas_arr.size, grid.ny, grid.nx, side * side))
+    _stencil_kernel(q, feasible, betas_arr, corner_dx, corner_dy, corner_w, radius, weights)
+    sums = weights.sum(axis=-1)
+    assert np.allclose(sums, 1.0, atol=1e-9), "stencil rows must sum to one"
+    w32 = weights.astype(np.float32)
+    return Stencils(
+        w32, gather_weights(w32, dy, dx), dy.astype(np.int64), dx.astype(np.int64), radius, s
+    )
+
+
+def gather_weights(
+    weights: NDArray[np.float32], dy: NDArray[np.int64], dx: NDArray[np.int64]
+) -> NDArray[np.float32]:
+    """Re-index scatter stencils as incoming weights: gather[c, o, t] = weights[c, t - d_o, o].
+
+    With this layout the kernel's inner loop runs over contiguous cells of one row, which the
+    compiler vectorises.
+    """
+    n_c, ny, nx, n_slots = weights.shape
+    g = np.zeros((n_c, n_slots, ny, nx), dtype=np.float32)
+    for o in range(n_slots):
+        dyo, dxo = int(dy[o]), int(dx[o])
+        sy = slice(max(0, -dyo), min(ny, ny - dyo))
+        sx = slice(max(0, -dxo), min(nx, nx - dxo))
+        ty = slice(sy.start + dyo, sy.stop + dyo)
+        tx = slice(sx.start + dxo, sx.stop + dxo)
+        g[:, o, ty, tx] = weights[:, sy, sx, o]
+    return g
+
+
+def start_splat(
+    grid: Grid, xy_m: NDArray[np.float64]
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Bilinear split of a point over the four nearest cell centres: (4, 2) [iy, ix] and (4,) w.
+
+    A point within half a cell of the grid's edge puts its edge share in the edge cell itself.
+    """
+    fx, fy = grid.to_cell_float(float(xy_m[0]), float(xy_m[1]))
+    x0, y0 = math.floor(fx), math.floor(fy)
+    ax, ay = fx - x0, fy - y0
+    idx = np.empty((4, 2), dtype=np.int64)
+    w = np.empty(4)
+    for n, (cx, cy, wt) in enumerate(
+        (
+            (x0, y0, (1 - ax) * (1 - ay)),
+            (x0 + 1, y0, ax * (1 - ay)),
+            (x0, y0 + 1, (1 - ax) * ay),
+            (x0 + 1, y0 + 1, ax * ay),
+        )
+    ):
+        idx[n] = (min(max(cy, 0), grid.ny - 1), min(max(cx, 0), grid.nx - 1))
+        w[n] = wt
+    return idx, w
+
+
+@numba.njit(cache=True, fastmath=True)
+def _propagate_kernel(
+    gather: np.ndarray,  # (C, S, ny, nx) float32: incoming weights, see gather_weights()
+    dy: np.ndarray,
+    dx: np.ndarray,
+    radius: int,
+    comp_idx: np.ndarray,  # (M,) hypotheses to run
+    comp_w: np.ndarray,  # (M,) their belief weights
+    start_idx: np.ndarray,  # (4, 2)
+    start_w: np.ndarray,  # (4,)
+    n_steps: int,
+    trim_line_mass: float,
+    occ: np.ndarray,  # (n_steps+1, ny, nx) float64, zero on entry
+    pruned: np.ndarray,  # (n_steps+1,) float64, zero on entry: weighted mass pruned AT step k
+) -> None:
+    # trim_line_mass is in forecast (belief-weighted) mass: a hypothesis of weight wc may prune
+    # edge lines up to trim_line_mass / wc of its own mass, so light hypotheses run in small
+    # windows while every hypothesis adds the same bounded amount to the slack.
+    _, n_slots, ny, nx = gather.shape
+    cur = np.zeros((ny, nx), dtype=np.float32)
+    nxt = np.zeros((ny, nx), dtype=np.float32)
+    for m in range(comp_idx.shape[0]):
+        c = comp_idx[m]
+        wc = comp_w[m]
+        trim = trim_line_mass / wc if wc > 0.0 else 1.0
+        y0, y1, x0, x1 = ny, -1, nx, -1
+        for n in range(4):
+            iy, ix = start_idx[n, 0], start_idx[n, 1]
+            cur[iy, ix] += start_w[n]
+            y0, y1 = min(y0, iy), max(y1, iy)
+            x0, x1 = min(x0, ix), max(x1, ix)
+        for iy in range(y0, y1 + 1):
+            for ix in range(x0, x1 + 1):
+                occ[0, iy, ix] += wc * cur[iy, ix]
+        for k in range(1, n_steps + 1):
+            ny0, ny1 = max(0, y0 - radius), min(ny - 1, y1 + radius)
+            nx0, nx1 = max(0, x0 - radius), min(nx - 1, x1 + radius)
+            for iy in range(ny0, ny1 + 1):
+                for ix in range(nx0, nx1 + 1):
+                    nxt[iy, ix] = 0.0
+            # gather: nxt[t] = sum_o cur[t - d_o] * gather[c, o, t]  (contiguous inner loop)
+            for o in range(n_slots):
+                dyo, dxo = dy[o], dx[o]
+                ya, yb = max(ny0, y0 + dyo), min(ny1, y1 + dyo)
+                xa, xb = max(nx0, x0 + dxo), min(nx1, x1 + dxo)
+                for iy in range(ya, yb + 1):
+                    sy = iy - dyo
+                    for ix in range(xa, xb + 1):
+                        nxt[iy, ix] += cur[sy, ix - dxo] * gather[c, o, iy, ix]
+            # clear the old window so the buffer is all zero outside the next one
+            for iy in range(y0, y1 + 1):
+                for ix in range(x0, x1 + 1):
+                    cur[iy, ix] = 0.0
+            # prune edge lines of negligible mass (carried as slack)
+            lost = 0.0
+            changed = True
+            while changed:
+                changed = False
+                s = 0.0
+                for ix in range(nx0, nx1 + 1):
+                    s += nxt[ny0, ix]
+                if s < trim and ny0 < ny1:
+                    for ix in range(nx0, nx1 + 1):
+                        nxt[ny0, ix] = 0.0
+                    lost += s
+                    ny0 += 1
+                    changed = True
+                s = 0.0
+                for ix in range(nx0, nx1 + 1):
+                    s += nxt[ny1, ix]
+                if s < trim and ny1 > ny0:
+                    for ix in range(nx0, nx1 + 1):
+                        nxt[ny1, ix] = 0.0
+                    lost += s
+                    ny1 -= 1
+                    changed = True
+                s = 0.0
+                for iy in range(ny0, ny1 + 1):
+                    s += nxt[iy, nx0]
+                if s < trim and nx0 < nx1:
+                    for iy in range(ny0, ny1 + 1):
+                        nxt[iy, nx0] = 0.0
+                    lost += s
+                    nx0 += 1
+                    changed = True
+                s = 0.0
+                for iy in range(ny0, ny1 + 1):
+                    s += nxt[iy, nx1]
+                if s < trim and nx1 > nx0:
+                    for iy in range(ny0, ny1 + 1):
+                        nxt[iy, nx1] = 0.0
+                    lost += s
+                    nx1 -= 1
+                    changed = True
+            pruned[k] += wc * lost
+            for iy in range(ny0, ny1 + 1):
+                for ix in range(nx0, nx1 + 1):
+                    occ[k, iy, ix] += wc * nxt[iy, ix]
+            cur, nxt = nxt, cur
+            y0, y1, x0, x1 = ny0, ny1, nx0, nx1
+        for iy in range(y0, y1 + 1):
+            for ix in range(x0, x1 + 1):
+                cur[iy, ix] = 0.0
+
+
+@numba.njit(cache=True)
+def _summed_area_kernel(occ: np.ndarray, sat: np.ndarray) -> None:
+    n, ny, nx = occ.shape
+    for k in range(n):
+        for iy in range(ny):
+            row = 0.0
+            for ix in range(nx):
+                row += occ[k, iy, ix]
+                sat[k, iy + 1, ix + 1] = sat[k, iy, ix + 1] + row
+
+
+def propagate_reference(
+    st: Stencils,
+    comp_idx: NDArray[np.int64],
+    comp_w: NDArray[np.float64],
+    start_idx: NDArray[np.int64],
+    start_w: NDArray[np.float64],
+    n_steps: int,
+) -> NDArray[np.float64]:
+    """Dense pure-numpy propagation (no windows, no pruning): occ of shape (n_steps+1, ny, nx)."""
+    _, ny, nx, _ = st.weights.shape
+    occ = np.zeros((n_steps + 1, ny, nx))
+    for c, wc in zip(comp_idx, comp_w, strict=True):
+        cur = np.zeros((ny, nx))
+        for (iy, ix), w in zip(start_idx, start_w, strict=True):
+            cur[iy, ix] += w
+        occ[0] += wc * cur
+        wts = st.weights[c].astype(np.float64)
+        for k in range(1, n_steps + 1):
+            nxt = np.zeros((ny, nx))
+            for o in range(st.dy.size):
+                dyo, dxo = int(st.dy[o]), int(st.dx[o])
+                sy = slice(max(0, -dyo), min(ny, ny - dyo))
+                sx = slice(max(0, -dxo), min(nx, nx - dxo))
+                ty = slice(sy.start + dyo, sy.stop + dyo)
+                tx = slice(sx.start + dxo, sx.stop + dxo)
+                nxt[ty, tx] += cur[sy, sx] * wts[sy, sx, o]
+            cur = nxt
+            occ[k] = occ[k] + wc * cur
+    return occ
+
+
+def choose_components(
+    probs: NDArray[np.float64], drop_weight: float
+) -> tuple[NDArray[np.int64], NDArray[np.float64], float]:
+    """Hypotheses to propagate: all but the lightest whose total weight stays <= drop_weight.
+
+    Returns (indices, weights, dropped weight).  The dropped weight is an upper bound on the
+    forecast mass they would have added anywhere at any step.
+    """
+    flat = probs.ravel()
+    order = np.argsort(flat, kind="stable")
+    cum = np.cumsum(flat[order])
+    n_drop = int(np.searchsorted(cum, drop_weight, side="right"))
+    keep = np.sort(order[n_drop:])
+    dropped = float(cum[n_drop - 1]) if n_drop > 0 else 0.0
+    return keep.astype(np.int64), flat[keep].astype(np.float64), dropped
+
+
+def forecast_occupancy(
+    grid: Grid,
+    st: Stencils,
+    probs: NDArray[np.float64],
+    xy_now_m: NDArray[np.float64],
+    t0_s: float,
+    dt_s: float,
+    n_steps: int,
+    drop_weight: float,
+    trim_line_mass: float,
+    use_kernel: bool = True,
+) -> Occupancy:
+    """Forecast from the person at ``xy_now_m`` (t0_s) under belief ``probs`` (goal-major)."""
+    if not np.all(np.isfinite(xy_now_m)):
+        raise ValueError("forecast start must be finite")
+    comp_idx, comp_w, dropped = choose_components(probs, drop_weight)
+    start_idx, start_w = start_splat(grid, xy_now_m)
+    if use_kernel:
+        occ = np.zeros((n_steps + 1, grid.ny, grid.nx))
+        pruned = np.zeros(n_steps + 1)
+        _propagate_kernel(
+            st.gather, st.dy, st.dx, st.radius, comp_idx, comp_w,
+            start_idx, start_w, n_steps, trim_line_mass, occ, pruned,
+        )  # fmt: skip
+    else:
+        occ = propagate_reference(st, comp_idx, comp_w, start_idx, start_w, n_steps)
+        pruned = np.zeros(n_steps + 1)
+    sat = np.zeros((n_steps + 1, grid.ny + 1, grid.nx + 1))
+    _summed_area_kernel(occ, sat)
+    slack = dropped + np.cumsum(pruned)
+    return Occupancy(grid, float(t0_s), float(dt_s), sat, slack)

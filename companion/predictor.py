@@ -1,0 +1,181 @@
+"""The confidence-aware predictor: belief over (beta, goal), online speed, occupancy forecast.
+
+A small stateful object over the pure functions of ``human_model``, ``belief`` and ``forecast``.
+It never reads a clock: every call takes the time it is about.
+
+Typical use, at the fixed rate ``settings.dt_s``::
+
+    pred = Predictor(PredictorSettings.paper(), room, goals_m)
+    pred.observe(t_s, xy_m)          # one belief update from the step since the last call
+    occ = pred.forecast(t_s, xy_m)   # Occupancy for t_s .. t_s + horizon
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion.belief import Belief
+from companion.forecast import Stencils, build_stencils, forecast_occupancy
+from companion.grid import Grid, Room
+from companion.human_model import action_directions, observed_step_loglik
+from companion.occupancy import Occupancy
+from companion.settings import PredictorSettings
+
+
+class SpeedEstimator:
+    """The person's walking speed, estimated online (the paper's "bootstrapped" parameter).
+
+    Exponential average with time constant tau_s over steps faster than walking_min_mps (so that
+    standing still does not drag the walking speed to zero):
+        v <- v + (1 - exp(-dt/tau)) (|step| / dt - v).
+    ``used_mps`` is the raw estimate held within [min_mps, max_mps]; ``clipped`` says when.
+    """
+
+    def __init__(self, s: PredictorSettings) -> None:
+        self.raw_mps = s.speed_prior_mps
+        self._s = s
+
+    def update(self, step_m: float, dt_s: float) -> None:
+        if not dt_s > 0:
+            raise ValueError(f"speed update needs dt > 0, got {dt_s}")
+        v = step_m / dt_s
+        if v >= self._s.speed_walking_min_mps:
+            alpha = 1.0 - math.exp(-dt_s / self._s.speed_tau_s)
+            self.raw_mps += alpha * (v - self.raw_mps)
+
+    @property
+    def used_mps(self) -> float:
+        return min(max(self.raw_mps, self._s.speed_min_mps), self._s.speed_max_mps)
+
+    @property
+    def clipped(self) -> bool:
+        return self.used_mps != self.raw_mps
+
+
+@dataclass(frozen=True)
+class UpdateReport:
+    t_s: float
+    measured: bool  # False when the step carried no information (a repeated sample)
+    step_m: float
+    speed_mps: float
+
+
+class Predictor:
+    def __init__(
+        self,
+        settings: PredictorSettings,
+        room: Room,
+        goals_m: ArrayLike,
+        grid: Grid | None = None,
+        max_cached_stencils: int = 6,
+    ) -> None:
+        self.settings = settings
+        self.room = room
+        self.goals_m = np.atleast_2d(np.asarray(goals_m, dtype=np.float64))
+        if self.goals_m.shape[1] != 2 or not np.all(np.isfinite(self.goals_m)):
+            raise ValueError(f"goals must be finite (x, y) pairs, got {self.goals_m.tolist()}")
+        self.betas = np.asarray(settings.beta_values, dtype=np.float64)
+        self.grid = grid if grid is not None else Grid.over_room(room, settings.cell_m)
+        self.belief = Belief(settings.beta_values, self.goals_m.shape[0], settings.beta_prior)
+        self.speed = SpeedEstimator(settings)
+        self._dirs = action_directions(settings.n_headings)
+        self._last_t_s: float | None = None
+        self._last_xy_m: NDArray[np.float64] | None = None
+        self._stencils: OrderedDict[int, Stencils] = OrderedDict()
+        self._max_cached = max_cached_stencils
+        self.updates = 0
+        self.skipped_repeats = 0
+
+    # -- belief -------------------------------------------------------------------------------
+    def reset_track(self) -> None:
+        """Forget the last position (after the person was lost); the belief is kept."""
+        self._last_t_s = None
+        self._last_xy_m = None
+
+    def observe(self, t_s: float, xy_m: ArrayLike) -> UpdateReport | None:
+        """One update from the person's position at t_s: HMM time update, then Bayes.
+
+        The first call only records the position.  A step of exactly zero length carries no
+        information (a repeated mocap sample, not a person who stopped: real positions of a
+        standing person still jitter), so only the time update runs.
+        """
+        xy = np.asarray(xy_m, dtype=np.float64).reshape(2)
+        if not (math.isfinite(t_s) and np.all(np.isfinite(xy))):
+            raise ValueError(f"observation must be finite, got t={t_s}, xy={xy.tolist()}")
+        if self._last_t_s is None or self._last_xy_m is None:
+            self._last_t_s, self._last_xy_m = t_s, xy
+            return None
+        dt = t_s - self._last_t_s
+        if not dt > 0:
+            raise ValueError(f"observation time must increase: {t_s} after {self._last_t_s}")
+        step = xy - self._last_xy_m
+        step_len = float(np.hypot(step[0], step[1]))
+        periods = dt / self.settings.dt_s
+        eps = 1.0 - (1.0 - self.settings.epsilon) ** periods
+        self.belief.time_update(eps)
+        measured = step_len > 0.0
+        if measured:
+            self.speed.update(step_len, dt)
+            model_step_m = self.speed.used_mps * dt
+            ll = observed_step_loglik(
+                self._last_xy_m, step, self.goals_m, self.betas, model_step_m, self._dirs
+            )
+            self.belief.measurement_update(ll)
+        else:
+            self.skipped_repeats += 1
+        self._last_t_s, self._last_xy_m = t_s, xy
+        self.updates += 1
+        return UpdateReport(t_s, measured, step_len, self.speed.used_mps)
+
+    # -- forecast -----------------------------------------------------------------------------
+    def _quantised_step_m(self) -> tuple[int, float]:
+        q = self.settings.speed_quantum
+        raw = self.speed.used_mps * self.settings.dt_s
+        key = round(math.log(raw / self.grid.cell_m) / math.log1p(q))
+        return key, self.grid.cell_m * (1.0 + q) ** key
+
+    def stencils(self) -> Stencils:
+        """The stencils for the current speed estimate (cached per quantised speed)."""
+        key, step_m = self._quantised_step_m()
+        st = self._stencils.get(key)
+        if st is None:
+            st = build_stencils(
+                self.grid, self.room, self.goals_m, self.betas, step_m, self.settings.n_headings
+            )
+            self._stencils[key] = st
+            while len(self._stencils) > self._max_cached:
+                self._stencils.popitem(last=False)
+        else:
+            self._stencils.move_to_end(key)
+        return st
+
+    def forecast(self, t_s: float, xy_m: ArrayLike, use_kernel: bool = True) -> Occupancy:
+        """Occupancy for steps k = 0..n_steps at t_s + k*dt_s, starting from xy_m."""
+        s = self.settings
+        return forecast_occupancy(
+            self.grid,
+            self.stencils(),
+            self.belief.probs,
+            np.asarray(xy_m, dtype=np.float64).reshape(2),
+            t_s,
+            s.dt_s,
+            s.n_steps,
+            s.drop_weight,
+            s.trim_line_mass,
+            use_kernel=use_kernel,
+        )
+
+    def summary(self) -> dict[str, object]:
+        return {
+            "beta_values": self.betas.tolist(),
+            "beta_posterior": self.belief.beta_marginal().tolist(),
+            "goal_posterior": self.belief.goal_marginal().tolist(),
+            "mean_log_beta": self.belief.mean_log_beta(),
+            "speed_mps": self.speed.used_mps,
+            "speed_raw_mps": self.speed.raw_mps,
+        }

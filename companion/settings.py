@@ -1,0 +1,98 @@
+"""Settings of the confidence-aware predictor, as a frozen dataclass with named presets."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+
+def log_spaced(lo: float, hi: float, n: int) -> tuple[float, ...]:
+    """n values log-spaced from lo to hi inclusive."""
+    if not (0 < lo < hi) or n < 2:
+        raise ValueError(f"need 0 < lo < hi and n >= 2, got {lo}, {hi}, {n}")
+    return tuple(float(b) for b in np.geomspace(lo, hi, n))
+
+
+@dataclass(frozen=True)
+class PredictorSettings:
+    """Everything the human model, the belief and the forecast need.
+
+    beta_values: the model-confidence hypotheses (paper: about 10, log-spaced 0.05 to 10).
+    epsilon: fraction of belief mass the HMM time update moves towards uniform per update.
+    dt_s: time between belief updates, and the forecast's time step (the same step length L
+        defines Q's units in both, so beta means the same in the update and the forecast).
+    horizon_s: how far ahead the forecast goes.
+    cell_m: forecast grid cell side.
+    n_headings: K, the number of walking headings (plus one "stay" action).
+    speed_*: the walking speed the model uses is estimated online from the observed steps
+        (exponential average with time constant speed_tau_s over steps faster than
+        speed_walking_min_mps); the estimate is held within [speed_min_mps, speed_max_mps]
+        and the raw value is reported beside it.
+    drop_weight: total belief weight of (beta, goal) components the forecast may skip for speed;
+        the skipped weight is carried as slack, so rectangle masses stay upper bounds.
+    trim_line_mass: an edge row/column of a component's window whose mass is below this is
+        pruned (its mass also carried as slack).
+    """
+
+    beta_values: tuple[float, ...] = field(default_factory=lambda: log_spaced(0.05, 10.0, 10))
+    beta_prior: tuple[float, ...] | None = None
+    epsilon: float = 0.01
+    dt_s: float = 0.1
+    horizon_s: float = 4.0
+    cell_m: float = 0.05
+    n_headings: int = 16
+    speed_prior_mps: float = 0.47
+    speed_min_mps: float = 0.2
+    speed_max_mps: float = 2.0
+    speed_tau_s: float = 1.0
+    speed_walking_min_mps: float = 0.15
+    drop_weight: float = 1e-3
+    trim_line_mass: float = 1e-7
+    speed_quantum: float = 0.05
+
+    def __post_init__(self) -> None:
+        b = self.beta_values
+        if len(b) < 1 or any(not (math.isfinite(x) and x > 0) for x in b):
+            raise ValueError(f"beta_values must be positive and finite, got {b}")
+        if self.beta_prior is not None:
+            p = self.beta_prior
+            if len(p) != len(b) or any(not (x >= 0) for x in p) or sum(p) <= 0:
+                raise ValueError("beta_prior must have one non-negative weight per beta")
+        if not 0.0 <= self.epsilon < 1.0:
+            raise ValueError(f"epsilon must be in [0, 1), got {self.epsilon}")
+        for name in ("dt_s", "horizon_s", "cell_m", "speed_prior_mps", "speed_tau_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v}")
+        if not 0 < self.speed_min_mps <= self.speed_prior_mps <= self.speed_max_mps:
+            raise ValueError("need 0 < speed_min_mps <= speed_prior_mps <= speed_max_mps")
+        if self.n_headings < 4:
+            raise ValueError(f"n_headings must be at least 4, got {self.n_headings}")
+        if not 0 <= self.drop_weight < 0.5:
+            raise ValueError(f"drop_weight must be in [0, 0.5), got {self.drop_weight}")
+
+    @property
+    def n_steps(self) -> int:
+        return max(1, round(self.horizon_s / self.dt_s))
+
+    def with_(self, **kw: object) -> PredictorSettings:
+        return replace(self, **kw)  # type: ignore[arg-type]
+
+    @staticmethod
+    def paper() -> PredictorSettings:
+        """The paper's setting on a 5 cm grid: 10 betas in [0.05, 10], 4 s ahead."""
+        return PredictorSettings()
+
+    @staticmethod
+    def reference() -> PredictorSettings:
+        """Bench problem (a): the authors' implementation's size: 10 steps of 0.21 s, 5 betas."""
+        return PredictorSettings(
+            beta_values=log_spaced(0.05, 10.0, 5), dt_s=0.21, horizon_s=2.1, cell_m=0.146
+        )
+
+    @staticmethod
+    def fine() -> PredictorSettings:
+        """Bench problem (b): 5 cm cells, 4 s horizon, 10 betas (x the scenario's goals)."""
+        return PredictorSettings(cell_m=0.05, horizon_s=4.0, dt_s=0.1)
