@@ -1,0 +1,530 @@
+"""Numba kernels of the safe planner (see ``companion/planner.py`` for the contract and the maths).
+
+Everything here works on plain arrays prepared by ``planner._Problem``: the planning lattice is
+anchored at the start (lattice node (ix, iy, iz) sits at (x_of[ix], y_of[iy], z_of[iz]) metres) and
+planner step k maps to the two bracketing forecast steps ka[k], kb[k].  For lattice column ix the
+keep-out rectangle's cells are [xc0[ix], xc1[ix]) of the forecast grid (rounded outwards exactly as
+``Occupancy.cell_range`` does) and ``xout[ix]`` says whether it reaches past the grid's edge.
+
+The marginal of a state (eq. prob_approx's term, via Proposition 1 and eq. H_E) is
+
+    m(ix, iy, k) = max over f in {ka[k], kb[k]} of  SAT-sum(f, rect) + slack[f] (+ off_grid[f])
+
+and a state is rejected when m > p_th or its tracking-error box leaves the room.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Search outcome codes (kernel -> Python).
+FOUND_GOAL = 0
+FOUND_LEAF = 1
+EXHAUSTED = 2  # the open list ran dry: no safe path within the horizon
+BUDGET = 3  # max expansions reached
+CAPACITY = 4  # node store full (treated like BUDGET)
+
+_REJECTED = -2  # hash value of a state already found unsafe
+_SQRT2 = math.sqrt(2.0)
+_SQRT3 = math.sqrt(3.0)
+
+
+@njit(cache=True)
+def rect_mass_idx(sat, slack, off, k_f, c0, c1, r0, r1, outside):  # type: ignore[no-untyped-def]
+    """Upper-bound mass of forecast step k_f over cells [c0, c1) x [r0, r1) (+ slack, off-grid)."""
+    inside = 0.0
+    if c1 > c0 and r1 > r0:
+        s = sat[k_f]
+        inside = s[r1, c1] - s[r0, c1] - s[r1, c0] + s[r0, c0]
+    m = inside + slack[k_f]
+    if outside:
+        m += off[k_f]
+    return m
+
+
+@njit(cache=True)
+def marginal_idx(sat, slack, off, ka, kb, k, c0, c1, r0, r1, outside):  # type: ignore[no-untyped-def]
+    """Marginal at planner step k: the larger of the two bracketing forecast steps."""
+    a = rect_mass_idx(sat, slack, off, ka[k], c0, c1, r0, r1, outside)
+    if kb[k] != ka[k]:
+        b = rect_mass_idx(sat, slack, off, kb[k], c0, c1, r0, r1, outside)
+        if b > a:
+            a = b
+    return a
+
+
+@njit(cache=True)
+def marginals_at_points(  # type: ignore[no-untyped-def]
+    sat, slack, off, ka, kb, ks, xs_m, ys_m, half_x_m, half_y_m, gx0_m, gy0_m, gcell_m, gnx, gny
+):
+    """Marginals of arbitrary points (xs_m[i], ys_m[i]) at planner steps ks[i]."""
+    n = ks.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        xa = xs_m[i] - half_x_m
+        xb = xs_m[i] + half_x_m
+        ya = ys_m[i] - half_y_m
+        yb = ys_m[i] + half_y_m
+        c0 = math.floor((xa - gx0_m) / gcell_m)
+        c1 = math.ceil((xb - gx0_m) / gcell_m)
+        r0 = math.floor((ya - gy0_m) / gcell_m)
+        r1 = math.ceil((yb - gy0_m) / gcell_m)
+        outside = c0 < 0 or r0 < 0 or c1 > gnx or r1 > gny
+        c0 = max(0, c0)
+        r0 = max(0, r0)
+        c1 = min(gnx, c1)
+        r1 = min(gny, r1)
+        out[i] = marginal_idx(sat, slack, off, ka, kb, ks[i], c0, c1, r0, r1, outside)
+    return out
+
+
+@njit(cache=True)
+def _octile(ax, ay, az):  # type: ignore[no-untyped-def]
+    """Shortest length with 26-neighbourhood unit moves covering |d| = (ax, ay, az) (a norm)."""
+    # sort descending
+    if ax < ay:
+        ax, ay = ay, ax
+    if ay < az:
+        ay, az = az, ay
+    if ax < ay:
+        ax, ay = ay, ax
+    return az * _SQRT3 + (ay - az) * _SQRT2 + (ax - ay)
+
+
+@njit(cache=True)
+def _heuristic(x, y, z, gx, gy, gz, cell, c0dt, delta_oct, k, k_goal):  # type: ignore[no-untyped-def]
+    """Admissible, consistent cost-to-go: length lower bound + c0*dt * steps lower bound.
+
+    length >= max(|d|_2, octile(d) - delta_oct) (the last move to the off-lattice goal is
+    free-form);
+    steps >= max(ceil(|d|_inf / cell), k_goal - k) (per-axis speed; the goal is not safe to hold
+    before planner step k_goal).
+    """
+    ax = abs(gx - x)
+    ay = abs(gy - y)
+    az = abs(gz - z)
+    eu = math.sqrt(ax * ax + ay * ay + az * az)
+    oc = _octile(ax, ay, az) - delta_oct
+    length = eu if eu > oc else oc
+    m = ax
+    if ay > m:
+        m = ay
+    if az > m:
+        m = az
+    steps = math.ceil(m / cell - 1e-9)
+    if k_goal - k > steps:
+        steps = k_goal - k
+    return length + c0dt * steps
+
+
+@njit(cache=True)
+def _less(ka, ga, kb_, gb):  # type: ignore[no-untyped-def]
+    """Heap order: smaller quantised f first, then larger g (deeper) first."""
+    if ka != kb_:
+        return ka < kb_
+    return ga > gb
+
+
+@njit(cache=True)
+def _heap_push(hkey, hg, hnode, size, key, g, node):  # type: ignore[no-untyped-def]
+    i = size
+    hkey[i] = key
+    hg[i] = g
+    hnode[i] = node
+    while i > 0:
+        p = (i - 1) >> 1
+        if _less(hkey[i], hg[i], hkey[p], hg[p]):
+            hkey[i], hkey[p] = hkey[p], hkey[i]
+            hg[i], hg[p] = hg[p], hg[i]
+            hnode[i], hnode[p] = hnode[p], hnode[i]
+            i = p
+        else:
+            break
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(hkey, hg, hnode, size):  # type: ignore[no-untyped-def]
+    """Remove the top; returns (node, g, new_size)."""
+    node = hnode[0]
+    g = hg[0]
+    size -= 1
+    if size > 0:
+        hkey[0] = hkey[size]
+        hg[0] = hg[size]
+        hnode[0] = hnode[size]
+        i = 0
+        while True:
+            left = 2 * i + 1
+            if left >= size:
+                break
+            best = left
+            right = left + 1
+            if right < size and _less(hkey[right], hg[right], hkey[left], hg[left]):
+                best = right
+            if _less(hkey[best], hg[best], hkey[i], hg[i]):
+                hkey[i], hkey[best] = hkey[best], hkey[i]
+                hg[i], hg[best] = hg[best], hg[i]
+                hnode[i], hnode[best] = hnode[best], hnode[i]
+                i = best
+            else:
+                break
+    return node, g, size
+
+
+@njit(cache=True)
+def _hash_find(tkeys, tvals, tstamp, stamp, mask, key):  # type: ignore[no-untyped-def]
+    """Slot of ``key`` (found: tkeys[slot] == key with this stamp) or of the empty slot for it."""
+    h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(20)
+    slot = np.int64(h & np.uint64(mask))
+    while tstamp[slot] == stamp and tkeys[slot] != key:
+        slot = (slot + 1) & mask
+    return slot
+
+
+@njit(cache=True)
+def astar(  # type: ignore[no-untyped-def]
+    sat,
+    slack,
+    off,
+    ka,
+    kb,
+    xc0,
+    xc1,
+    xout,
+    yc0,
+    yc1,
+    yout,
+    xvalid,
+    yvalid,
+    zvalid,
+    x_of,
+    y_of,
+    z_of,
+    sx,
+    sy,
+    sz,
+    goal_x,
+    goal_y,
+    goal_z,
+    n_steps,
+    k_goal,
+    allow_leaf,
+    free_z,
+    p_th,
+    cell,
+    c0dt,
+    delta_oct,
+    max_expansions,
+    # work buffers
+    n_ix,
+    n_iy,
+    n_iz,
+    n_k,
+    n_parent,
+    n_g,
+    n_closed,
+    n_isgoal,
+    hkey,
+    hg,
+    hnode,
+    tkeys,
+    tvals,
+    tstamp,
+    stamp,
+):
+    """Time-indexed A* over (ix, iy, iz, k), k = 0..n_steps, from lattice node (sx, sy, sz).
+
+    Moves: each axis -1/0/+1 lattice cell per step (26-neighbourhood + wait); with ``free_z``
+    False the z move is restricted to "stay" or "one cell towards the goal's altitude" (safety
+    does not depend on z inside the room, so a monotone altitude profile loses nothing).
+    Step cost: move length (m) + c0dt.  A successor is rejected when its tracking-error box
+    leaves the room or its marginal exceeds p_th.  Terminals: the exact goal reached from a
+    lattice node within one cell per axis at a step >= k_goal (holding there is safe to the
+    horizon, checked by the caller), or - if ``allow_leaf`` - any node at step n_steps, at cost
+    g + h.  Returns (status, terminal_node, expansions, nodes).
+    """
+    nx = xvalid.shape[0]
+    ny = yvalid.shape[0]
+    nz = zvalid.shape[0]
+    cap = n_ix.shape[0]
+    hcap = hkey.shape[0]
+    mask = tkeys.shape[0] - 1
+    quant = 1e6  # f is compared in micrometres so that float noise does not break ties
+
+    n_nodes = 0
+    size = 0
+    # start node
+    n_ix[0] = sx
+    n_iy[0] = sy
+    n_iz[0] = sz
+    n_k[0] = 0
+    n_parent[0] = -1
+    n_g[0] = 0.0
+    n_closed[0] = False
+    n_isgoal[0] = False
+    n_nodes = 1
+    key0 = ((0 * nz + sz) * ny + sy) * nx + sx
+    slot = _hash_find(tkeys, tvals, tstamp, stamp, mask, key0)
+    tkeys[slot] = key0
+    tvals[slot] = 0
+    tstamp[slot] = stamp
+    h0 = _heuristic(
+        x_of[sx], y_of[sy], z_of[sz], goal_x, goal_y, goal_z, cell, c0dt, delta_oct, 0, k_goal
+    )
+    size = _heap_push(hkey, hg, hnode, size, np.int64(math.floor(h0 * quant + 0.5)), 0.0, 0)
+
+    expansions = 0
+    while size > 0:
+        node, g, size = _heap_pop(hkey, hg, hnode, size)
+        if n_closed[node] or g > n_g[node] + 1e-12:
+            continue  # stale heap entry
+        n_closed[node] = True
+        if n_isgoal[node]:
+            return FOUND_GOAL, node, expansions, n_nodes
+        k = n_k[node]
+        ix = n_ix[node]
+        iy = n_iy[node]
+        iz = n_iz[node]
+        px = x_of[ix]
+        py = y_of[iy]
+        pz = z_of[iz]
+        dxg = goal_x - px
+        dyg = goal_y - py
+        dzg = goal_z - pz
+        at_goal = abs(dxg) < 1e-9 and abs(dyg) < 1e-9 and abs(dzg) < 1e-9
+        if at_goal and k >= k_goal:
+            return FOUND_GOAL, node, expansions, n_nodes
+        if k >= n_steps:
+            if allow_leaf:
+                return FOUND_LEAF, node, expansions, n_nodes
+            continue
+        if expansions >= max_expansions:
+            return BUDGET, -1, expansions, n_nodes
+        expansions += 1
+        k1 = k + 1
+        # the off-lattice goal, one free-form step away
+        if (
+            not at_goal
+            and k1 >= k_goal
+            and abs(dxg) <= cell + 1e-9
+            and abs(dyg) <= cell + 1e-9
+            and abs(dzg) <= cell + 1e-9
+        ):
+            if n_nodes >= cap or size >= hcap:
+                return CAPACITY, -1, expansions, n_nodes
+            gg = g + math.sqrt(dxg * dxg + dyg * dyg + dzg * dzg) + c0dt
+            n_ix[n_nodes] = ix
+            n_iy[n_nodes] = iy
+            n_iz[n_nodes] = iz
+            n_k[n_nodes] = k1
+            n_parent[n_nodes] = node
+            n_g[n_nodes] = gg
+            n_closed[n_nodes] = False
+            n_isgoal[n_nodes] = True
+            size = _heap_push(
+                hkey, hg, hnode, size, np.int64(math.floor(gg * quant + 0.5)), gg, n_nodes
+            )
+            n_nodes += 1
+        # z options
+        if free_z:
+            zlo = -1
+            zhi = 1
+        else:
+            if dzg > 1e-9:
+                zlo = 0
+                zhi = 1
+            elif dzg < -1e-9:
+                zlo = -1
+                zhi = 0
+            else:
+                zlo = 0
+                zhi = 0
+        for ddz in range(zlo, zhi + 1):
+            jz = iz + ddz
+            if jz < 0 or jz >= nz or not zvalid[jz]:
+                continue
+            for ddy in range(-1, 2):
+                jy = iy + ddy
+                if jy < 0 or jy >= ny or not yvalid[jy]:
+                    continue
+                for ddx in range(-1, 2):
+                    jx = ix + ddx
+                    if jx < 0 or jx >= nx or not xvalid[jx]:
+                        continue
+                    nmov = abs(ddx) + abs(ddy) + abs(ddz)
+                    if nmov == 0:
+                        step_len = 0.0
+                    elif nmov == 1:
+                        step_len = cell
+                    elif nmov == 2:
+                        step_len = cell * _SQRT2
+                    else:
+                        step_len = cell * _SQRT3
+                    g1 = g + step_len + c0dt
+                    skey = ((k1 * nz + jz) * ny + jy) * nx + jx
+                    slot = _hash_find(tkeys, tvals, tstamp, stamp, mask, skey)
+                    existing = -1
+                    if tstamp[slot] == stamp:
+                        existing = tvals[slot]
+                        if existing == _REJECTED:
+                            continue
+                        if n_closed[existing] or g1 >= n_g[existing] - 1e-12:
+                            continue
+                    else:
+                        m = marginal_idx(
+                            sat,
+                            slack,
+                            off,
+                            ka,
+                            kb,
+                            k1,
+                            xc0[jx],
+                            xc1[jx],
+                            yc0[jy],
+                            yc1[jy],
+                            xout[jx] or yout[jy],
+                        )
+                        tkeys[slot] = skey
+                        tstamp[slot] = stamp
+                        if m > p_th:
+                            tvals[slot] = _REJECTED
+                            continue
+                    if size >= hcap:
+                        return CAPACITY, -1, expansions, n_nodes
+                    if existing < 0:
+                        if n_nodes >= cap:
+                            return CAPACITY, -1, expansions, n_nodes
+                        existing = n_nodes
+                        n_nodes += 1
+                        n_ix[existing] = jx
+                        n_iy[existing] = jy
+                        n_iz[existing] = jz
+                        n_k[existing] = k1
+                        n_closed[existing] = False
+                        n_isgoal[existing] = False
+                        tvals[slot] = existing
+                    n_parent[existing] = node
+                    n_g[existing] = g1
+                    h1 = _heuristic(
+                        x_of[jx],
+                        y_of[jy],
+                        z_of[jz],
+                        goal_x,
+                        goal_y,
+                        goal_z,
+                        cell,
+                        c0dt,
+                        delta_oct,
+                        k1,
+                        k_goal,
+                    )
+                    size = _heap_push(
+                        hkey,
+                        hg,
+                        hnode,
+                        size,
+                        np.int64(math.floor((g1 + h1) * quant + 0.5)),
+                        g1,
+                        existing,
+                    )
+    return EXHAUSTED, -1, expansions, n_nodes
+
+
+@njit(cache=True)
+def minimax_xy(  # type: ignore[no-untyped-def]
+    sat, slack, off, ka, kb, xc0, xc1, xout, yc0, yc1, yout, xvalid, yvalid, sx, sy, n_steps
+):
+    """The motion over steps 1..n_steps (in the plane, at the start's altitude) that minimises the
+    largest marginal, ties broken by the smaller sum of marginals, then by holding still.
+
+    Forward dynamic programme on the reachable square around (sx, sy):
+    B_k(c) = max(m_k(c), min_{c' in N(c)} B_{k-1}(c')), with S the matching sum.  Returns the
+    lattice path (xs, ys) of n_steps + 1 nodes (start first), its largest and summed marginal.
+    """
+    nx = xvalid.shape[0]
+    ny = yvalid.shape[0]
+    r = n_steps
+    w = 2 * r + 1
+    big = 1e300
+    bmat = np.full((n_steps + 1, w, w), big)
+    smat = np.full((n_steps + 1, w, w), big)
+    par = np.zeros((n_steps + 1, w, w), dtype=np.int8)
+    bmat[0, r, r] = 0.0
+    smat[0, r, r] = 0.0
+    for k in range(1, n_steps + 1):
+        for a in range(r - k, r + k + 1):  # y offset index
+            jy = sy + a - r
+            if jy < 0 or jy >= ny or not yvalid[jy]:
+                continue
+            for b in range(r - k, r + k + 1):
+                jx = sx + b - r
+                if jx < 0 or jx >= nx or not xvalid[jx]:
+                    continue
+                bestb = big
+                bests = big
+                bestp = -1
+                # direction 4 (= stay) first so ties keep still
+                for t in range(9):
+                    d = (t + 4) % 9
+                    da = d // 3 - 1
+                    db = d % 3 - 1
+                    pa = a - da
+                    pb = b - db
+                    if pa < 0 or pa >= w or pb < 0 or pb >= w:
+                        continue
+                    pbv = bmat[k - 1, pa, pb]
+                    if pbv >= big:
+                        continue
+                    psv = smat[k - 1, pa, pb]
+                    if pbv < bestb or (pbv == bestb and psv < bests):
+                        bestb = pbv
+                        bests = psv
+                        bestp = d
+                if bestp < 0:
+                    continue
+                m = marginal_idx(
+                    sat,
+                    slack,
+                    off,
+                    ka,
+                    kb,
+                    k,
+                    xc0[jx],
+                    xc1[jx],
+                    yc0[jy],
+                    yc1[jy],
+                    xout[jx] or yout[jy],
+                )
+                bmat[k, a, b] = bestb if bestb > m else m
+                smat[k, a, b] = bests + m
+                par[k, a, b] = bestp
+    # best end cell; ties prefer the start cell, then the nearest
+    ea = r
+    eb = r
+    bb = bmat[n_steps, r, r]
+    bs = smat[n_steps, r, r]
+    for a in range(w):
+        for b in range(w):
+            v = bmat[n_steps, a, b]
+            s = smat[n_steps, a, b]
+            if v < bb or (v == bb and s < bs):
+                bb = v
+                bs = s
+                ea = a
+                eb = b
+    xs = np.empty(n_steps + 1, dtype=np.int64)
+    ys = np.empty(n_steps + 1, dtype=np.int64)
+    a = ea
+    b = eb
+    for k in range(n_steps, -1, -1):
+        xs[k] = sx + b - r
+        ys[k] = sy + a - r
+        if k > 0:
+            d = par[k, a, b]
+            a -= d // 3 - 1
+            b -= d % 3 - 1
+    return xs, ys, bb, bs
