@@ -120,29 +120,27 @@ def _heuristic(x, y, z, gx, gy, gz, cell, c0dt, delta_oct, k, k_goal):  # type: 
     return length + c0dt * steps
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _less(ka, ga, kb_, gb):  # type: ignore[no-untyped-def]
     """Heap order: smaller quantised f first, then larger g (deeper) first."""
-    if ka != kb_:
-        return ka < kb_
-    return ga > gb
+    return ka < kb_ or (ka == kb_ and ga > gb)
 
 
 @njit(cache=True)
 def _heap_push(hkey, hg, hnode, size, key, g, node):  # type: ignore[no-untyped-def]
+    """Binary-heap insert (sift the hole up, then drop the entry in); returns the new size."""
     i = size
+    while i > 0:
+        p = (i - 1) >> 1
+        if not _less(key, g, hkey[p], hg[p]):
+            break
+        hkey[i] = hkey[p]
+        hg[i] = hg[p]
+        hnode[i] = hnode[p]
+        i = p
     hkey[i] = key
     hg[i] = g
     hnode[i] = node
-    while i > 0:
-        p = (i - 1) >> 1
-        if _less(hkey[i], hg[i], hkey[p], hg[p]):
-            hkey[i], hkey[p] = hkey[p], hkey[i]
-            hg[i], hg[p] = hg[p], hg[i]
-            hnode[i], hnode[p] = hnode[p], hnode[i]
-            i = p
-        else:
-            break
     return size + 1
 
 
@@ -150,29 +148,29 @@ def _heap_push(hkey, hg, hnode, size, key, g, node):  # type: ignore[no-untyped-
 def _heap_pop(hkey, hg, hnode, size):  # type: ignore[no-untyped-def]
     """Remove the top; returns (node, g, new_size)."""
     node = hnode[0]
-    g = hg[0]
+    g0 = hg[0]
     size -= 1
     if size > 0:
-        hkey[0] = hkey[size]
-        hg[0] = hg[size]
-        hnode[0] = hnode[size]
+        key = hkey[size]
+        g = hg[size]
+        moved = hnode[size]
         i = 0
         while True:
-            left = 2 * i + 1
-            if left >= size:
+            c = 2 * i + 1
+            if c >= size:
                 break
-            best = left
-            right = left + 1
-            if right < size and _less(hkey[right], hg[right], hkey[left], hg[left]):
-                best = right
-            if _less(hkey[best], hg[best], hkey[i], hg[i]):
-                hkey[i], hkey[best] = hkey[best], hkey[i]
-                hg[i], hg[best] = hg[best], hg[i]
-                hnode[i], hnode[best] = hnode[best], hnode[i]
-                i = best
-            else:
+            if c + 1 < size and _less(hkey[c + 1], hg[c + 1], hkey[c], hg[c]):
+                c += 1
+            if not _less(hkey[c], hg[c], key, g):
                 break
-    return node, g, size
+            hkey[i] = hkey[c]
+            hg[i] = hg[c]
+            hnode[i] = hnode[c]
+            i = c
+        hkey[i] = key
+        hg[i] = g
+        hnode[i] = moved
+    return node, g0, size
 
 
 @njit(cache=True)
