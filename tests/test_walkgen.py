@@ -1,4 +1,4 @@
-"""Walk generators: human-like speeds and sway, endpoints, room, determinism, the three environments."""
+"""Walk generators: human-like speed and sway, endpoints, room, determinism, environments."""
 
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ def test_straight_walkers_speed_band(crowd):
     assert trip.min() >= 0.34 and trip.max() <= 0.51
     assert 0.44 <= np.median(trip) <= 0.50
     cruise = np.array([s["median_mps"] for s in stats])
-    assert np.all(cruise >= trip - 0.01)  # the cruise is above the trip average (ramps, stop)
+    assert np.all(np.abs(cruise - trip) < 0.03)  # steady walking: moving speed ~ trip speed
     assert np.all(cruise < 0.70)
 
 

@@ -15,14 +15,16 @@ The walker model (one :class:`WalkerStyle` drawn per walker):
 
 - Trip speed.  The walker's average speed from leaving to arriving, ``trip_speed_mps`` =
   0.35 + 0.15 * U^(1/3) with U uniform: range 0.35-0.50 m/s, median 0.469 m/s (indoor walkers in the
-  paper's room).  The cruise speed is solved for so that path length / walking time equals it; it
-  comes out at about 1.25 x the trip speed (0.55-0.65 m/s), as in the pilot recordings.
+  paper's room), measured as :func:`walk_stats` measures recorded walks: distance / time
+  between leaving 0.1 m of the start and arriving within 0.1 m of the goal.  The cruise speed v_c
+  is solved for (secant on the simulated walk) so that this equals the drawn trip speed; it comes
+  out at 0.97-1.17 x the trip speed.
 - Speed along the path.  v(t) = min(v_c * (1 + f * n(t)) * ramp(t), v_cap(s), v(t - dt) + a dt):
   ``ramp`` is a smoothstep over ``ramp_up_s`` (gait initiation, 1.0-1.8 s), n(t) an Ornstein-
-  Uhlenbeck process (unit variance, 1.5 s), f = 3-6 %.  v_cap(s) is the curvature limit
-  sqrt(a_lat / kappa(s)) and the stop at the path's end, propagated backwards with the walker's
-  deceleration (v_cap = sqrt(v_cap(s + ds)^2 + 2 a_dec ds)), so she slows before corners and stops
-  at the goal.
+  Uhlenbeck process (unit variance, 1.5 s, low-passed at 0.5 s so speed stays smooth),
+  f = 6-12 %.  v_cap(s) is the curvature limit sqrt(a_lat / kappa(s)) and the stop at the path's
+  end, propagated backwards with the walker's deceleration a_dec = 0.3-0.5 m/s^2
+  (v_cap = sqrt(v_cap(s + ds)^2 + 2 a_dec ds)), so she slows before corners and stops at the goal.
 - Sway.  A lateral offset along the path's normal, A sin(phi) + w(t): phi advances at the gait's
   lateral-sway frequency (0.7-0.95 Hz) scaled by v / v_c (no sway when standing), A = 0.8-2 cm
   (head sway measured on the pilot walks' hat), w(t) a slow OU wander (1-2.5 cm, 2.5 s); both taper
@@ -99,7 +101,7 @@ def draw_style(rng: np.random.Generator, speed_mps: float | None = None) -> Walk
         decel_mps2=0.30 + 0.20 * u[2],
         accel_mps2=0.40 + 0.20 * u[3],
         lateral_accel_mps2=0.30 + 0.20 * u[4],
-        speed_fluct_frac=0.03 + 0.03 * u[5],
+        speed_fluct_frac=0.06 + 0.06 * u[5],
         sway_amp_m=0.008 + 0.012 * u[6],
         sway_freq_hz=0.70 + 0.25 * u[7],
         wander_sd_m=0.010 + 0.015 * u[8],
@@ -158,7 +160,7 @@ def _fillet(a: np.ndarray, corner: np.ndarray, b: np.ndarray, radius_m: float) -
         arc = centre - np.outer(np.cos(ang), n) * radius_m + np.outer(np.sin(ang), u1) * radius_m
         return np.vstack([a, arc, b])
     d = radius_m * math.tan(abs(turn) / 2.0)
-    d = min(d, 0.45 * np.linalg.norm(corner - a), 0.45 * np.linalg.norm(b - corner))
+    d = min(d, 0.45 * float(np.linalg.norm(corner - a)), 0.45 * float(np.linalg.norm(b - corner)))
     r = d / math.tan(abs(turn) / 2.0)
     p1 = corner - u1 * d
     n1 = np.array([-u1[1], u1[0]]) * math.copysign(1.0, turn)
@@ -739,8 +741,13 @@ def walk_stats(walk: Walk) -> dict[str, float]:
 
 
 def _summarise(rows: list[dict[str, float]]) -> dict[str, float]:
-    keys = rows[0].keys()
-    return {k: float(np.nanmedian([r[k] for r in rows])) for k in keys}
+    """Median over walks of each statistic (nan where no walk has it)."""
+    out = {}
+    for k in rows[0]:
+        vals = np.array([r[k] for r in rows])
+        vals = vals[~np.isnan(vals)]
+        out[k] = float(np.median(vals)) if vals.size else float("nan")
+    return out
 
 
 def compare_with_recordings(data_dir: str | Path, n: int = 16, seed0: int = 0) -> str:
