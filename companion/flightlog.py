@@ -1,0 +1,226 @@
+"""The flight log: an MCAP file of JSON messages that opens in Foxglove (and any MCAP reader).
+
+Channels (each message a JSON object; timestamps in nanoseconds):
+
+===================  ===============================================================
+``/poses``           every pose accepted (person id, t, p, q, seq)
+``/poses_dropped``   every message dropped, with its reason and detail
+``/belief``          the belief summary over (beta, goal)
+``/plan``            the current plan (time-stamped waypoints, room frame)
+``/setpoint``        the setpoints streamed (room frame position/velocity)
+``/telemetry``       the vehicle's state from MAVLink (room frame)
+===================  ===============================================================
+
+Other topics may be added by name.  ``log_time`` is the receiver's wall clock when the message
+was logged, ``publish_time`` the source time when there is one (else ``log_time``).
+
+Crash safety: the writer closes the chunk in progress and flushes it to the OS at least every
+``flush_interval_s`` (1 s default), from the writing thread and, when nothing is written, from a
+background flusher, so a killed process loses at most that much.  A file cut short this way has
+no summary; :func:`read_log` reads it to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from companion.errors import InputError
+
+CHANNELS: dict[str, str] = {
+    "/poses": "wary.Pose",
+    "/poses_dropped": "wary.DroppedMessage",
+    "/belief": "wary.Belief",
+    "/plan": "wary.Plan",
+    "/setpoint": "wary.Setpoint",
+    "/telemetry": "wary.Telemetry",
+}
+
+
+def _schema(name: str) -> bytes:
+    return json.dumps({"title": name, "type": "object"}).encode()
+
+
+def _jsonable(obj: Any) -> Any:
+    """numpy arrays/scalars -> lists/floats; non-finite floats -> None (JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):  # numpy array or scalar
+        return _jsonable(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def encode_json(obj: Any) -> bytes:
+    """Compact JSON for a log record; NaN/inf become null rather than invalid JSON."""
+    return json.dumps(_jsonable(obj), separators=(",", ":"), allow_nan=False).encode()
+
+
+class FlightLog:
+    """Writes an MCAP flight log; thread-safe; flushed at least every ``flush_interval_s``.
+
+    ``log(topic, obj, log_time_ns, publish_time_ns=None)``: time is passed in (the daemon passes
+    ``time.time_ns()``), so replayed runs log replayed times.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        flush_interval_s: float = 1.0,
+        background_flush: bool = True,
+        fsync: bool = False,
+        compression: CompressionType = CompressionType.ZSTD,
+    ) -> None:
+        if not (math.isfinite(flush_interval_s) and 0.0 < flush_interval_s <= 60.0):
+            raise InputError(f"flush interval must be in (0, 60] s, got {flush_interval_s}")
+        self.path = Path(path)
+        try:
+            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise InputError(f"cannot write flight log {self.path}: {exc}") from None
+        self._writer = Writer(self._file, compression=compression)
+        self._writer.start(profile="", library="wary")
+        self._lock = threading.Lock()
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._interval_s = flush_interval_s
+        self._fsync = fsync
+        self._dirty = False
+        self._last_flush_s = time.monotonic()
+        self._closed = False
+        self.messages = 0
+        self.flushes = 0
+        for topic in CHANNELS:
+            self._channel(topic)
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
+        if background_flush:
+            self._flusher = threading.Thread(target=self._flush_loop, name="flightlog", daemon=True)
+            self._flusher.start()
+
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            if not topic.startswith("/"):
+                raise InputError(f"flight log topics start with '/', got {topic!r}")
+            name = CHANNELS.get(topic, "wary" + topic.replace("/", "."))
+            sid = self._writer.register_schema(name, "jsonschema", _schema(name))
+            cid = self._writer.register_channel(topic, "json", sid)
+            self._channels[topic] = cid
+            self._seq[topic] = 0
+        return cid
+
+    def log(
+        self, topic: str, obj: Any, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        """Append one JSON message on ``topic``."""
+        data = encode_json(obj)
+        with self._lock:
+            if self._closed:
+                raise ValueError("flight log is closed")
+            cid = self._channel(topic)
+            seq = self._seq[topic]
+            self._seq[topic] = seq + 1
+            self._writer.add_message(
+                channel_id=cid,
+                log_time=int(log_time_ns),
+                data=data,
+                publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+                sequence=seq & 0xFFFFFFFF,
+            )
+            self.messages += 1
+            self._dirty = True
+            if time.monotonic() - self._last_flush_s >= self._interval_s:
+                self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        if self._dirty:
+            self._writer.flush()  # closes the chunk in progress, writes it, flushes the stream
+            if self._fsync:
+                os.fsync(self._file.fileno())
+            self.flushes += 1
+            self._dirty = False
+        self._last_flush_s = time.monotonic()
+
+    def flush(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def _flush_loop(self) -> None:
+        # wake at half the interval so data never waits more than one interval in memory
+        while not self._stop.wait(self._interval_s / 2.0):
+            with self._lock:
+                if self._closed:
+                    return
+                if time.monotonic() - self._last_flush_s >= self._interval_s / 2.0:
+                    self._flush_locked()
+
+    def close(self) -> None:
+        """Finish the file (summary and footer, so seeking readers open it) and close it."""
+        self._stop.set()
+        if self._flusher is not None:
+            self._flusher.join(timeout=2.0)
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> FlightLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class LogRecord:
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    data: Any
+
+
+def read_log(path: str | os.PathLike[str]) -> Iterator[LogRecord]:
+    """Every message of a flight log in file order, finished or cut short (a killed writer).
+
+    Reading stops quietly at an incomplete record at the end of a truncated file; a file that is
+    not MCAP at all is an InputError.
+    """
+    channels: dict[int, Channel] = {}
+    with open(path, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise InputError(f"{path}: not an MCAP file")
+        f.seek(0)
+        records = StreamReader(f).records
+        while True:
+            try:
+                r = next(records)
+            except StopIteration:
+                return
+            except (McapError, EOFError, ValueError, OSError, struct.error):
+                return  # truncated tail of a log whose writer was killed
+            if isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Message) and r.channel_id in channels:
+                yield LogRecord(
+                    channels[r.channel_id].topic, r.log_time, r.publish_time, json.loads(r.data)
+                )
