@@ -1,0 +1,81 @@
+"""MAVLink 2 message signing for the SITL: key files, and which messages must be signed.
+
+Off by default.  With a key (a file holding the 32-byte secret as 64 hex characters, whitespace
+around it allowed), the endpoint signs everything it sends and refuses every message that can move
+the vehicle or change its settings unless it carries a valid signature with that key: commands,
+setpoints, mode changes, parameter writes.  Refused messages are dropped without an answer (as PX4
+does: an unauthenticated sender learns nothing) and counted per message type.  Read-only traffic
+(heartbeats, parameter reads, pings) is accepted unsigned so a ground station can still watch.
+
+Signature checking itself is pymavlink's (``MAVLink.signing`` with ``allow_unsigned_callback``):
+the callback is asked about every message whose signature is missing *or wrong*.
+"""
+
+from __future__ import annotations
+
+import collections
+import string
+from pathlib import Path
+from typing import Any
+
+from sitl.errors import SitlError
+
+#: Messages that must be signed when signing is on (MAVLink message ids).
+GUARDED_MESSAGE_IDS: dict[int, str] = {
+    11: "SET_MODE",
+    23: "PARAM_SET",
+    69: "MANUAL_CONTROL",
+    75: "COMMAND_INT",
+    76: "COMMAND_LONG",
+    82: "SET_ATTITUDE_TARGET",
+    84: "SET_POSITION_TARGET_LOCAL_NED",
+    86: "SET_POSITION_TARGET_GLOBAL_INT",
+    256: "SETUP_SIGNING",
+}
+
+
+def load_key(path: str | Path) -> bytes:
+    """The 32-byte secret from a key file of 64 hex characters; a clear error for anything else."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise SitlError(f"signing key {p}: cannot read ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise SitlError(f"signing key {p}: not a text file of 64 hex characters") from None
+    if len(text) != 64:
+        raise SitlError(f"signing key {p}: expected 64 hex characters (32 bytes), got {len(text)}")
+    if any(c not in string.hexdigits for c in text):
+        raise SitlError(f"signing key {p}: contains characters that are not hex digits")
+    key = bytes.fromhex(text)
+    if key == bytes(32):
+        raise SitlError(f"signing key {p}: the all-zero key disables signing in MAVLink; refused")
+    return key
+
+
+class SigningPolicy:
+    """Decides which unsigned (or wrongly signed) messages to accept, and counts the refusals."""
+
+    def __init__(self) -> None:
+        self.refused: collections.Counter[str] = collections.Counter()
+
+    @property
+    def refused_total(self) -> int:
+        return sum(self.refused.values())
+
+    def allow_unsigned(self, mav: Any, msg_id: int) -> bool:
+        name = GUARDED_MESSAGE_IDS.get(int(msg_id))
+        if name is None:
+            return True
+        self.refused[name] += 1
+        return False
+
+
+def enable(conn: Any, key: bytes, policy: SigningPolicy) -> None:
+    """Turn signing on for a pymavlink connection (``mavfile.setup_signing``): sign everything we
+    send, and ask ``policy`` about every incoming message without a valid signature."""
+    if len(key) != 32:
+        raise SitlError("signing key must be 32 bytes")
+    conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=policy.allow_unsigned)
