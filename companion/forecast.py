@@ -32,20 +32,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.grid import Grid, Room
-from companion.human_model import action_directions, q_values
+from companion.human_model import action_directions
 from companion.occupancy import Occupancy
 
 
 @dataclass(frozen=True)
 class Stencils:
-    """Per-hypothesis, per-cell transition stencils.
+    """Per-hypothesis, per-cell transition stencils, in gather layout:
 
-    weights[c, iy, ix, o] = P(next cell = (iy + dy[o], ix + dx[o]) | cell (iy, ix); hypothesis c),
-    hypotheses ordered goal-major: c = goal_index * n_beta + beta_index.
+    gather[c, o, iy, ix] = P(next cell = (iy, ix) | cell (iy - dy[o], ix - dx[o]); hypothesis c),
+    hypotheses ordered goal-major: c = goal_index * n_beta + beta_index.  The kernel's inner loop
+    then runs over contiguous cells of one row, which the compiler vectorises.
     """
 
-    weights: NDArray[np.float32]  # (C, ny, nx, S)
-    gather: NDArray[np.float32]  # (C, S, ny, nx): gather[c, o, t] = weights[c, t - d_o, o]
+    gather: NDArray[np.float32]  # (C, S, ny, nx)
     dy: NDArray[np.int64]  # (S,)
     dx: NDArray[np.int64]  # (S,)
     radius: int
@@ -54,19 +54,35 @@ class Stencils:
 
 @numba.njit(cache=True)
 def _stencil_kernel(
-    q: np.ndarray,  # (G, ny, nx, A) Q in step lengths
+    pos: np.ndarray,  # (ny, nx, 2) the person's position in each cell, metres
+    goals: np.ndarray,  # (G, 2)
+    dirs: np.ndarray,  # (A, 2) unit step directions, row 0 = stay
+    step_m: float,
     feasible: np.ndarray,  # (ny, nx, A) bool
     betas: np.ndarray,  # (B,)
     corner_dx: np.ndarray,  # (A, 4) bilinear corner offsets of each action's landing point
     corner_dy: np.ndarray,
     corner_w: np.ndarray,  # (A, 4) bilinear weights
     radius: int,
-    out: np.ndarray,  # (G*B, ny, nx, S) zero on entry
+    out: np.ndarray,  # (G*B, S, ny, nx) float32, zero on entry: gather layout
 ) -> None:
-    n_g, ny, nx, n_a = q.shape
+    n_g = goals.shape[0]
+    ny, nx, n_a = feasible.shape
     side = 2 * radius + 1
+    q = np.empty((ny, nx, n_a))
     p = np.empty(n_a)
     for g in range(n_g):
+        # Q(x, u; g) = -(|u| + |x + u - g|) / L   (as human_model.q_values)
+        for iy in range(ny):
+            for ix in range(nx):
+                for a in range(n_a):
+                    ux, uy = step_m * dirs[a, 0], step_m * dirs[a, 1]
+                    ex = pos[iy, ix, 0] + ux - goals[g, 0]
+                    ey = pos[iy, ix, 1] + uy - goals[g, 1]
+                    q[iy, ix, a] = (
+                        -(math.sqrt(ux * ux + uy * uy) + math.sqrt(ex * ex + ey * ey)) / step_m
+                    )
+        # one hypothesis at a time, so that its table stays in cache while it is written
         for b in range(betas.shape[0]):
             c = g * betas.shape[0] + b
             beta = betas[b]
@@ -75,11 +91,11 @@ def _stencil_kernel(
                     zmax = -1e300
                     for a in range(n_a):
                         if feasible[iy, ix, a]:
-                            zmax = max(zmax, beta * q[g, iy, ix, a])
+                            zmax = max(zmax, beta * q[iy, ix, a])
                     tot = 0.0
                     for a in range(n_a):
                         if feasible[iy, ix, a]:
-                            p[a] = math.exp(beta * q[g, iy, ix, a] - zmax)
+                            p[a] = math.exp(beta * q[iy, ix, a] - zmax)
                             tot += p[a]
                         else:
                             p[a] = 0.0
@@ -94,7 +110,7 @@ def _stencil_kernel(
                             ty = min(max(iy + corner_dy[a, n], 0), ny - 1)
                             tx = min(max(ix + corner_dx[a, n], 0), nx - 1)
                             slot = (ty - iy + radius) * side + (tx - ix + radius)
-                            out[c, iy, ix, slot] += pa * w
+                            out[c, slot, ty, tx] += pa * w
 
 
 def build_stencils(
@@ -118,7 +134,7 @@ def build_stencils(
     # the person's position in a cell whose centre lies outside the room is the nearest room point
     px = np.clip(xc, room.x_min_m, room.x_max_m)
     py = np.clip(yc, room.y_min_m, room.y_max_m)
-    pos = np.stack([px, py], axis=-1)  # (ny, nx, 2)
+    pos = np.ascontiguousarray(np.stack([px, py], axis=-1))  # (ny, nx, 2)
     # landing points and feasibility: stay is always feasible
     land_x = px[..., None] + step_m * dirs[:, 0]
     land_y = py[..., None] + step_m * dirs[:, 1]
@@ -142,37 +158,18 @@ def build_stencils(
         corner_dx[a] = (x0, x0 + 1, x0, x0 + 1)
         corner_dy[a] = (y0, y0, y0 + 1, y0 + 1)
         corner_w[a] = ((1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay)
-    goals = np.atleast_2d(np.asarray(goals_m, dtype=np.float64))
-    q = np.stack([q_values(pos, g, step_m, dirs) for g in goals])  # (G, ny, nx, A)
+    goals = np.ascontiguousarray(np.atleast_2d(np.asarray(goals_m, dtype=np.float64)))
     betas_arr = np.asarray(betas, dtype=np.float64)
-    weights = np.zeros((goals.shape[0] * betas_arr.size, grid.ny, grid.nx, side * side))
-    _stencil_kernel(q, feasible, betas_arr, corner_dx, corner_dy, corner_w, radius, weights)
-    sums = weights.sum(axis=-1)
-    assert np.allclose(sums, 1.0, atol=1e-9), "stencil rows must sum to one"
-    w32 = weights.astype(np.float32)
-    return Stencils(
-        w32, gather_weights(w32, dy, dx), dy.astype(np.int64), dx.astype(np.int64), radius, s
-    )
-
-
-def gather_weights(
-    weights: NDArray[np.float32], dy: NDArray[np.int64], dx: NDArray[np.int64]
-) -> NDArray[np.float32]:
-    """Re-index scatter stencils as incoming weights: gather[c, o, t] = weights[c, t - d_o, o].
-
-    With this layout the kernel's inner loop runs over contiguous cells of one row, which the
-    compiler vectorises.
-    """
-    n_c, ny, nx, n_slots = weights.shape
-    g = np.zeros((n_c, n_slots, ny, nx), dtype=np.float32)
-    for o in range(n_slots):
-        dyo, dxo = int(dy[o]), int(dx[o])
-        sy = slice(max(0, -dyo), min(ny, ny - dyo))
-        sx = slice(max(0, -dxo), min(nx, nx - dxo))
-        ty = slice(sy.start + dyo, sy.stop + dyo)
-        tx = slice(sx.start + dxo, sx.stop + dxo)
-        g[:, o, ty, tx] = weights[:, sy, sx, o]
-    return g
+    n_c = goals.shape[0] * betas_arr.size
+    gather = np.zeros((n_c, side * side, grid.ny, grid.nx), dtype=np.float32)
+    _stencil_kernel(
+        pos, goals, dirs, step_m, feasible, betas_arr, corner_dx, corner_dy, corner_w,
+        radius, gather,
+    )  # fmt: skip
+    # every cell's outgoing weights sum to one, so the whole table sums to C * cells
+    total = float(gather.sum(dtype=np.float64))
+    assert abs(total - n_c * grid.cells) < 1e-4 * n_c * grid.cells, "stencils must sum to one"
+    return Stencils(gather, dy.astype(np.int64), dx.astype(np.int64), radius, s)
 
 
 def start_splat(
@@ -325,23 +322,23 @@ def propagate_reference(
     n_steps: int,
 ) -> NDArray[np.float64]:
     """Dense pure-numpy propagation (no windows, no pruning): occ of shape (n_steps+1, ny, nx)."""
-    _, ny, nx, _ = st.weights.shape
+    _, _, ny, nx = st.gather.shape
     occ = np.zeros((n_steps + 1, ny, nx))
     for c, wc in zip(comp_idx, comp_w, strict=True):
         cur = np.zeros((ny, nx))
         for (iy, ix), w in zip(start_idx, start_w, strict=True):
             cur[iy, ix] += w
         occ[0] += wc * cur
-        wts = st.weights[c].astype(np.float64)
+        wts = st.gather[c].astype(np.float64)
         for k in range(1, n_steps + 1):
             nxt = np.zeros((ny, nx))
             for o in range(st.dy.size):
                 dyo, dxo = int(st.dy[o]), int(st.dx[o])
-                sy = slice(max(0, -dyo), min(ny, ny - dyo))
-                sx = slice(max(0, -dxo), min(nx, nx - dxo))
-                ty = slice(sy.start + dyo, sy.stop + dyo)
-                tx = slice(sx.start + dxo, sx.stop + dxo)
-                nxt[ty, tx] += cur[sy, sx] * wts[sy, sx, o]
+                ty = slice(max(0, dyo), min(ny, ny + dyo))  # targets whose source is on the grid
+                tx = slice(max(0, dxo), min(nx, nx + dxo))
+                sy = slice(ty.start - dyo, ty.stop - dyo)
+                sx = slice(tx.start - dxo, tx.stop - dxo)
+                nxt[ty, tx] += cur[sy, sx] * wts[o, ty, tx]
             cur = nxt
             occ[k] = occ[k] + wc * cur
     return occ

@@ -72,7 +72,7 @@ class Predictor:
         room: Room,
         goals_m: ArrayLike,
         grid: Grid | None = None,
-        max_cached_stencils: int = 6,
+        max_cached_stencils: int = 10,
     ) -> None:
         self.settings = settings
         self.room = room

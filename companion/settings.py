@@ -50,7 +50,7 @@ class PredictorSettings:
     speed_walking_min_mps: float = 0.15
     drop_weight: float = 1e-3
     trim_line_mass: float = 1e-7
-    speed_quantum: float = 0.05
+    speed_quantum: float = 0.1
 
     def __post_init__(self) -> None:
         b = self.beta_values
