@@ -66,7 +66,7 @@ class PlannerSettings:
     keep_out_side_m: float = 0.3  # l: side of the keep-out square K around the person
     c0_m_per_s: float = 0.25  # time cost: one second costs as much as c0 metres of path
     horizon_s: float = 30.0  # planner horizon (the search stops at min(this, forecast end))
-    max_expansions: int = 20_000  # search budget; exhausting it is a fallback, never a guess
+    max_expansions: int = 8_000  # search budget; exhausting it is a fallback, never a guess
     fallback_horizon_s: float = 4.0  # window of the min-risk fallback motion
     free_z: bool = False  # False: z moves only stay or head to the goal altitude (see astar)
     count_off_grid_mass: bool = True  # add Occupancy.out_of_room when the rectangle leaves the grid
@@ -731,18 +731,28 @@ def _walk_forecast(grid: Grid, t_s: float, horizon_s: float, dt_s: float) -> Occ
     taus = t_s + np.arange(n + 1) * dt_s
     dist = np.minimum(0.47 * taus, np.linalg.norm(b - a))
     centers = a[None, :] + dist[:, None] * u[None, :]
-    sigma = 0.08 + 0.12 * (taus - t_s)
+    sigma = 0.06 + 0.1 * (taus - t_s)
     return blob_occupancy(grid, t_s, dt_s, centers, sigma)
 
 
-def bench_planner(repeats: int = 3) -> dict[str, float | int | str]:
-    """Replan timings at 5 cm in the paper's room (search + fallback; the forecast is given).
+def _static(grid: Grid, occ2d: FloatArray, horizon_s: float, dt_s: float) -> Occupancy:
+    n = round(horizon_s / dt_s)
+    return Occupancy.from_grids(grid, 0.0, dt_s, np.repeat((occ2d / occ2d.sum())[None], n + 1, 0))
 
-    Typical: the robot's leg (-0.27, 2.24, 1.5) -> (-0.27, -0.80, 1.5) while a person walks the
-    diagonal across it; the robot follows its own plan and replans every 0.5 s.  Worst: a person
-    parked on the robot's goal (no plan; the goal check proves it before searching), a ring of
-    forecast mass round a free goal (no plan; the search exhausts its budget), and a robot boxed in
-    by mass all round (the min-risk fallback).  Returns milliseconds.
+
+def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
+    """Replan timings at 5 cm in the paper's room: search + fallback (the forecast is given).
+
+    Typical (``replan_ms``, the median): the robot's leg (-0.27, 2.24, 1.5) -> (-0.27, -0.80, 1.5)
+    while a person walks the diagonal across it; the robot follows its own plan and replans every
+    0.5 s, against the predictor's forecast shape (4 s at 0.1 s) and against a 10 s one.
+    Worst (``replan_worst_ms``: the slowest case's median over ``repeats``, so that another
+    process's noise is not taken for the planner's; ``replan_worst_max_ms`` is the single slowest
+    call): a person parked on the robot's goal (no plan: the goal check proves it before any
+    search) with 4 s and 30 s forecasts; a ring of forecast mass round a free goal with a 30 s
+    forecast (no plan: the search runs to its budget); the same ring plus a person on the robot
+    (budget, then holding fails, then the min-risk motion).  Returns milliseconds of wall time;
+    the ``*_cpu_ms`` twins are this thread's CPU time (robust to a busy machine).
     """
     s = PlannerSettings.paper()
     bound = np.array([0.05, 0.05, 0.05])
@@ -750,61 +760,69 @@ def bench_planner(repeats: int = 3) -> dict[str, float | int | str]:
     grid = Grid.over_room(PAPER_ROOM, 0.05)
     start = np.array(PAPER_ROBOT_START_ENU_M)
     goal = np.array(PAPER_ROBOT_GOAL_ENU_M)
-    # warm-up (compiles or loads the numba cache)
-    planner.plan(_walk_forecast(grid, 0.0, 10.0, 0.1), start, goal, 0.0)
+    xs, ys = grid.centers_m()
+    ring = (np.abs(np.hypot(xs - goal[0], ys - goal[1]) - 0.45) < 0.06).astype(np.float64)
+    ring /= ring.sum()
+    on_robot = np.exp(-0.5 * ((xs - start[0]) ** 2 + (ys - start[1]) ** 2) / 0.25**2)
+    on_robot /= on_robot.sum()
+    parked = np.exp(-0.5 * ((xs - goal[0]) ** 2 + (ys - goal[1]) ** 2) / 0.1**2)
+    cases = {
+        "parked_on_goal_4s": _static(grid, parked, 4.0, 0.1),
+        "parked_on_goal_30s": _static(grid, parked, 30.0, 0.2),
+        "ring_round_goal_30s": _static(grid, ring, 30.0, 0.2),
+        "ring_and_person_on_robot_30s": _static(grid, ring + on_robot, 30.0, 0.2),
+    }
+    # warm-up: compile or load the numba cache for every path
+    for occ in cases.values():
+        planner.plan(occ, start, goal, 0.0)
 
     typical: list[float] = []
+    typical_cpu: list[float] = []
     expansions: list[int] = []
     for _ in range(repeats):
-        ref = start.copy()
-        t = 0.0
-        while t < 40.0:
-            occ = _walk_forecast(grid, t, 10.0, 0.1)
-            t1 = time.perf_counter()
-            plan = planner.plan(occ, ref, goal, t)
-            typical.append((time.perf_counter() - t1) * 1e3)
-            expansions.append(plan.expansions)
-            if plan.reached_goal and plan.duration_s < 0.5:
-                break
-            t += 0.5
-            ref, _ = plan.sample(t)
+        for horizon_s in (4.0, 10.0):
+            ref = start.copy()
+            t = 0.0
+            while t < 40.0:
+                occ = _walk_forecast(grid, t, horizon_s, 0.1)
+                t1, c1 = time.perf_counter(), time.thread_time()
+                plan = planner.plan(occ, ref, goal, t)
+                typical.append((time.perf_counter() - t1) * 1e3)
+                typical_cpu.append((time.thread_time() - c1) * 1e3)
+                expansions.append(plan.expansions)
+                if plan.reached_goal and plan.duration_s < 0.5:
+                    break
+                t += 0.5
+                ref, _ = plan.sample(t)
 
-    n_long = round(s.horizon_s / 0.2)
-    xs, ys = grid.centers_m()
     worst: dict[str, float] = {}
-    # parked on the goal for the whole horizon
-    parked = blob_occupancy(grid, 0.0, 0.2, np.repeat(goal[None, :2], n_long + 1, axis=0), 0.1)
-    # a ring of mass round the (free) goal
-    r = np.hypot(xs - goal[0], ys - goal[1])
-    ring = np.where(np.abs(r - 0.45) < 0.06, 1.0, 0.0)
-    ring /= ring.sum()
-    ring_occ = Occupancy.from_grids(grid, 0.0, 0.2, np.repeat(ring[None], n_long + 1, axis=0))
-    # boxed in: mass all round the start
-    rs = np.hypot(xs - start[0], ys - start[1])
-    box = np.exp(-0.5 * (rs / 0.3) ** 2)
-    box /= box.sum()
-    box_occ = Occupancy.from_grids(grid, 0.0, 0.2, np.repeat(box[None], n_long + 1, axis=0))
-    for name, occ in (
-        ("parked_on_goal", parked),
-        ("ring_round_goal", ring_occ),
-        ("boxed_in", box_occ),
-    ):
+    worst_cpu: dict[str, float] = {}
+    worst_max = 0.0
+    for name, occ in cases.items():
         times = []
+        cpu = []
         for _ in range(repeats):
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.thread_time()
             planner.plan(occ, start, goal, 0.0)
             times.append((time.perf_counter() - t1) * 1e3)
-        worst[name] = max(times)
+            cpu.append((time.thread_time() - c1) * 1e3)
+        worst[name] = statistics.median(times)
+        worst_cpu[name] = statistics.median(cpu)
+        worst_max = max(worst_max, max(times))
     worst_name = max(worst, key=lambda k: worst[k])
     return {
         "replan_ms": statistics.median(typical),
         "replan_p90_ms": float(np.percentile(typical, 90)),
         "replan_typical_max_ms": max(typical),
         "replan_worst_ms": worst[worst_name],
+        "replan_worst_max_ms": worst_max,
         "replan_worst_case": worst_name,
+        "replan_cpu_ms": statistics.median(typical_cpu),
+        "replan_worst_cpu_ms": max(worst_cpu.values()),
         **{f"worst_{k}_ms": v for k, v in worst.items()},
         "replans": len(typical),
         "median_expansions": int(statistics.median(expansions)),
+        "max_expansions_used": max(expansions),
         "cell_m": s.cell_m,
         "max_expansions": s.max_expansions,
     }

@@ -173,11 +173,14 @@ def _heap_pop(hkey, hg, hnode, size):  # type: ignore[no-untyped-def]
     return node, g0, size
 
 
-@njit(cache=True)
-def _hash_find(tkeys, tvals, tstamp, stamp, mask, key):  # type: ignore[no-untyped-def]
-    """Slot of ``key`` (found: tkeys[slot] == key with this stamp) or of the empty slot for it."""
-    h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(20)
-    slot = np.int64(h & np.uint64(mask))
+@njit(cache=True, inline="always")
+def _hash_find(tkeys, tstamp, stamp, mask, key, cellkey, k):  # type: ignore[no-untyped-def]
+    """Slot of ``key`` (found: tkeys[slot] == key with this stamp) or of the empty slot for it.
+
+    Open addressing with linear probing.  The home slot keeps a time step's cells in lattice order
+    (neighbours share cache lines) and scatters the steps: (cellkey + k * odd constant) & mask.
+    """
+    slot = (cellkey + k * 0x9E3779B1) & mask
     while tstamp[slot] == stamp and tkeys[slot] != key:
         slot = (slot + 1) & mask
     return slot
@@ -265,8 +268,9 @@ def astar(  # type: ignore[no-untyped-def]
     n_closed[0] = False
     n_isgoal[0] = False
     n_nodes = 1
-    key0 = ((0 * nz + sz) * ny + sy) * nx + sx
-    slot = _hash_find(tkeys, tvals, tstamp, stamp, mask, key0)
+    cells = nx * ny * nz
+    key0 = (sz * ny + sy) * nx + sx
+    slot = _hash_find(tkeys, tstamp, stamp, mask, key0, key0, 0)
     tkeys[slot] = key0
     tvals[slot] = 0
     tstamp[slot] = stamp
@@ -363,8 +367,9 @@ def astar(  # type: ignore[no-untyped-def]
                     else:
                         step_len = cell * _SQRT3
                     g1 = g + step_len + c0dt
-                    skey = ((k1 * nz + jz) * ny + jy) * nx + jx
-                    slot = _hash_find(tkeys, tvals, tstamp, stamp, mask, skey)
+                    ckey = (jz * ny + jy) * nx + jx
+                    skey = k1 * cells + ckey
+                    slot = _hash_find(tkeys, tstamp, stamp, mask, skey, ckey, k1)
                     existing = -1
                     if tstamp[slot] == stamp:
                         existing = tvals[slot]
