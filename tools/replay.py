@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import InputError
 from companion.grid import Room
+from companion.scenario import Scenario
 from tools.walkio import Walk, drop_repeats
 
 
@@ -44,9 +47,29 @@ def check_in_room(walk: Walk, room: Room, margin_m: float = 0.25) -> None:
         )
 
 
+def generate_for(kind: str, scenario: Scenario | None, *, seed: int = 0) -> Walk:
+    """A generated walk (tools.walkgen spec) in the scenario's room, from its human start to its
+    first known goal (the second known goal is the triangle's second corner)."""
+    from tools import walkgen
+
+    if scenario is None:
+        return walkgen.generate(kind, seed=seed)
+    kw: dict[str, Any] = {"room": scenario.room, "goal_m": scenario.goals_m[0]}
+    if scenario.human_start_m is not None:
+        kw["start_m"] = scenario.human_start_m
+    if len(scenario.goals_m) > 1:
+        kw["goal_b_m"] = scenario.goals_m[1]
+    unknown = [ob for ob in scenario.obstacles if not ob.known]
+    if unknown:
+        ob = unknown[0]
+        kw["obstacle_center_m"] = (0.5 * (ob.x_m[0] + ob.x_m[1]), 0.5 * (ob.y_m[0] + ob.y_m[1]))
+        kw["obstacle_radius_m"] = 0.5 * max(ob.x_m[1] - ob.x_m[0], ob.y_m[1] - ob.y_m[0])
+    return walkgen.generate(kind, seed=seed, **kw)
+
+
 def load_walk_spec(
     spec: str,
-    scenario: object | None = None,
+    scenario: Scenario | None = None,
     *,
     topic: str | None = None,
     person: str | None = None,
@@ -57,9 +80,7 @@ def load_walk_spec(
     Generated walks (tools.walkgen) use the scenario's human start and goals.
     """
     if spec.startswith("generate:"):
-        from tools import walkgen
-
-        return walkgen.generate(spec.split(":", 1)[1], scenario, seed=seed)
+        return generate_for(spec.split(":", 1)[1], scenario, seed=seed)
     from tools.walkio import load_walk
 
     return load_walk(spec, person=person, topic=topic)
