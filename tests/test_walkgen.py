@@ -84,7 +84,7 @@ def test_straight_endpoints_timing_and_shape():
     rem = np.linalg.norm(w.xy_m[1:] - GOAL, axis=1)
     assert v[(rem < 0.08) & (rem > 0.02)].max() < 0.8 * np.median(v[v > 0.1])
     lat = _lateral_m(w.xy_m, START, GOAL)
-    assert 0.005 < np.abs(lat).max() < 0.08  # sways, a few cm at most
+    assert 0.01 < np.abs(lat).max() < 0.15  # sway and wander (recorded diagonal: 0.07 m)
 
 
 def test_straight_options():
@@ -181,9 +181,10 @@ def test_turn_away_back(after_s):
         v = np.diff(w.xy_m, axis=0)
         sp = np.linalg.norm(v, axis=1)
         cos = (v @ u) / np.maximum(sp, 1e-12)
-        k = np.flatnonzero((cos < np.cos(np.radians(30))) & (np.arange(len(sp)) > 5))[0]
+        k = np.flatnonzero((cos < np.cos(np.radians(30))) & (sp / 0.05 > 0.1))[0]
         assert after_s - 0.3 <= w.t_s[k] <= after_s + 1.2  # the heading leaves the goal line
-        assert sp[k] / 0.05 > 0.1  # turning while walking, not from a standstill
+        turning = (w.t_s[:-1] >= w.t_s[k]) & (w.t_s[:-1] <= w.t_s[k] + 1.0)
+        assert (sp[turning] / 0.05).min() > 0.1  # turns while walking, without stopping
         assert np.linalg.norm(w.xy_m - GOAL, axis=1).min() > 1.0  # never reaches the goal
         assert np.linalg.norm(w.xy_m[-1] - START) < 0.01  # walked back to where she came from
 

@@ -27,7 +27,7 @@ The walker model (one :class:`WalkerStyle` drawn per walker):
   (v_cap = sqrt(v_cap(s + ds)^2 + 2 a_dec ds)), so she slows before corners and stops at the goal.
 - Sway.  A lateral offset along the path's normal, A sin(phi) + w(t): phi advances at the gait's
   lateral-sway frequency (0.7-0.95 Hz) scaled by v / v_c (no sway when standing), A = 0.8-2 cm
-  (head sway measured on the pilot walks' hat), w(t) a slow OU wander (1-2.5 cm, 2.5 s); both taper
+  (head sway measured on the pilot walks' hat), w(t) a slow OU wander (2.5-5 cm, 2.5 s); both taper
   to zero within 0.4 m of each end so the walk starts and stops exactly on its points.  Standing
   (dwells) keeps a postural sway of about 2 mm, so a standing walker never produces the identical
   consecutive samples that a mocap logger's repeats would.
@@ -56,7 +56,7 @@ PAPER_GOAL_M = (-0.17, 2.60)
 PAPER_GOAL_B_M = (-2.0, 0.78)  # the triangle's second known goal (paper-triangle scenario)
 DEFAULT_RATE_HZ = 20.0
 #: Recorded detours leave the straight line by 0.7 to 1.5 m; generated ones draw from this range.
-DETOUR_DEVIATION_RANGE_M = (0.8, 1.4)
+DETOUR_DEVIATION_RANGE_M = (0.85, 1.35)
 
 _DT_S = 0.01  # integration step, 100 Hz (output is interpolated to rate_hz)
 _DS_M = 0.01  # path discretisation
@@ -104,7 +104,7 @@ def draw_style(rng: np.random.Generator, speed_mps: float | None = None) -> Walk
         speed_fluct_frac=0.06 + 0.06 * u[5],
         sway_amp_m=0.008 + 0.012 * u[6],
         sway_freq_hz=0.70 + 0.25 * u[7],
-        wander_sd_m=0.010 + 0.015 * u[8],
+        wander_sd_m=0.025 + 0.025 * u[8],
         dwell_s=0.5 + 1.0 * u[9],
     )
 
@@ -120,6 +120,7 @@ class _Path:
     s: np.ndarray
     normal: np.ndarray
     kappa: np.ndarray
+    offset_gain: np.ndarray  # lateral sway/wander allowed along s (small in tight turns)
 
     @property
     def length_m(self) -> float:
@@ -143,7 +144,17 @@ def _make_path(points: np.ndarray) -> _Path:
     tang /= np.maximum(np.linalg.norm(tang, axis=1), 1e-12)[:, None]
     normal = np.column_stack([-tang[:, 1], tang[:, 0]])
     dtheta = np.gradient(np.unwrap(np.arctan2(tang[:, 1], tang[:, 0])), s)
-    return _Path(pts=pts, s=s, normal=normal, kappa=np.abs(dtheta))
+    kappa = np.abs(dtheta)
+    # An offset along the normal of a bend of radius R changes the radius to R -/+ offset: in a
+    # tight turn it would fold the walk over.  Fade sway and wander out where the path bends
+    # (gain 1 / (1 + (kappa R0)^2), R0 = 0.5 m), smoothed over 0.5 m so the offset stays smooth.
+    gain = 1.0 / (1.0 + (kappa * 0.5) ** 2)
+    k = max(1, int(round(0.5 / max(s[1] - s[0], 1e-9)))) | 1
+    if len(gain) > k:
+        padded = np.pad(gain, k // 2, mode="edge")
+        gain = np.minimum(gain, np.convolve(padded, np.ones(k) / k, mode="valid"))
+        gain = np.convolve(np.pad(gain, k // 2, mode="edge"), np.ones(k) / k, mode="valid")
+    return _Path(pts=pts, s=s, normal=normal, kappa=kappa, offset_gain=gain)
 
 
 def _fillet(a: np.ndarray, corner: np.ndarray, b: np.ndarray, radius_m: float) -> np.ndarray:
@@ -208,6 +219,7 @@ def _integrate_leg(
     chunk = 1024
     noise: list[list[float]] = []
     cap_l = cap.tolist()  # the path grid is uniform (_make_path): index it directly
+    gain_l = path.offset_gain.tolist()
     n_last = len(cap_l) - 1
     inv_ds = n_last / length
     ts, ss, vs, lats = [0.0], [0.0], [0.0], [0.0]
@@ -235,7 +247,11 @@ def _integrate_leg(
         s, v = s_new, v_new
         taper_u = min(1.0, min(s, length - s) / _TAPER_M)
         taper = taper_u * taper_u * (3.0 - 2.0 * taper_u)
-        lat = taper * (style.sway_amp_m * math.sin(phase) + style.wander_sd_m * gain_w * wander_s)
+        lat = (
+            taper
+            * gain_l[min(int(s * inv_ds), n_last)]
+            * (style.sway_amp_m * math.sin(phase) + style.wander_sd_m * gain_w * wander_s)
+        )
         ts.append(t)
         ss.append(s)
         vs.append(v)
