@@ -422,12 +422,12 @@ class Planner:
     ) -> Plan:
         """Plan from the reference state ``start_enu_m`` at time ``t_s`` to ``goal_enu_m``."""
         prob = self.problem(occ, start_enu_m, goal_enu_m, t_s)
-        if prob.k_goal > prob.n_steps:
+        if prob.k_goal > prob.n_steps and not prob.allow_leaf:
             return self._fallback(prob, self._goal_blocked_reason(prob), 0)
         status, path, expansions = self._search(prob)
         if path is None:
             return self._fallback(
-                prob, _STATUS_TEXT[status] + f" ({expansions} expansions)", expansions
+                prob, self._search_failed_reason(prob, status, expansions), expansions
             )
         return self._finish(prob, path, status == kern.FOUND_GOAL, expansions, None)
 
@@ -439,12 +439,12 @@ class Planner:
         Slow: for tests on small problems, to check the numba kernel against.
         """
         prob = self.problem(occ, start_enu_m, goal_enu_m, t_s)
-        if prob.k_goal > prob.n_steps:
+        if prob.k_goal > prob.n_steps and not prob.allow_leaf:
             return self._fallback(prob, self._goal_blocked_reason(prob), 0)
         status, path, expansions = _reference_search(prob, self._delta_oct)
         if path is None:
             return self._fallback(
-                prob, _STATUS_TEXT[status] + f" ({expansions} expansions)", expansions
+                prob, self._search_failed_reason(prob, status, expansions), expansions
             )
         return self._finish(prob, path, status == kern.FOUND_GOAL, expansions, None)
 
@@ -486,6 +486,12 @@ class Planner:
             node = int(b.n_parent[node])
         pts.reverse()
         return int(status), np.array(pts), int(expansions)
+
+    def _search_failed_reason(self, prob: _Problem, status: int, expansions: int) -> str:
+        text = _STATUS_TEXT[status] + f" ({expansions} expansions)"
+        if prob.k_goal > prob.n_steps:
+            text += "; and " + self._goal_blocked_reason(prob)
+        return text
 
     def _goal_blocked_reason(self, prob: _Problem) -> str:
         k_bad = int(np.argmax(prob.goal_marginals[::-1] > prob.settings.p_th))
@@ -591,7 +597,8 @@ def _reference_search(prob: _Problem, delta_oct: float) -> tuple[int, FloatArray
         d = sorted((abs(gx - x), abs(gy - y), abs(gz - z)), reverse=True)
         eu = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
         oc = d[2] * math.sqrt(3) + (d[1] - d[2]) * math.sqrt(2) + (d[0] - d[1]) - delta_oct
-        steps = max(math.ceil(d[0] / cell - 1e-9), prob.k_goal - st[3])
+        k_goal_h = prob.k_goal if prob.k_goal <= prob.n_steps else 0
+        steps = max(math.ceil(d[0] / cell - 1e-9), k_goal_h - st[3])
         return max(eu, oc) + c0dt * steps
 
     def pos(st: State) -> tuple[float, float, float]:

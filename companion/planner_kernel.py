@@ -256,6 +256,9 @@ def astar(  # type: ignore[no-untyped-def]
     mask = tkeys.shape[0] - 1
     quant = 1e6  # f is compared in micrometres so that float noise does not break ties
 
+    # the heuristic's wait term only when the goal can be held within the window (else progress
+    # leaves are scored by distance alone)
+    k_goal_h = k_goal if k_goal <= n_steps else 0
     n_nodes = 0
     size = 0
     # start node
@@ -275,7 +278,7 @@ def astar(  # type: ignore[no-untyped-def]
     tvals[slot] = 0
     tstamp[slot] = stamp
     h0 = _heuristic(
-        x_of[sx], y_of[sy], z_of[sz], goal_x, goal_y, goal_z, cell, c0dt, delta_oct, 0, k_goal
+        x_of[sx], y_of[sy], z_of[sz], goal_x, goal_y, goal_z, cell, c0dt, delta_oct, 0, k_goal_h
     )
     size = _heap_push(hkey, hg, hnode, size, np.int64(math.floor(h0 * quant + 0.5)), 0.0, 0)
 
@@ -423,7 +426,7 @@ def astar(  # type: ignore[no-untyped-def]
                         c0dt,
                         delta_oct,
                         k1,
-                        k_goal,
+                        k_goal_h,
                     )
                     size = _heap_push(
                         hkey,

@@ -369,3 +369,20 @@ def test_bench_planner_reports_the_numbers_wary_bench_needs() -> None:
     out = bench_planner(repeats=1)
     assert out["replan_ms"] > 0 and out["replan_worst_ms"] >= 0
     assert out["replans"] >= 10 and out["cell_m"] == 0.05
+
+
+def test_person_on_the_goal_with_a_short_forecast_still_makes_safe_progress(
+    planner: Planner,
+) -> None:
+    """The forecast (4 s) ends long before the leg: no verdict on the goal is possible, so the
+    planner approaches safely instead of holding at the start."""
+    occ = point_person((GOAL[0], GOAL[1]), 20)
+    plan = planner.plan(occ, START, GOAL, 0.0)
+    assert plan.kind == "progress" and plan.fallback is None and not plan.reached_goal
+    assert plan.positions_enu_m[-1][1] == pytest.approx(START[1] - 4.0 * 0.25)
+    check_plan_safe(plan, occ, planner.settings, PAPER_ROOM)
+    # near her, the progress plan stops outside her keep-out
+    near = np.array([GOAL[0], GOAL[1] + 0.5, GOAL[2]])
+    plan = planner.plan(occ, near, GOAL, 0.0)
+    assert plan.fallback is None and not plan.reached_goal
+    check_plan_safe(plan, occ, planner.settings, PAPER_ROOM)
