@@ -700,16 +700,26 @@ def walk_stats(walk: Walk) -> dict[str, float]:
 
     Repeats are dropped first.  Speeds are displacements over a 0.4 s grid (the slowest dataset's
     rate) / 0.4 s; "moving" is speed > 0.1 m/s.  ``trip_speed_mps`` = path length / time between
-    first leaving 0.1 m of the start and last arriving within 0.1 m of the end (path on a 0.4 s grid
-    between those times).  ``straightness`` =
-    chord / path length on the 0.4 s grid.  ``sway_rms_m``: RMS lateral offset from the walk's own
-    1 s moving average (on a 0.05 s grid, while moving at > 0.25 m/s), only when the walk was
+    first leaving 0.1 m of the start and last arriving within 0.1 m of the end (path on a 0.4 s
+    grid between those times).  ``straightness`` = chord / path length on the 0.4 s grid.
+    ``max_lateral_m``: the largest distance from the start-end chord (nan for walks that end
+    within 0.5 m of their start).  ``sway_rms_m``: RMS lateral offset from the walk's own 1 s
+    moving average (on a 0.05 s grid, while moving at > 0.25 m/s), only when the walk was
     sampled at >= 8 Hz (else nan).
     """
     w = drop_repeats(walk)
     nan = float("nan")
     out = dict.fromkeys(
-        ("median_mps", "q25_mps", "q75_mps", "trip_speed_mps", "straightness", "sway_rms_m"), nan
+        (
+            "median_mps",
+            "q25_mps",
+            "q75_mps",
+            "trip_speed_mps",
+            "straightness",
+            "max_lateral_m",
+            "sway_rms_m",
+        ),
+        nan,
     )
     if w.duration_s < 1.0 or len(w) < 3:
         return out
@@ -722,8 +732,12 @@ def walk_stats(walk: Walk) -> dict[str, float]:
         out["median_mps"] = float(np.median(v[moving]))
         out["q25_mps"], out["q75_mps"] = (float(q) for q in np.percentile(v[moving], [25, 75]))
     path = float(step.sum())
+    chord = x[-1] - x[0]
+    if float(np.linalg.norm(chord)) > 0.5:
+        u = chord / np.linalg.norm(chord)
+        out["max_lateral_m"] = float(np.abs((w.xy_m - w.xy_m[0]) @ np.array([-u[1], u[0]])).max())
     if path > 0.5:
-        out["straightness"] = float(np.linalg.norm(x[-1] - x[0]) / path)
+        out["straightness"] = float(np.linalg.norm(chord) / path)
         far0 = np.flatnonzero(np.linalg.norm(w.xy_m - w.xy_m[0], axis=1) > 0.1)
         far1 = np.flatnonzero(np.linalg.norm(w.xy_m - w.xy_m[-1], axis=1) > 0.1)
         if far0.size and far1.size and w.t_s[far1[-1]] > w.t_s[far0[0]]:
@@ -790,14 +804,15 @@ def compare_with_recordings(data_dir: str | Path, n: int = 16, seed0: int = 0) -
         )
     head = (
         "| walks | moving speed median (m/s) | IQR (m/s) | trip speed (m/s) | straightness | "
-        "sway RMS (cm) |\n|---|---|---|---|---|---|\n"
+        "max lateral (m) | sway RMS (cm) |\n|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for label, _n, st in groups:
+        lateral = "-" if math.isnan(st["max_lateral_m"]) else f"{st['max_lateral_m']:.2f}"
         sway = "n/a (2.5 Hz)" if math.isnan(st["sway_rms_m"]) else f"{100 * st['sway_rms_m']:.1f}"
         lines.append(
             f"| {label} | {st['median_mps']:.2f} | {st['q25_mps']:.2f}-{st['q75_mps']:.2f} | "
-            f"{st['trip_speed_mps']:.2f} | {st['straightness']:.3f} | {sway} |"
+            f"{st['trip_speed_mps']:.2f} | {st['straightness']:.3f} | {lateral} | {sway} |"
         )
     return head + "\n".join(lines) + "\n"
 
