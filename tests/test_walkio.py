@@ -355,3 +355,39 @@ def test_ros2_bag_without_pose_topic(tmp_path):
         w.write(s, 1, ts.serialize_cdr(String(data="hi"), String.__msgtype__))
     with pytest.raises(WalkFormatError, match=r"no pose-like topic in the bag; topics: /chatter"):
         load_walks(bag)
+
+
+def test_ros2_mcap_pose_with_covariance(tmp_path):
+    import shutil
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    t = ts.types
+    msgtype = "geometry_msgs/msg/PoseWithCovarianceStamped"
+    bag = tmp_path / "mc"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/people/ann", msgtype, typestore=ts)
+        for k in range(4):
+            msg = t[msgtype](
+                header=t["std_msgs/msg/Header"](
+                    stamp=t["builtin_interfaces/msg/Time"](sec=50 + k, nanosec=500_000_000),
+                    frame_id="room",
+                ),
+                pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=t["geometry_msgs/msg/Pose"](
+                        position=t["geometry_msgs/msg/Point"](x=0.2 * k, y=1.0, z=1.6),
+                        orientation=t["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1),
+                    ),
+                    covariance=np.zeros(36),
+                ),
+            )
+            w.write(c, (50 + k) * 10**9, ts.serialize_cdr(msg, msgtype))
+    (w1,) = load_walks(bag)
+    assert w1.person_id == "ann" and w1.t_origin_s == 50.5
+    np.testing.assert_allclose(w1.t_s, [0, 1, 2, 3])
+    np.testing.assert_allclose(w1.xy_m[:, 0], [0, 0.2, 0.4, 0.6])
+    solo = tmp_path / "solo.mcap"  # a bare .mcap file, outside its bag directory
+    shutil.copy(next(bag.glob("*.mcap")), solo)
+    np.testing.assert_allclose(load_walk(solo).xy_m, w1.xy_m)
