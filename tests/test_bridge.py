@@ -1,0 +1,246 @@
+"""The mocap bridge: pure schedule/transform pieces, and the real bridge publishing over Zenoh."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from companion.grid import Room
+from companion.messages import PoseMessage, PoseValidator, decode_pose
+from companion.zenoh_io import ReceiveQueue, Subscriber, ZenohSettings, open_session
+from tests.netutil import free_port, wait_until
+from tools.bridge_cli import (
+    build_schedule,
+    loop_start_offset_s,
+    progress_line,
+    stamp_s,
+)
+from tools.cli import main as wary_main
+from tools.mocap_live import (
+    MocapConfig,
+    RoomTransform,
+    load_mocap_config,
+    matrix_to_quat,
+    parse_body_map,
+    quat_to_matrix,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+PAPER_ROOM = Room(-2.0, 1.66, -1.04, 2.62, 0.0, 2.0)
+
+
+def walk(pid, t, xy, z=None):
+    return SimpleNamespace(
+        person_id=pid, t_s=np.asarray(t, float), xy_m=np.asarray(xy, float), z_m=z
+    )
+
+
+# -- pure ----------------------------------------------------------------------------------------
+
+
+def test_schedule_merges_people_in_time_and_skips_repeated_times():
+    a = walk("a", [0.0, 0.2, 0.2, 0.4], [[0, 0], [1, 0], [9, 9], [2, 0]])
+    b = walk("b", [0.1, 0.3], [[5, 5], [6, 6]], z=np.array([1.0, 1.1]))
+    s = build_schedule([a, b], default_z_m=1.7)
+    assert s.person == ("a", "b", "a", "b", "a")
+    np.testing.assert_allclose(s.offset_s, [0.0, 0.1, 0.2, 0.3, 0.4])
+    np.testing.assert_allclose(s.p_room_m[:, 2], [1.7, 1.0, 1.7, 1.1, 1.7])
+    np.testing.assert_allclose(s.p_room_m[2], [1.0, 0.0, 1.7])  # the first of the equal times
+    assert s.skipped_same_time == 1
+    assert s.period_s == pytest.approx(0.2)
+    assert s.span_s == pytest.approx(0.4)
+
+
+def test_stamps_and_loops():
+    s = build_schedule([walk("a", [10.0, 10.5, 11.0], [[0, 0]] * 3)], 1.7)
+    assert stamp_s(1000.0, 0.5, rate=2.0) == 1000.25
+    assert loop_start_offset_s(s, 0) == 0.0
+    assert loop_start_offset_s(s, 2) == pytest.approx(2 * (1.0 + 0.5))
+    line = progress_line(3, 10, 1.0, 4.0, 1, 2, 2.0)
+    assert "3/10 poses" in line and "loop 2" in line and "x2" in line
+
+
+def test_schedule_refuses_nothing_and_bad_z():
+    with pytest.raises(ValueError, match="no walks"):
+        build_schedule([], 1.7)
+    with pytest.raises(ValueError, match="--z"):
+        build_schedule([walk("a", [0.0], [[0, 0]])], float("nan"))
+
+
+def test_yup_to_enu_yaw_and_offset():
+    yup = RoomTransform(up_axis="y")
+    np.testing.assert_allclose(yup.position([1.0, 2.0, 3.0]), [1.0, -3.0, 2.0])  # y up -> z up
+    assert np.linalg.det(yup.rotation) == pytest.approx(1.0)  # a rotation, not a reflection
+    t = RoomTransform(up_axis="z", yaw_deg=90.0, offset_m=(0.5, -1.0, 0.0))
+    np.testing.assert_allclose(t.position([1.0, 0.0, 1.7]), [0.5, 0.0, 1.7], atol=1e-12)
+    np.testing.assert_allclose(t.position(np.zeros((4, 3))), [[0.5, -1.0, 0.0]] * 4)
+    with pytest.raises(ValueError, match="3-vectors"):
+        t.position([1.0, 2.0])
+
+
+def test_orientation_transform():
+    yup = RoomTransform(up_axis="y")
+    np.testing.assert_allclose(yup.orientation([1.0, 0, 0, 0]), [1.0, 0, 0, 0], atol=1e-12)
+    # a body turned 90 deg about the mocap's up axis (y) is turned 90 deg about the room's z
+    h = math.sqrt(0.5)
+    q_room = yup.orientation([h, 0.0, h, 0.0])
+    np.testing.assert_allclose(q_room, [h, 0.0, 0.0, h], atol=1e-12)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        q = q if q[0] >= 0 else -q
+        np.testing.assert_allclose(matrix_to_quat(quat_to_matrix(q)), q, atol=1e-9)
+
+
+def test_mocap_config_toml_and_overrides(tmp_path):
+    f = tmp_path / "mocap.toml"
+    f.write_text('[mocap]\nup_axis = "y"\nyaw_deg = 90.0\n[mocap.bodies]\nhat = "h0"\n')
+    cfg = load_mocap_config(f, {"offset_m": [1.0, 2.0, 0.0], "yaw_deg": None})
+    assert cfg.transform == RoomTransform("y", 90.0, (1.0, 2.0, 0.0))
+    assert cfg.person_for("hat") == "h0" and cfg.person_for("drone") is None
+    assert MocapConfig().person_for("Helmet 2") is None  # not a valid id, no map
+    assert MocapConfig().person_for("h1") == "h1"
+    assert parse_body_map(["Helmet 2=h1"]) == {"Helmet 2": "h1"}
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("not toml [", "not TOML"),
+        ('[mocap]\nup = "y"\n', "unknown keys"),
+        ('[mocap]\nup_axis = "x"\n', "up axis"),
+        ("[mocap]\noffset_m = [1, 2]\n", "offset"),
+        ('[mocap]\noffset_m = ["a", 0, 0]\n', "numbers"),
+        ('[mocap.bodies]\nhat = "h 0"\n', "person ids"),
+    ],
+)
+def test_mocap_config_garbage(tmp_path, text, match):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        load_mocap_config(f, {})
+
+
+# -- CLI errors (in process) ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--walk", "/nonexistent.csv"], "no such file"),
+        (["--generate", "straight", "--rate", "0"], "--rate"),
+        (["--generate", "zigzag"], "unknown walk generator"),
+        (["--natnet", "10.0.0.1"], "pip install natnet"),
+        (["--motioncapture", "vicon", "10.0.0.1"], "pip install motioncapture"),
+        (["--natnet", "h", "--body", "hat"], "NAME=PERSON_ID"),
+    ],
+)
+def test_cli_errors_are_one_line(capsys, argv, match):
+    assert wary_main(["mocap-bridge", *argv, "--connect", "tcp/127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("wary mocap-bridge: error:") and match in err[-1]
+
+
+# -- the real bridge over zenoh ------------------------------------------------------------------
+
+
+class Listener:
+    def __init__(self):
+        self.ep = f"tcp/127.0.0.1:{free_port()}"
+        self.session = open_session(ZenohSettings.listening(self.ep))
+        self.q = ReceiveQueue()
+        self.sub = Subscriber(self.session, "wary/humans/*/pose", self.q)
+        self.got: list = []
+
+    def collect(self, n):
+        self.got.extend(self.q.drain())
+        return len(self.got) >= n
+
+    def close(self):
+        self.sub.close()
+        self.session.close()
+
+
+@pytest.fixture
+def listener():
+    li = Listener()
+    yield li
+    li.close()
+
+
+def write_walk(path: Path, n: int, dt_s: float) -> np.ndarray:
+    t = np.arange(n) * dt_s
+    xy = np.column_stack([1.5 - 0.05 * np.arange(n), -0.9 + 0.05 * np.arange(n)])
+    rows = ["t,x,y"] + [f"{a:.3f},{b:.4f},{c:.4f}" for a, b, c in zip(t, *xy.T, strict=True)]
+    path.write_text("\n".join(rows) + "\n")
+    return xy
+
+
+@pytest.mark.network
+def test_bridge_process_publishes_a_walk_in_order(tmp_path, listener):
+    xy = write_walk(tmp_path / "w.csv", 40, 0.05)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "tools.cli", "mocap-bridge", "--walk", str(tmp_path / "w.csv")]
+    cmd += ["--rate", "4", "--id", "h0", "--connect", listener.ep]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "40/40 poses" in proc.stderr
+    assert wait_until(lambda: listener.collect(40), 5.0)
+    validator = PoseValidator(PAPER_ROOM)
+    msgs = []
+    for key, payload, rx_s in listener.got:
+        out = validator.validate(payload, rx_s, key)
+        assert isinstance(out, PoseMessage), out
+        msgs.append(out)
+    assert [m.seq for m in msgs] == list(range(40))
+    assert {m.person_id for m in msgs} == {"h0"}
+    np.testing.assert_allclose([m.p_room_m[:2] for m in msgs], xy, atol=1e-4)
+    assert all(m.p_room_m[2] == 1.7 for m in msgs)
+    dts = np.diff([m.t_s for m in msgs])
+    np.testing.assert_allclose(dts, 0.05 / 4, atol=1e-6)  # source time / rate, stamped not jittered
+    assert abs(msgs[-1].t_s - time.time()) < 10.0  # shifted to now
+
+
+@pytest.mark.network
+def test_bridge_replays_recorded_bag_inside_the_paper_room(listener, capsys):
+    bag = DATA / "pilot_walks_same_room" / "sylvia_diagonal.bag"
+    if not bag.exists():
+        pytest.skip(f"recorded walks not found at {DATA}")
+    argv = ["mocap-bridge", "--walk", str(bag), "--rate", "10", "--duration", "0.5"]
+    assert wary_main([*argv, "--connect", listener.ep, "--quiet"]) == 0
+    assert wait_until(lambda: listener.collect(30), 5.0)
+    v = PoseValidator(PAPER_ROOM)
+    out = [v.validate(p, rx, k) for k, p, rx in listener.got]
+    assert all(isinstance(o, PoseMessage) for o in out), v.counters()
+    assert {o.person_id for o in out} == {"hat"}
+    zs = [o.p_room_m[2] for o in out]
+    assert 1.5 < min(zs) and max(zs) < 1.8  # the hat's recorded height, not the default
+
+
+@pytest.mark.network
+def test_bridge_generated_walk_loops_without_time_going_backwards(listener):
+    argv = ["mocap-bridge", "--generate", "straight", "--seed", "3", "--id", "g1"]
+    argv += ["--rate", "50", "--loop", "--duration", "0.6", "--quiet", "--connect", listener.ep]
+    assert wary_main(argv) == 0
+    assert wait_until(lambda: listener.collect(1), 5.0)
+    time.sleep(0.2)
+    listener.collect(0)
+    msgs = [decode_pose(p) for _, p, _ in listener.got]
+    assert len(msgs) > 100
+    assert [m.seq for m in msgs] == list(range(len(msgs)))
+    t = np.array([m.t_s for m in msgs])
+    assert np.all(np.diff(t) > 0)
+    # the walk's start is visited again: it looped
+    xy = np.array([m.p_room_m[:2] for m in msgs])
+    back_at_start = np.linalg.norm(xy - xy[0], axis=1) < 0.05
+    assert np.any(back_at_start[len(msgs) // 4 :])

@@ -1,0 +1,259 @@
+"""Live motion capture for the bridge: frame transforms (pure) and the optional mocap clients.
+
+Frames.  A mocap system reports rigid bodies in its own frame.  OptiTrack Motive streams Y-up
+(x, y up, z), right-handed; Vicon, Qualisys and VRPN usually Z-up.  Into the room frame (ENU):
+
+1. up axis: Y-up -> Z-up by (x, y, z) -> (x, -z, y), a proper rotation (det +1) of +90 deg about
+   x; quaternions rotate the same way, q' = r q r* on the vector part (w is unchanged);
+2. yaw: a rotation by ``yaw_deg`` about the room's z (counter-clockwise seen from above);
+3. offset: ``offset_m`` added last.
+
+So p_room = Rz(yaw) * U * p_mocap + offset.  All three come from flags or a TOML file::
+
+    [mocap]
+    up_axis = "y"          # "y" (Motive default) or "z"
+    yaw_deg = 90.0
+    offset_m = [0.0, 0.0, 0.0]
+    [mocap.bodies]         # rigid-body name (or NatNet streaming id) -> person id
+    hat = "h0"
+
+Clients (optional extras, imported only when used):
+
+- ``natnet`` (pip install natnet): OptiTrack NatNet;
+- ``motioncapture`` (pip install motioncapture): libmotioncapture's VRPN, Vicon, Qualisys,
+  OptiTrack, ... backends.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import re
+import threading
+import time
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion.errors import InputError
+
+MOCAP_TYPES = ("vicon", "qualisys", "vrpn", "optitrack", "optitrack_closed_source", "nokov",
+               "motionanalysis")  # fmt: skip
+_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+# Y-up -> Z-up: (x, y, z) -> (x, -z, y).  Rows are the new axes.
+_YUP_TO_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def rot_z(yaw_rad: float) -> NDArray[np.float64]:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def quat_to_matrix(q_wxyz: ArrayLike) -> NDArray[np.float64]:
+    """Unit quaternion (w, x, y, z) -> rotation matrix (Hamilton convention)."""
+    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64) / np.linalg.norm(q_wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat(r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    tr = float(np.trace(r))
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
+        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+    elif r[1, 1] > r[2, 2]:
+        s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
+        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
+    else:
+        s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
+        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    out = np.array(q)
+    out /= np.linalg.norm(out)
+    return out if out[0] >= 0 else -out
+
+
+@dataclass(frozen=True)
+class RoomTransform:
+    """Mocap frame -> room frame: p_room = Rz(yaw) U p + offset (U: up-axis change)."""
+
+    up_axis: str = "z"
+    yaw_deg: float = 0.0
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.up_axis not in ("y", "z"):
+            raise InputError(f"mocap up axis must be 'y' or 'z', got {self.up_axis!r}")
+        if not math.isfinite(self.yaw_deg):
+            raise InputError(f"mocap yaw must be finite, got {self.yaw_deg}")
+        if len(self.offset_m) != 3 or not all(math.isfinite(v) for v in self.offset_m):
+            raise InputError(f"mocap offset must be 3 finite numbers, got {self.offset_m}")
+
+    @property
+    def rotation(self) -> NDArray[np.float64]:
+        """The 3x3 rotation R = Rz(yaw) U from the mocap frame to the room frame."""
+        up = _YUP_TO_ZUP if self.up_axis == "y" else np.eye(3)
+        return rot_z(math.radians(self.yaw_deg)) @ up
+
+    def position(self, p_mocap_m: ArrayLike) -> NDArray[np.float64]:
+        """A mocap position (3,) or (N, 3) -> room frame, metres."""
+        p = np.asarray(p_mocap_m, dtype=np.float64)
+        if p.shape[-1] != 3:
+            raise ValueError(f"mocap position must be 3-vectors, got shape {p.shape}")
+        return p @ self.rotation.T + np.asarray(self.offset_m)
+
+    def orientation(self, q_wxyz: ArrayLike) -> NDArray[np.float64]:
+        """A body orientation (w, x, y, z) in the mocap frame -> in the room frame.
+
+        The body's axes are re-expressed with the world's, R_room = R R_body R^T, so a body
+        aligned with the mocap axes is aligned with the room's axes afterwards.
+        """
+        r = self.rotation
+        return matrix_to_quat(r @ quat_to_matrix(q_wxyz) @ r.T)
+
+
+@dataclass(frozen=True)
+class MocapConfig:
+    transform: RoomTransform = field(default_factory=RoomTransform)
+    bodies: Mapping[str, str] = field(default_factory=dict)  # rigid-body name -> person id
+
+    def person_for(self, body: str) -> str | None:
+        """The person id of a rigid body: mapped; or, with no map, the body's own name if it is
+        a valid id; None (ignored) when a map is given and the body is not in it."""
+        if self.bodies:
+            return self.bodies.get(body)
+        return body if _ID_RE.match(body) else None
+
+
+def parse_body_map(items: list[str]) -> dict[str, str]:
+    """``["hat=h0", "Helmet 2=h1"]`` -> {"hat": "h0", "Helmet 2": "h1"}."""
+    out: dict[str, str] = {}
+    for item in items:
+        name, eq, pid = item.partition("=")
+        if not eq or not name or not _ID_RE.match(pid):
+            raise InputError(f"--body expects NAME=PERSON_ID (id of [A-Za-z0-9_.-]), got {item!r}")
+        out[name] = pid
+    return out
+
+
+def load_mocap_config(path: str | Path | None, overrides: Mapping[str, Any]) -> MocapConfig:
+    """A TOML ``[mocap]`` table (optional) with flag ``overrides`` (None values ignored)."""
+    table: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except OSError as exc:
+            raise InputError(f"mocap config {p}: {exc.strerror or exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"mocap config {p}: not TOML: {exc}") from None
+        table = dict(data.get("mocap", {}))
+        unknown = set(table) - {"up_axis", "yaw_deg", "offset_m", "bodies"}
+        if unknown:
+            raise InputError(f"mocap config {p}: unknown keys {sorted(unknown)} in [mocap]")
+    table.update({k: v for k, v in overrides.items() if v is not None})
+    bodies = table.get("bodies", {})
+    if not isinstance(bodies, Mapping) or not all(
+        isinstance(v, str) and _ID_RE.match(v) for v in bodies.values()
+    ):
+        raise InputError("mocap bodies must map rigid-body names to person ids")
+    offset = table.get("offset_m", (0.0, 0.0, 0.0))
+    try:
+        offset_t = tuple(float(v) for v in offset)
+        yaw = float(table.get("yaw_deg", 0.0))
+    except (TypeError, ValueError):
+        raise InputError(f"mocap offset_m/yaw_deg must be numbers, got {offset!r}") from None
+    transform = RoomTransform(
+        up_axis=str(table.get("up_axis", "z")),
+        yaw_deg=yaw,
+        offset_m=offset_t,  # type: ignore[arg-type]
+    )
+    return MocapConfig(transform, {str(k): v for k, v in bodies.items()})
+
+
+@dataclass(frozen=True)
+class BodySample:
+    """One rigid body in one frame, in the mocap's own frame."""
+
+    name: str
+    p_mocap_m: tuple[float, float, float]
+    q_wxyz: tuple[float, float, float, float] | None
+
+
+FrameCallback = Callable[[list[BodySample]], None]
+
+
+def _require(module: str, extra: str) -> Any:
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise InputError(
+            f"live mocap needs the optional package '{module}': pip install {module} "
+            f"(or: pip install 'wary[{extra}]')"
+        ) from None
+
+
+def run_motioncapture(
+    mocap_type: str, host: str, on_frame: FrameCallback, should_stop: Callable[[], bool]
+) -> None:
+    """Read frames from libmotioncapture (``motioncapture``) until ``should_stop()``."""
+    if mocap_type not in MOCAP_TYPES:
+        raise InputError(f"unknown mocap type {mocap_type!r} (known: {', '.join(MOCAP_TYPES)})")
+    mc_mod = _require("motioncapture", "mocap")
+    try:
+        mc = mc_mod.connect(mocap_type, {"hostname": host})
+    except Exception as exc:  # noqa: BLE001 - the C++ backend raises plain RuntimeErrors
+        raise InputError(f"cannot connect to {mocap_type} at {host}: {exc}") from None
+    while not should_stop():
+        mc.waitForNextFrame()
+        frame = []
+        for name, body in mc.rigidBodies.items():
+            p = np.asarray(body.position, dtype=np.float64)
+            r = body.rotation
+            q = (float(r.w), float(r.x), float(r.y), float(r.z))
+            frame.append(BodySample(str(name), (float(p[0]), float(p[1]), float(p[2])), q))
+        on_frame(frame)
+
+
+def run_natnet(host: str, on_frame: FrameCallback, should_stop: Callable[[], bool]) -> None:
+    """Read frames from an OptiTrack NatNet server (``natnet``) until ``should_stop()``.
+
+    Bodies are named by their model name when the client knows it, else by streaming id.
+    """
+    natnet = _require("natnet", "mocap")
+    try:
+        client = natnet.Client.connect(server=host)
+    except Exception as exc:  # noqa: BLE001 - natnet raises its own exception types
+        raise InputError(f"cannot connect to NatNet server {host}: {exc}") from None
+
+    def callback(rigid_bodies: Any, markers: Any, timing: Any) -> None:
+        frame = []
+        for rb in rigid_bodies:
+            if not getattr(rb, "tracking_valid", True):
+                continue
+            name = getattr(rb, "name", None) or str(getattr(rb, "id_", "?"))
+            x, y, z = (float(v) for v in rb.position)
+            qx, qy, qz, qw = (float(v) for v in rb.orientation)  # NatNet order: x, y, z, w
+            frame.append(BodySample(name, (x, y, z), (qw, qx, qy, qz)))
+        on_frame(frame)
+
+    client.set_callback(callback)
+    # natnet's spin() blocks for ever: run it on a daemon thread and watch should_stop here
+    spinner = threading.Thread(target=client.spin, name="natnet", daemon=True)
+    spinner.start()
+    while not should_stop() and spinner.is_alive():
+        time.sleep(0.1)
