@@ -197,6 +197,38 @@ def start_splat(
     return idx, w
 
 
+def start_gaussian(
+    grid: Grid, xy_m: NDArray[np.float64], cov_m2: NDArray[np.float64], n_sigma: float = 4.0
+) -> tuple[NDArray[np.int64], NDArray[np.float64], float]:
+    """A Gaussian start (mean xy_m, covariance cov_m2) over the cells within n_sigma per axis.
+
+    Returns (cells (n, 2) [iy, ix], weights (n,) summing to one, tail): ``tail`` bounds the
+    Gaussian mass outside the box (2 * per-axis two-sided tail), which callers add to the slack.
+    When the spread is below half a cell this is the bilinear point split, with zero tail.
+    """
+    cov = np.asarray(cov_m2, dtype=np.float64)
+    if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
+        raise ValueError("start covariance must be a finite 2 x 2 matrix")
+    sx, sy = math.sqrt(max(cov[0, 0], 0.0)), math.sqrt(max(cov[1, 1], 0.0))
+    if max(sx, sy) < 0.5 * grid.cell_m:
+        idx, w = start_splat(grid, xy_m)
+        return idx, w, 0.0
+    xc, yc = grid.centers_m()
+    sel = (np.abs(xc - xy_m[0]) <= n_sigma * max(sx, 1e-9) + grid.cell_m) & (
+        np.abs(yc - xy_m[1]) <= n_sigma * max(sy, 1e-9) + grid.cell_m
+    )
+    iy, ix = np.nonzero(sel)
+    if iy.size == 0:  # the mean is off the grid: clamp to the nearest cell
+        idx, w = start_splat(grid, xy_m)
+        return idx, w, 0.0
+    d = np.stack([xc[iy, ix] - xy_m[0], yc[iy, ix] - xy_m[1]], axis=1)
+    inv = np.linalg.inv(cov + np.eye(2) * (0.25 * grid.cell_m) ** 2)
+    w = np.exp(-0.5 * np.einsum("ni,ij,nj->n", d, inv, d))
+    w /= w.sum()
+    tail = 2.0 * math.erfc(n_sigma / math.sqrt(2.0))
+    return np.stack([iy, ix], axis=1).astype(np.int64), w, tail
+
+
 @numba.njit(cache=True, fastmath=True)
 def _propagate_kernel(
     gather: np.ndarray,  # (C, S, ny, nx) float32: incoming weights, see gather_weights()
@@ -205,8 +237,8 @@ def _propagate_kernel(
     radius: int,
     comp_idx: np.ndarray,  # (M,) hypotheses to run
     comp_w: np.ndarray,  # (M,) their belief weights
-    start_idx: np.ndarray,  # (4, 2)
-    start_w: np.ndarray,  # (4,)
+    start_idx: np.ndarray,  # (n, 2) [iy, ix] of the start distribution's cells
+    start_w: np.ndarray,  # (n,) their masses (summing to one)
     n_steps: int,
     trim_line_mass: float,
     occ: np.ndarray,  # (n_steps+1, ny, nx) float64, zero on entry
@@ -223,7 +255,7 @@ def _propagate_kernel(
         wc = comp_w[m]
         trim = trim_line_mass / wc if wc > 0.0 else 1.0
         y0, y1, x0, x1 = ny, -1, nx, -1
-        for n in range(4):
+        for n in range(start_w.shape[0]):
             iy, ix = start_idx[n, 0], start_idx[n, 1]
             cur[iy, ix] += start_w[n]
             y0, y1 = min(y0, iy), max(y1, iy)
@@ -372,12 +404,22 @@ def forecast_occupancy(
     drop_weight: float,
     trim_line_mass: float,
     use_kernel: bool = True,
+    cov_now_m2: NDArray[np.float64] | None = None,
 ) -> Occupancy:
-    """Forecast from the person at ``xy_now_m`` (t0_s) under belief ``probs`` (goal-major)."""
+    """Forecast from the person at ``xy_now_m`` (t0_s) under belief ``probs`` (goal-major).
+
+    With ``cov_now_m2`` the start is that Gaussian round xy_now_m (a filter's uncertainty, which
+    grows during a tracking dropout), otherwise a point.
+    """
     if not np.all(np.isfinite(xy_now_m)):
         raise ValueError("forecast start must be finite")
     comp_idx, comp_w, dropped = choose_components(probs, drop_weight)
-    start_idx, start_w = start_splat(grid, xy_now_m)
+    if cov_now_m2 is None:
+        start_idx, start_w = start_splat(grid, xy_now_m)
+        tail = 0.0
+    else:
+        start_idx, start_w, tail = start_gaussian(grid, xy_now_m, cov_now_m2)
+    dropped += tail
     if use_kernel:
         occ = np.zeros((n_steps + 1, grid.ny, grid.nx))
         pruned = np.zeros(n_steps + 1)

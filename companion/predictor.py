@@ -132,6 +132,18 @@ class Predictor:
         self.updates += 1
         return UpdateReport(t_s, measured, step_len, self.speed.used_mps)
 
+    def coast(self, t_s: float) -> None:
+        """An update period with no new measurement: only the HMM time update runs.
+
+        The last observed position and time are kept, so the next ``observe`` scores the whole
+        step since then.
+        """
+        if self._last_t_s is None:
+            return
+        if not t_s >= self._last_t_s:
+            raise ValueError(f"coast time must not go back: {t_s} after {self._last_t_s}")
+        self.belief.time_update(self.settings.epsilon)
+
     # -- forecast -----------------------------------------------------------------------------
     def _quantised_step_m(self) -> tuple[int, float]:
         q = self.settings.speed_quantum
@@ -154,8 +166,15 @@ class Predictor:
             self._stencils.move_to_end(key)
         return st
 
-    def forecast(self, t_s: float, xy_m: ArrayLike, use_kernel: bool = True) -> Occupancy:
-        """Occupancy for steps k = 0..n_steps at t_s + k*dt_s, starting from xy_m."""
+    def forecast(
+        self,
+        t_s: float,
+        xy_m: ArrayLike,
+        use_kernel: bool = True,
+        cov_m2: ArrayLike | None = None,
+    ) -> Occupancy:
+        """Occupancy for steps k = 0..n_steps at t_s + k*dt_s, starting from xy_m (optionally a
+        Gaussian of covariance cov_m2 round it)."""
         s = self.settings
         return forecast_occupancy(
             self.grid,
@@ -168,6 +187,7 @@ class Predictor:
             s.drop_weight,
             s.trim_line_mass,
             use_kernel=use_kernel,
+            cov_now_m2=None if cov_m2 is None else np.asarray(cov_m2, dtype=np.float64),
         )
 
     def summary(self) -> dict[str, object]:

@@ -1,0 +1,139 @@
+"""Closed-loop lockstep evaluation: a replayed person, the pipeline core, the SITL's dynamics.
+
+One run, as in the paper's study (Sec. VII): the recorded or generated walk is replayed (the
+person does not react to the robot), the companion is ``companion.pipeline.Pipeline`` fed the
+person's samples as they were recorded, and the robot is ``sitl.vehicle.SimVehicle`` (the paper's
+6D near-hover dynamics with the FaSTrack controller at 100 Hz) in-process, no sockets.  Time is
+simulated: the loop advances it by ``control_dt_s`` per iteration, so a 15 s flight takes a
+fraction of that in wall time.  Computation time is measured (wall clock) but does not advance
+simulated time.
+
+Metrics (ground-plane distance between the person's true position and the robot's true one):
+min_distance_m, travel_time_s (first time the robot is within ``arrive_tol_m`` of its goal),
+reached_goal, violations (control steps with the robot inside the keep-out square of side l round
+the person), max_tracking_error_m (per axis), plans, fallbacks, timing percentiles.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from companion.pipeline import Pipeline, PipelineSettings, parse_method
+from companion.scenario import Scenario
+from tools.walkio import Walk, drop_repeats
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    control_dt_s: float = 0.02  # setpoint period (50 Hz, as the daemon streams)
+    arrive_tol_m: float = 0.1
+    extra_time_s: float = 25.0  # run at most this long after the walk ends
+    max_time_s: float = 90.0
+    disturbance: str = "none"
+    seed: int = 0
+    pipeline: PipelineSettings = field(default_factory=PipelineSettings)
+
+
+def _truth(walk: Walk):  # type: ignore[no-untyped-def]
+    w = drop_repeats(walk)
+    t, xy = w.t_s - w.t_s[0], w.xy_m
+
+    def at(ts: float) -> np.ndarray:
+        return np.array([np.interp(ts, t, xy[:, 0]), np.interp(ts, t, xy[:, 1])])
+
+    return at, float(t[-1])
+
+
+def run_one(
+    scenario: Scenario,
+    walk: Walk,
+    method: str,
+    settings: EvalSettings | None = None,
+    record: bool = False,
+) -> dict[str, Any]:
+    """One closed-loop flight; returns the metrics of ``wary eval`` (and the traces if record)."""
+    from sitl.disturbance import make_disturbance
+    from sitl.factory import load_vehicle_and_certificate
+    from sitl.vehicle import SimVehicle
+
+    es = settings or EvalSettings()
+    parse_method(method)
+    ps = replace(
+        es.pipeline,
+        method=method,
+        planner=replace(
+            es.pipeline.planner,
+            p_th=scenario.p_th,
+            keep_out_side_m=scenario.keep_out_side_m,
+            speed_mps=scenario.robot_speed_mps,
+        ),
+    )
+    params, cert = load_vehicle_and_certificate()
+    sim = SimVehicle(params, cert, make_disturbance(es.disturbance, params), seed=es.seed)
+    start = np.asarray(scenario.robot_start_m, dtype=np.float64)
+    goal = np.asarray(scenario.robot_goal_m, dtype=np.float64)
+    sim.reset(start)
+    core = Pipeline(ps, scenario.room, scenario.goals_m, cert.bound_m, start, goal, t0_s=0.0)
+    truth, walk_end_s = _truth(walk)
+    t_samples = walk.t_s - walk.t_s[0]
+    i_sample = 0
+    t_end = min(es.max_time_s, walk_end_s + es.extra_time_s)
+    half_l = 0.5 * scenario.keep_out_side_m
+    n_steps = int(math.ceil(t_end / es.control_dt_s))
+    min_d = math.inf
+    violations = 0
+    travel: float | None = None
+    trace: dict[str, list[Any]] = {"t": [], "robot": [], "ref": [], "human": []}
+    wall0 = time.perf_counter()
+    for n in range(n_steps + 1):
+        t = n * es.control_dt_s
+        while i_sample < len(t_samples) and t_samples[i_sample] <= t + 1e-9:
+            core.on_pose(walk.person_id, float(t_samples[i_sample]), walk.xy_m[i_sample])
+            i_sample += 1
+        core.step(t)
+        ref_pos, ref_vel = core.setpoint(t)
+        sim.set_reference(ref_pos, ref_vel)
+        if n > 0:
+            sim.advance_to(t)
+        robot = np.asarray(sim.position_enu_m)
+        human = truth(t)
+        d = robot[:2] - human
+        min_d = min(min_d, float(np.hypot(d[0], d[1])))
+        if abs(d[0]) < half_l and abs(d[1]) < half_l:
+            violations += 1
+        if record:
+            trace["t"].append(t)
+            trace["robot"].append(robot.tolist())
+            trace["ref"].append(np.asarray(ref_pos).tolist())
+            trace["human"].append(human.tolist())
+        if travel is None and np.linalg.norm(robot - goal) <= es.arrive_tol_m:
+            travel = t
+            if t >= walk_end_s:
+                break
+        if travel is not None and t >= walk_end_s:
+            break
+    wall = time.perf_counter() - wall0
+    out: dict[str, Any] = {
+        "method": method,
+        "min_distance_m": min_d,
+        "travel_time_s": travel,
+        "reached_goal": travel is not None,
+        "violations": violations,
+        "max_tracking_error_m": np.asarray(sim.max_tracking_error_m).tolist(),
+        "bound_m": np.asarray(cert.bound_m).tolist(),
+        "plans": core.plans,
+        "fallbacks": core.fallbacks,
+        "sim_s": t,
+        "wall_s": wall,
+        "realtime_factor": t / wall if wall > 0 else math.inf,
+        "poses": dict(core.pose_results),
+    }
+    out.update(core.timings.summary())
+    if record:
+        out["trace"] = trace
+    return out
