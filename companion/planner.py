@@ -758,8 +758,9 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
     call): a person parked on the robot's goal (no plan: the goal check proves it before any
     search) with 4 s and 30 s forecasts; a ring of forecast mass round a free goal with a 30 s
     forecast (no plan: the search runs to its budget); the same ring plus a person on the robot
-    (budget, then holding fails, then the min-risk motion).  Returns milliseconds of wall time;
-    the ``*_cpu_ms`` twins are this thread's CPU time (robust to a busy machine).
+    (boxed in: holding fails, the min-risk motion); the ring plus a person walking up to the
+    robot (budget, then holding fails, then the min-risk motion).  Returns milliseconds of wall
+    time; the ``*_cpu_ms`` twins are this thread's CPU time (robust to a busy machine).
     """
     s = PlannerSettings.paper()
     bound = np.array([0.05, 0.05, 0.05])
@@ -773,11 +774,18 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
     on_robot = np.exp(-0.5 * ((xs - start[0]) ** 2 + (ys - start[1]) ** 2) / 0.25**2)
     on_robot /= on_robot.sum()
     parked = np.exp(-0.5 * ((xs - goal[0]) ** 2 + (ys - goal[1]) ** 2) / 0.1**2)
+    # a person walking at 0.47 m/s from 1.5 m away to the robot's start, staying there
+    taus = np.arange(151) * 0.2
+    far = start[:2] + np.array([1.5, 0.0])
+    frac = np.minimum(0.47 * taus / 1.5, 1.0)[:, None]
+    coming = blob_occupancy(grid, 0.0, 0.2, far + frac * (start[:2] - far), 0.25)
+    ring_coming = np.stack([coming.grid_at(k) + ring for k in range(151)]) / 2.0
     cases = {
         "parked_on_goal_4s": _static(grid, parked, 4.0, 0.1),
         "parked_on_goal_30s": _static(grid, parked, 30.0, 0.2),
         "ring_round_goal_30s": _static(grid, ring, 30.0, 0.2),
         "ring_and_person_on_robot_30s": _static(grid, ring + on_robot, 30.0, 0.2),
+        "ring_and_person_coming_30s": Occupancy.from_grids(grid, 0.0, 0.2, ring_coming),
     }
     # warm-up: compile or load the numba cache for every path
     for occ in cases.values():

@@ -27,7 +27,7 @@ EXHAUSTED = 2  # the open list ran dry: no safe path within the horizon
 BUDGET = 3  # max expansions reached
 CAPACITY = 4  # node store full (treated like BUDGET)
 
-_REJECTED = -2  # hash value of a state already found unsafe
+_G_MAX = (1 << 21) - 1  # g quantum count in a heap key (0.1 mm units: 209 m)
 _SQRT2 = math.sqrt(2.0)
 _SQRT3 = math.sqrt(3.0)
 
@@ -121,9 +121,13 @@ def _heuristic(x, y, z, gx, gy, gz, cell, c0dt, delta_oct, k, k_goal):  # type: 
 
 
 @njit(cache=True, inline="always")
-def _less(ka, ga, kb_, gb):  # type: ignore[no-untyped-def]
-    """Heap order: smaller quantised f first, then larger g (deeper) first."""
-    return ka < kb_ or (ka == kb_ and ga > gb)
+def _key(f, g):  # type: ignore[no-untyped-def]
+    """Heap key: f in micrometres (so float noise does not break ties), then larger g first
+    (0.1 mm units, deeper nodes first among equal f)."""
+    gq = math.floor(g * 1e4 + 0.5)
+    if gq > _G_MAX:
+        gq = _G_MAX
+    return np.int64(math.floor(f * 1e6 + 0.5)) * (_G_MAX + 1) + (_G_MAX - gq)
 
 
 @njit(cache=True)
@@ -132,7 +136,7 @@ def _heap_push(hkey, hg, hnode, size, key, g, node):  # type: ignore[no-untyped-
     i = size
     while i > 0:
         p = (i - 1) >> 1
-        if not _less(key, g, hkey[p], hg[p]):
+        if hkey[p] <= key:
             break
         hkey[i] = hkey[p]
         hg[i] = hg[p]
@@ -159,9 +163,9 @@ def _heap_pop(hkey, hg, hnode, size):  # type: ignore[no-untyped-def]
             c = 2 * i + 1
             if c >= size:
                 break
-            if c + 1 < size and _less(hkey[c + 1], hg[c + 1], hkey[c], hg[c]):
+            if c + 1 < size and hkey[c + 1] < hkey[c]:
                 c += 1
-            if not _less(hkey[c], hg[c], key, g):
+            if hkey[c] >= key:
                 break
             hkey[i] = hkey[c]
             hg[i] = hg[c]
@@ -254,7 +258,6 @@ def astar(  # type: ignore[no-untyped-def]
     cap = n_ix.shape[0]
     hcap = hkey.shape[0]
     mask = tkeys.shape[0] - 1
-    quant = 1e6  # f is compared in micrometres so that float noise does not break ties
 
     # the heuristic's wait term only when the goal can be held within the window (else progress
     # leaves are scored by distance alone)
@@ -280,7 +283,7 @@ def astar(  # type: ignore[no-untyped-def]
     h0 = _heuristic(
         x_of[sx], y_of[sy], z_of[sz], goal_x, goal_y, goal_z, cell, c0dt, delta_oct, 0, k_goal_h
     )
-    size = _heap_push(hkey, hg, hnode, size, np.int64(math.floor(h0 * quant + 0.5)), 0.0, 0)
+    size = _heap_push(hkey, hg, hnode, size, _key(h0, 0.0), 0.0, 0)
 
     expansions = 0
     while size > 0:
@@ -294,6 +297,14 @@ def astar(  # type: ignore[no-untyped-def]
         ix = n_ix[node]
         iy = n_iy[node]
         iz = n_iz[node]
+        # lazy collision check: a state's marginal is computed when it is first popped (most
+        # generated states are never popped); a rejected state stays closed, never expanded
+        if node != 0:
+            m = marginal_idx(
+                sat, slack, off, ka, kb, k, xc0[ix], xc1[ix], yc0[iy], yc1[iy], xout[ix] or yout[iy]
+            )
+            if m > p_th:
+                continue
         px = x_of[ix]
         py = y_of[iy]
         pz = z_of[iz]
@@ -330,9 +341,7 @@ def astar(  # type: ignore[no-untyped-def]
             n_g[n_nodes] = gg
             n_closed[n_nodes] = False
             n_isgoal[n_nodes] = True
-            size = _heap_push(
-                hkey, hg, hnode, size, np.int64(math.floor(gg * quant + 0.5)), gg, n_nodes
-            )
+            size = _heap_push(hkey, hg, hnode, size, _key(gg, gg), gg, n_nodes)
             n_nodes += 1
         # z options
         if free_z:
@@ -376,29 +385,11 @@ def astar(  # type: ignore[no-untyped-def]
                     existing = -1
                     if tstamp[slot] == stamp:
                         existing = tvals[slot]
-                        if existing == _REJECTED:
-                            continue
                         if n_closed[existing] or g1 >= n_g[existing] - 1e-12:
                             continue
                     else:
-                        m = marginal_idx(
-                            sat,
-                            slack,
-                            off,
-                            ka,
-                            kb,
-                            k1,
-                            xc0[jx],
-                            xc1[jx],
-                            yc0[jy],
-                            yc1[jy],
-                            xout[jx] or yout[jy],
-                        )
                         tkeys[slot] = skey
                         tstamp[slot] = stamp
-                        if m > p_th:
-                            tvals[slot] = _REJECTED
-                            continue
                     if size >= hcap:
                         return CAPACITY, -1, expansions, n_nodes
                     if existing < 0:
@@ -433,7 +424,7 @@ def astar(  # type: ignore[no-untyped-def]
                         hg,
                         hnode,
                         size,
-                        np.int64(math.floor((g1 + h1) * quant + 0.5)),
+                        _key(g1 + h1, g1),
                         g1,
                         existing,
                     )
@@ -473,20 +464,16 @@ def minimax_xy(  # type: ignore[no-untyped-def]
                 bestb = big
                 bests = big
                 bestp = -1
-                # direction 4 (= stay) first so ties keep still
-                for t in range(9):
-                    d = (t + 4) % 9
-                    da = d // 3 - 1
-                    db = d % 3 - 1
-                    pa = a - da
-                    pb = b - db
+                for d in (4, 0, 1, 2, 3, 5, 6, 7, 8):  # "stay" (4) first: ties keep still
+                    pa = a - (d // 3 - 1)
+                    pb = b - (d % 3 - 1)
                     if pa < 0 or pa >= w or pb < 0 or pb >= w:
                         continue
                     pbv = bmat[k - 1, pa, pb]
-                    if pbv >= big:
+                    if pbv > bestb:
                         continue
                     psv = smat[k - 1, pa, pb]
-                    if pbv < bestb or (pbv == bestb and psv < bests):
+                    if pbv < bestb or psv < bests:
                         bestb = pbv
                         bests = psv
                         bestp = d
