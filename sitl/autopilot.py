@@ -118,6 +118,8 @@ class Autopilot:
         self._setpoint_t = -math.inf
         self._offboard_target_init = False
         self.governor_limited_ticks = 0
+        self._violations_reported = 0
+        self._violation_report_t = -math.inf
 
     # ------------------------------------------------------------------ read-outs
     @property
@@ -265,6 +267,15 @@ class Autopilot:
         dt = max(0.0, now - self._last_tick_t)
         self._last_tick_t = now
         s = self.settings
+        viol = self.sim.bound_violations
+        if viol > self._violations_reported and now - self._violation_report_t >= 1.0:
+            err = self.sim.max_tracking_error_m
+            self._event(
+                4,
+                "Tracking error outside bound E: max " + ",".join(f"{x:.3f}" for x in err) + " m",
+            )
+            self._violations_reported = viol
+            self._violation_report_t = now
         if self.mode is FlightMode.OFFBOARD and not self.setpoint_fresh:
             self.counters["offboard_loss"] += 1
             self._failover("offboard_loss", "Failsafe: offboard setpoints lost, holding")

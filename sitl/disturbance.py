@@ -15,12 +15,18 @@ alpha = A - D and E = W^2 / min(alpha_pos, alpha_neg)::
 
     v_hi(r) = -W + sqrt(2 alpha_neg (E - r)),    v_lo(r) = W - sqrt(2 alpha_pos (E + r)).
 
-The value's gradient points outward, towards the nearer barrier; the optimal adversary plays
-``d = +D_max`` (both ``d_v`` and ``d_a``) above the kernel's mid-line ``(v_hi + v_lo)/2`` and
-``-D_max`` below it (outside the slab: push ``r`` further out).  It needs only the vehicle limits,
-not the calibration's tables, so it is an independent adversary for the certificate.  The planner's
-share of W (``u_plan``) is the reference's velocity, which the caller drives (the tests make it run
-away from the vehicle).
+On the kernel's boundary the value's gradient points outward, so the optimal adversary plays
+``d = +D_max`` (both ``d_v`` and ``d_a``) on the upper barrier and ``-D_max`` on the lower one.
+Inside, it must first drive the state to the boundary at the worst place: for ``r >= 0`` it pushes
+outward (``+D``) until the vehicle is committed to coming back (``v`` below the switching line
+``v_lo(r) + kappa (v_hi(r) - v_lo(r))``), then pushes the other way to turn that momentum into an
+overshoot (mirrored for ``r < 0``; beyond the slab it pushes ``r`` further out).  ``kappa = 0.5``
+is the kernel's mid-line; the default ``kappa = 0.2`` drives the paper vehicle's error to within
+1e-7 m of the certified bound on x and y (measured; see ``tests/test_sitl_certificate.py``), the
+strongest of the switching lines we tried.  It needs only the vehicle limits, not the calibration's
+tables, so it is an independent adversary for the certificate.  The planner's share of W
+(``u_plan``) is the reference's velocity, which the caller drives (the tests run it away from the
+vehicle on the same side, ``u = -planner_speed * push_sign``).
 
 Models are small stateful objects: ``reset(rng)`` at the start of a run, ``sample(...)`` once per
 physics step (held over the step).  Randomness comes only from the ``random.Random`` handed in, so a
@@ -146,8 +152,12 @@ class WorstCase(Disturbance):
         planner_speed_mps: float,
         accel_pos_max_mps2: Vec3,
         accel_neg_max_mps2: Vec3,
+        kappa: float = 0.2,
     ) -> None:
         super().__init__(dv_max_mps, da_max_mps2)
+        if not 0.0 <= kappa <= 1.0:
+            raise SitlError(f"switching-line kappa must be in [0, 1], got {kappa}")
+        self.kappa = float(kappa)
         w = float(planner_speed_mps) + self.dv_max_mps
         self._axes: list[tuple[float, float, float, float]] = []
         for i in range(3):
@@ -181,7 +191,9 @@ class WorstCase(Disturbance):
             return s if s != 0.0 else (_sign(v_mps) or 1.0)
         v_hi = -w + math.sqrt(2.0 * a_neg * (e - r_m))
         v_lo = w - math.sqrt(2.0 * a_pos * (e + r_m))
-        return 1.0 if v_mps >= 0.5 * (v_hi + v_lo) else -1.0
+        if r_m >= 0.0:
+            return 1.0 if v_mps >= v_lo + self.kappa * (v_hi - v_lo) else -1.0
+        return -1.0 if v_mps <= v_hi - self.kappa * (v_hi - v_lo) else 1.0
 
     def sample(
         self, t_s: float, error_enu_m: Vec3, vel_enu_mps: Vec3, accel_cmd_enu_mps2: Vec3

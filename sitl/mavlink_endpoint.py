@@ -171,6 +171,11 @@ class MavlinkEndpoint:
                 break
             if not data:
                 break
+            # A UDP datagram carries whole frames: bytes left over from the previous one are a
+            # truncated frame, and must not swallow the next sender's datagram.
+            if self.mav.buf_len() > 0:
+                self.counters["truncated_frames"] += 1
+                self._reset_parser()
             try:
                 msgs = self.mav.parse_buffer(bytearray(data)) or []
             except Exception:  # noqa: BLE001 - a parser failure must never stop the vehicle
@@ -190,6 +195,7 @@ class MavlinkEndpoint:
         mav.buf = bytearray()
         mav.buf_index = 0
         mav.expected_length = 8  # HEADER_LEN_V1 + 2: wait for a header again
+        mav.have_prefix_error = False
 
     def _for_us(self, msg: Any) -> bool:
         ts = getattr(msg, "target_system", 0)
