@@ -257,3 +257,21 @@ def test_generated_walks_look_like_the_recorded_ones(crowd):
     # the one pilot walker is faster than the stated indoor band; generated walkers follow the band
     assert diag["trip_speed_mps"] > 0.6
     assert np.median([g["trip_speed_mps"] for g in gen]) < diag["trip_speed_mps"]
+
+
+def test_generate_from_a_scenario():
+    from companion.scenario import load_scenario
+
+    sc = load_scenario("paper-obstacle")  # an unknown 0.5 m square spill at (0.7, 0.8)
+    (ob,) = sc.obstacles
+    for w in walkers("detour", 8, seed0=3, scenario=sc):
+        dev = np.abs(_lateral_m(w.xy_m, START, GOAL)).max()
+        assert 0.7 <= dev <= 1.5
+        inside_x = (w.xy_m[:, 0] > ob.x_m[0] - 0.2) & (w.xy_m[:, 0] < ob.x_m[1] + 0.2)
+        inside_y = (w.xy_m[:, 1] > ob.y_m[0] - 0.2) & (w.xy_m[:, 1] < ob.y_m[1] + 0.2)
+        assert not np.any(inside_x & inside_y), "keeps 0.2 m off the spill's edges"
+    tri = generate("triangle", load_scenario("paper-triangle"), seed=0)
+    assert np.linalg.norm(tri.xy_m - GOAL_B, axis=1).min() < 0.01
+    # an explicit keyword wins over the scenario
+    w = generate("straight", sc, seed=0, goal_m=(0.0, 2.0))
+    assert np.linalg.norm(w.xy_m[-1] - (0.0, 2.0)) < 0.01

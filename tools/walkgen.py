@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.grid import Room
+from companion.scenario import Scenario
 from tools.walkio import Walk, drop_repeats, load_walks
 
 SeedLike = int | np.random.Generator
@@ -590,25 +591,56 @@ KINDS = ("straight", "detour", "triangle", "turn-away")
 
 def generate(
     spec: str,
+    scenario: Scenario | None = None,
     *,
     seed: SeedLike,
-    start_m: Sequence[float] = PAPER_START_M,
-    goal_m: Sequence[float] = PAPER_GOAL_M,
-    goal_b_m: Sequence[float] = PAPER_GOAL_B_M,
+    start_m: Sequence[float] | None = None,
+    goal_m: Sequence[float] | None = None,
+    goal_b_m: Sequence[float] | None = None,
     obstacle_center_m: Sequence[float] | None = None,
-    obstacle_radius_m: float = 0.25,
-    room: Room = PAPER_ROOM,
+    obstacle_radius_m: float | None = None,
+    room: Room | None = None,
     rate_hz: float = DEFAULT_RATE_HZ,
     person_id: str = "h0",
 ) -> Walk:
-    """A walk from a short spec: ``KIND[:key=value,...]``.
+    """A walk from a short spec: ``KIND[:key=value,...]``, in a scenario's room or the paper's.
 
-    KIND is ``straight``, ``detour`` (obstacle default: radius 0.25 m at the middle of the straight
+    KIND is ``straight``, ``detour`` (default obstacle: radius 0.25 m at the middle of the straight
     line), ``triangle`` (start -> goal -> goal_b -> start) or ``turn-away``.  Options:
     ``speed=<m/s>`` (all), ``dev=<m>`` and ``side=left|right`` (detour), ``pause=<s>`` (triangle),
     ``after=<s>``, ``turn=back|left|right`` and ``away=<m>`` (turn-away).  Examples:
     ``"straight"``, ``"detour:side=left,dev=1.0"``, ``"turn-away:turn=left,after=3"``.
+
+    Geometry: an explicit keyword wins; else the ``scenario`` (a ``companion.scenario.Scenario``:
+    its room, human start, first known goal as ``goal``, second as ``goal_b``, and its first
+    unknown obstacle as the detour's obstacle: the circle through the rectangle's corners); else
+    the paper's room, start (1.61, -1.02), goal (-0.17, 2.60) and goal b (-2.0, 0.78).
     """
+    sc_room = sc_start = sc_goal = sc_goal_b = sc_centre = sc_radius = None
+    if scenario is not None:
+        sc_room = scenario.room
+        sc_start = scenario.human_start_m
+        sc_goal = scenario.goals_m[0] if scenario.goals_m else None
+        sc_goal_b = scenario.goals_m[1] if len(scenario.goals_m) > 1 else None
+        unknown = [ob for ob in scenario.obstacles if not ob.known]
+        if unknown:
+            ob = unknown[0]
+            sc_centre = (0.5 * (ob.x_m[0] + ob.x_m[1]), 0.5 * (ob.y_m[0] + ob.y_m[1]))
+            sc_radius = 0.5 * math.hypot(ob.x_m[1] - ob.x_m[0], ob.y_m[1] - ob.y_m[0])
+
+    def pick(explicit: object, from_scenario: object, default: object) -> object:
+        if explicit is not None:
+            return explicit
+        return default if from_scenario is None else from_scenario
+
+    room = pick(room, sc_room, PAPER_ROOM)  # type: ignore[assignment]
+    start_m = pick(start_m, sc_start, PAPER_START_M)  # type: ignore[assignment]
+    goal_m = pick(goal_m, sc_goal, PAPER_GOAL_M)  # type: ignore[assignment]
+    goal_b_m = pick(goal_b_m, sc_goal_b, PAPER_GOAL_B_M)  # type: ignore[assignment]
+    obstacle_center_m = pick(obstacle_center_m, sc_centre, None)  # type: ignore[assignment]
+    obstacle_radius_m = pick(obstacle_radius_m, sc_radius, 0.25)  # type: ignore[assignment]
+    assert start_m is not None and goal_m is not None and goal_b_m is not None
+    assert room is not None and obstacle_radius_m is not None
     kind, _, opts_text = spec.strip().partition(":")
     kind = kind.strip().lower().replace("_", "-")
     if kind == "turnaway":
