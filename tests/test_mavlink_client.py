@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import os
 import random
+import signal
 import socket
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +38,8 @@ from companion.mavlink.offboard import (
 from companion.mavlink.telemetry import LandedState, Telemetry
 from tests.mavpeer import AutopilotPeer
 from tests.netutil import free_port, wait_until
+
+REPO = Path(__file__).resolve().parents[1]
 
 # -- pure pieces -------------------------------------------------------------------------------
 
@@ -347,3 +355,102 @@ def test_companion_udpout_to_listening_autopilot():
         hb.close()
         link.close()
         peer.close()
+
+
+# -- against the real `wary sitl` ----------------------------------------------------------------
+
+
+class SitlProcess:
+    """`wary sitl` as a separate process sending to our listening link."""
+
+    def __init__(self, port: int) -> None:
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        cmd = [sys.executable, "-m", "tools.cli", "sitl", "--mavlink", f"udpout:127.0.0.1:{port}"]
+        self.proc = subprocess.Popen([*cmd, "--quiet"], env=env, stdout=subprocess.PIPE, text=True)
+
+    def stop(self) -> str:
+        """SIGINT (a clean stop); returns what it printed (its counters line)."""
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate()
+        return out
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_offboard_flight_against_wary_sitl():
+    port = free_port(socket.SOCK_DGRAM)
+    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
+    hb = Heartbeat(link)
+    tel = Telemetry(link)
+    sitl = SitlProcess(port)
+    st = None
+    try:
+        info = hb.wait_autopilot(20.0)
+        assert info.kind is AutopilotKind.PX4
+        assert tel.wait(lambda s: s.pos_enu_m is not None, 5.0)
+        start = tel.state().pos_enu_m
+        assert tel.state().landed is LandedState.ON_GROUND
+        put, get = latest_setpoint_cell()
+        target = start + np.array([0.0, 0.0, 0.3])
+        put((target, np.zeros(3)))
+        st = SetpointStreamer(link, get)
+        with offboard_flight(Action(link, info.kind), st.streaming_for_s, tel.wait_landed):
+            assert tel.wait(lambda s: s.mode is FlightMode.OFFBOARD and s.armed, 3.0)
+            assert tel.wait(lambda s: np.allclose(s.pos_enu_m, target, atol=0.05), 20.0)
+            assert tel.wait(lambda s: s.landed is LandedState.IN_AIR, 3.0)
+        assert tel.state().landed is LandedState.ON_GROUND
+        assert tel.wait_armed(False, 5.0)
+        assert st.gaps.summary()["count"] > 50
+    finally:
+        if st is not None:
+            st.close()
+        out = sitl.stop()
+        hb.close()
+        link.close()
+    counters = json.loads(out.split("counters", 1)[1].strip().splitlines()[0])
+    assert counters["setpoints_accepted"] > 50 and counters["bound_violations"] == 0
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_sitl_killed_and_restarted_is_lost_then_regained():
+    port = free_port(socket.SOCK_DGRAM)
+    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
+    put, get = latest_setpoint_cell()
+    put(([-0.27, 2.24, 0.0], [0.0, 0.0, 0.0]))
+    st = SetpointStreamer(link, get)
+    events: list[LinkEvent] = []
+
+    def on_event(event, info):
+        events.append(event)
+        if event is LinkEvent.LOST:
+            st.pause()  # the daemon's failsafe: stop streaming, keep trying
+        elif event is LinkEvent.REGAINED:
+            st.resume()
+
+    hb = Heartbeat(link, on_event=on_event)
+    sitl = SitlProcess(port)
+    try:
+        hb.wait_autopilot(20.0)
+        sitl.kill()
+        assert wait_until(lambda: LinkEvent.LOST in events, 10.0)
+        sent_while_lost = st.sent
+        sitl = SitlProcess(port)
+        assert wait_until(lambda: LinkEvent.REGAINED in events, 20.0)
+        assert events == [LinkEvent.FIRST, LinkEvent.LOST, LinkEvent.REGAINED]
+        assert wait_until(lambda: st.sent > sent_while_lost + 10, 5.0)
+        # the new autopilot answers commands: switch to hold and see it acknowledged
+        Action(link, AutopilotKind.PX4).hold()
+    finally:
+        st.close()
+        sitl.stop()
+        hb.close()
+        link.close()
