@@ -434,17 +434,18 @@ class Planner:
     def plan_reference(
         self, occ: Occupancy, start_enu_m: ArrayLike, goal_enu_m: ArrayLike, t_s: float
     ) -> Plan:
-        """Same as ``plan`` with the search in pure Python (heapq + dict, Occupancy.rect_mass).
+        """Same as ``plan`` with the search and the min-risk fallback in pure Python (heapq,
+        dicts, Occupancy.rect_mass).
 
         Slow: for tests on small problems, to check the numba kernel against.
         """
         prob = self.problem(occ, start_enu_m, goal_enu_m, t_s)
         if prob.k_goal > prob.n_steps and not prob.allow_leaf:
-            return self._fallback(prob, self._goal_blocked_reason(prob), 0)
+            return self._fallback(prob, self._goal_blocked_reason(prob), 0, reference=True)
         status, path, expansions = _reference_search(prob, self._delta_oct)
         if path is None:
             return self._fallback(
-                prob, self._search_failed_reason(prob, status, expansions), expansions
+                prob, self._search_failed_reason(prob, status, expansions), expansions, True
             )
         return self._finish(prob, path, status == kern.FOUND_GOAL, expansions, None)
 
@@ -538,7 +539,9 @@ class Planner:
             marginals=future.copy(),
         )
 
-    def _fallback(self, prob: _Problem, reason: str, expansions: int) -> Plan:
+    def _fallback(
+        self, prob: _Problem, reason: str, expansions: int, reference: bool = False
+    ) -> Plan:
         s = prob.settings
         k_all = prob.n_steps
         ks = np.arange(1, k_all + 1, dtype=np.int64)
@@ -550,11 +553,14 @@ class Planner:
             )
         k_fb = max(1, min(k_all, math.ceil(s.fallback_horizon_s / s.dt_s - 1e-9)))
         sx, sy, _ = prob.sidx
-        xs, ys, _, _ = kern.minimax_xy(
-            prob.occ.sat, prob.occ.slack, prob.off, prob.ka, prob.kb,
-            prob.xc0, prob.xc1, prob.xout, prob.yc0, prob.yc1, prob.yout,
-            prob.xvalid, prob.yvalid, sx, sy, k_fb,
-        )  # fmt: skip
+        if reference:
+            xs, ys = _reference_minimax(prob, k_fb)
+        else:
+            xs, ys, _, _ = kern.minimax_xy(
+                prob.occ.sat, prob.occ.slack, prob.off, prob.ka, prob.kb,
+                prob.xc0, prob.xc1, prob.xout, prob.yc0, prob.yc1, prob.yout,
+                prob.xvalid, prob.yvalid, sx, sy, k_fb,
+            )  # fmt: skip
         path = np.column_stack([prob.x_of[xs], prob.y_of[ys], np.full(xs.shape[0], prob.start[2])])
         path[0] = prob.start
         plan = self._finish(prob, path, False, expansions, "", "min-risk")
@@ -681,6 +687,65 @@ def _reference_search(prob: _Problem, delta_oct: float) -> tuple[int, FloatArray
                     f = g1 + heur(nst)
                     heapq.heappush(heap, (math.floor(f * 1e6 + 0.5), -g1, counter, nst))
     return kern.EXHAUSTED, None, expansions
+
+
+def _reference_minimax(prob: _Problem, n_steps: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Pure-Python twin of kern.minimax_xy (same recursion, same tie-breaking)."""
+    occ = prob.occ
+    hx, hy = prob.half_x_m, prob.half_y_m
+    sx, sy, _ = prob.sidx
+    nx, ny = prob.x_of.size, prob.y_of.size
+
+    def marginal(jx: int, jy: int, k: int) -> float:
+        x, y = float(prob.x_of[jx]), float(prob.y_of[jy])
+        out = 0.0
+        for kf in (int(prob.ka[k]), int(prob.kb[k])):
+            m = occ.rect_mass(kf, x - hx, x + hx, y - hy, y + hy)
+            if prob.xout[jx] or prob.yout[jy]:
+                m += float(prob.off[kf])
+            out = max(out, m)
+        return out
+
+    layer: dict[tuple[int, int], tuple[float, float]] = {(sx, sy): (0.0, 0.0)}
+    parents: list[dict[tuple[int, int], tuple[int, int]]] = [{}]
+    order = (4, 0, 1, 2, 3, 5, 6, 7, 8)
+    for k in range(1, n_steps + 1):
+        new: dict[tuple[int, int], tuple[float, float]] = {}
+        par: dict[tuple[int, int], tuple[int, int]] = {}
+        for jy in range(sy - k, sy + k + 1):
+            if not (0 <= jy < ny and prob.yvalid[jy]):
+                continue
+            for jx in range(sx - k, sx + k + 1):
+                if not (0 <= jx < nx and prob.xvalid[jx]):
+                    continue
+                best: tuple[float, float] | None = None
+                bp = (0, 0)
+                for d in order:
+                    p = (jx - (d % 3 - 1), jy - (d // 3 - 1))
+                    if p not in layer:
+                        continue
+                    if best is None or layer[p] < best:
+                        best, bp = layer[p], p
+                if best is None:
+                    continue
+                m = marginal(jx, jy, k)
+                new[(jx, jy)] = (max(best[0], m), best[1] + m)
+                par[(jx, jy)] = bp
+        layer = new
+        parents.append(par)
+    end = (sx, sy)
+    for jy in range(sy - n_steps, sy + n_steps + 1):
+        for jx in range(sx - n_steps, sx + n_steps + 1):
+            if (jx, jy) in layer and layer[(jx, jy)] < layer[end]:
+                end = (jx, jy)
+    xs = np.empty(n_steps + 1, dtype=np.int64)
+    ys = np.empty(n_steps + 1, dtype=np.int64)
+    cur = end
+    for k in range(n_steps, -1, -1):
+        xs[k], ys[k] = cur
+        if k > 0:
+            cur = parents[k][cur]
+    return xs, ys
 
 
 def _ref_path(

@@ -386,3 +386,22 @@ def test_person_on_the_goal_with_a_short_forecast_still_makes_safe_progress(
     plan = planner.plan(occ, near, GOAL, 0.0)
     assert plan.fallback is None and not plan.reached_goal
     check_plan_safe(plan, occ, planner.settings, PAPER_ROOM)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_min_risk_fallback_matches_pure_python_reference(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    room = Room(0.0, 2.0, 0.0, 2.0, 0.0, 1.0)
+    grid = Grid.over_room(room, 0.1)
+    s = PlannerSettings(cell_m=0.1, horizon_s=6.0, fallback_horizon_s=2.0)
+    pl = Planner(s, room, [0.05, 0.05, 0.05])
+    start = np.array([*rng.uniform(0.3, 1.7, 2), 0.5])
+    her = start[:2] + rng.uniform(-0.1, 0.1, 2)
+    drift = rng.uniform(-0.05, 0.05, 2)
+    centers = her + np.arange(31)[:, None] * drift
+    occ = blob_occupancy(grid, 0.0, 0.2, centers, rng.uniform(0.2, 0.4))
+    fast = pl.plan(occ, start, [1.9, 1.9, 0.5], 0.0)
+    ref = pl.plan_reference(occ, start, [1.9, 1.9, 0.5], 0.0)
+    assert fast.kind == ref.kind == "min-risk"
+    np.testing.assert_array_equal(fast.positions_enu_m, ref.positions_enu_m)
+    assert fast.max_marginal == ref.max_marginal and fast.sum_marginal == ref.sum_marginal
