@@ -44,6 +44,7 @@ import math
 import statistics
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -52,6 +53,7 @@ from companion import planner_kernel as kern
 from companion.errors import InputError
 from companion.grid import Grid, Room
 from companion.occupancy import Occupancy
+from companion.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
@@ -104,6 +106,16 @@ class PlannerSettings:
     def paper() -> PlannerSettings:
         """The paper's setting: 0.25 m/s per axis, P_th = 1 %, l = 0.3 m, on a 5 cm lattice."""
         return PlannerSettings()
+
+    @staticmethod
+    def for_scenario(scenario: Scenario, **overrides: Any) -> PlannerSettings:
+        """The paper preset with the scenario's speed limit, keep-out side and P_th."""
+        base = {
+            "speed_mps": scenario.robot_speed_mps,
+            "keep_out_side_m": scenario.keep_out_side_m,
+            "p_th": scenario.p_th,
+        }
+        return PlannerSettings(**{**base, **overrides})
 
     @staticmethod
     def coarse(cell_m: float = 0.1) -> PlannerSettings:

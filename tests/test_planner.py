@@ -405,3 +405,16 @@ def test_min_risk_fallback_matches_pure_python_reference(seed: int) -> None:
     assert fast.kind == ref.kind == "min-risk"
     np.testing.assert_array_equal(fast.positions_enu_m, ref.positions_enu_m)
     assert fast.max_marginal == ref.max_marginal and fast.sum_marginal == ref.sum_marginal
+
+
+def test_settings_for_a_scenario_and_a_plan_that_starts_on_the_goal(planner: Planner) -> None:
+    from companion.scenario import load_scenario
+
+    scn = load_scenario("paper-room")
+    s = PlannerSettings.for_scenario(scn, horizon_s=10.0)
+    assert (s.speed_mps, s.keep_out_side_m, s.p_th, s.horizon_s) == (0.25, 0.3, 0.01, 10.0)
+    plan = planner.plan(empty_forecast(20), GOAL, GOAL, 0.0)
+    assert plan.kind == "goal" and plan.reached_goal and len(plan.times_s) == 1
+    p, v = plan.sample(3.0)
+    np.testing.assert_allclose(p, GOAL)
+    np.testing.assert_allclose(v, 0.0)
