@@ -391,3 +391,19 @@ def test_ros2_mcap_pose_with_covariance(tmp_path):
     solo = tmp_path / "solo.mcap"  # a bare .mcap file, outside its bag directory
     shutil.copy(next(bag.glob("*.mcap")), solo)
     np.testing.assert_allclose(load_walk(solo).xy_m, w1.xy_m)
+
+
+def test_save_refuses_bad_input_and_speeds_at_equal_times(tmp_path):
+    with pytest.raises(ValueError, match="no walks"):
+        save_walk_csv(tmp_path / "x.csv", [])
+    bad = Walk("a,b", np.array([0.0]), np.zeros((1, 2)), None, "x")
+    with pytest.raises(ValueError, match="contains ','"):
+        save_walk_csv(tmp_path / "x.csv", bad)
+    w = Walk("a", np.array([0.0, 0.0, 1.0]), np.array([[0, 0], [1, 0], [2, 0]]), None, "x")
+    v = w.speeds_mps()
+    assert np.isnan(v[0]) and v[1] == 1.0  # equal times are allowed; their speed is undefined
+    f = tmp_path / "z.csv"
+    wz = Walk("p", np.array([0.0, 0.1]), np.zeros((2, 2)), np.array([1.6, 1.7]), "x")
+    save_walk_csv(f, wz)
+    assert f.read_text().splitlines()[0] == "t,x,y,id,z"
+    np.testing.assert_array_equal(load_walk(f).z_m, [1.6, 1.7])
