@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import os
 import statistics
 import time
 from dataclasses import dataclass, field
@@ -68,8 +69,8 @@ class PlannerSettings:
     keep_out_side_m: float = 0.3  # l: side of the keep-out square K around the person
     c0_m_per_s: float = 0.25  # time cost: one second costs as much as c0 metres of path
     horizon_s: float = 30.0  # planner horizon (the search stops at min(this, forecast end))
-    max_expansions: int = 8_000  # search budget; exhausting it is a fallback, never a guess
-    fallback_horizon_s: float = 4.0  # window of the min-risk fallback motion
+    max_expansions: int = 6_000  # search budget; exhausting it is a fallback, never a guess
+    fallback_horizon_s: float = 3.0  # window of the min-risk fallback motion
     free_z: bool = False  # False: z moves only stay or head to the goal altitude (see astar)
     count_off_grid_mass: bool = True  # add Occupancy.out_of_room when the rectangle leaves the grid
 
@@ -917,4 +918,5 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
         "max_expansions_used": max(expansions),
         "cell_m": s.cell_m,
         "max_expansions": s.max_expansions,
+        "load_avg_1min": os.getloadavg()[0],  # other jobs on the machine inflate wall times
     }
