@@ -112,7 +112,6 @@ def run(args: argparse.Namespace) -> int:
         vehicle, cert, disturbance=args.disturbance, seed=args.seed, start_enu_m=start,
         settings=settings,
     )  # fmt: skip
-    clock = RealTimeClock(args.speedup)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -121,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
     old = signal.signal(signal.SIGTERM, on_signal)
     out = sys.stdout
     with MavlinkEndpoint(ap, args.mavlink, sign_key=key) as ep:
+        clock = RealTimeClock(args.speedup, start_s=ap.t_s)
         print(
             f"wary sitl: vehicle {vehicle.name}, bound E = "
             f"{', '.join(f'{b:.3f}' for b in ap.sim.bound_m)} m, disturbance "
