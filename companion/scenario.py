@@ -131,7 +131,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
             raise InputError(f"{source} obstacle {i}: bounds must have min < max")
         obstacles.append(Obstacle((ox[0], ox[1]), (oy[0], oy[1]), bool(ob.get("known", False))))
     for i, ob in enumerate(obstacles):
-        if ob.known and ob.x_m[0] <= goal[0] <= ob.x_m[1] and ob.y_m[0] <= goal[1] <= ob.y_m[1]:
+        if ob.x_m[0] <= goal[0] <= ob.x_m[1] and ob.y_m[0] <= goal[1] <= ob.y_m[1]:
             raise InputError(f"{source}: the robot goal {list(goal)} is inside obstacle {i}")
     walk = human.get("walk")
     if walk is not None and not isinstance(walk, str):

@@ -81,6 +81,15 @@ def run_one(
     core = Pipeline(ps, scenario.room, scenario.goals_m, cert.bound_m, start, goal, t0_s=0.0)
     truth, walk_end_s = _truth(walk)
     t_samples = walk.t_s - walk.t_s[0]
+    xy_samples = walk.xy_m
+    # after the recording ends the person stays where she stopped, and the tracker keeps seeing
+    # her: continue the samples at the recording's rate with sub-millimetre sensor jitter
+    rate_dt = float(np.median(np.diff(t_samples))) if len(t_samples) > 1 else 0.05
+    rate_dt = min(max(rate_dt, 0.01), 0.1)
+    t_after = np.arange(t_samples[-1] + rate_dt, es.max_time_s + rate_dt, rate_dt)
+    jitter = np.random.default_rng(es.seed).normal(0.0, 3e-4, (t_after.size, 2))
+    t_samples = np.concatenate([t_samples, t_after])
+    xy_samples = np.concatenate([xy_samples, xy_samples[-1] + jitter])
     i_sample = 0
     t_end = min(es.max_time_s, walk_end_s + es.extra_time_s)
     half_l = 0.5 * scenario.keep_out_side_m
@@ -93,7 +102,7 @@ def run_one(
     for n in range(n_steps + 1):
         t = n * es.control_dt_s
         while i_sample < len(t_samples) and t_samples[i_sample] <= t + 1e-9:
-            core.on_pose(walk.person_id, float(t_samples[i_sample]), walk.xy_m[i_sample])
+            core.on_pose(walk.person_id, float(t_samples[i_sample]), xy_samples[i_sample])
             i_sample += 1
         core.step(t)
         ref_pos, ref_vel = core.setpoint(t)

@@ -1,0 +1,111 @@
+"""``wary eval``: the closed-loop lockstep evaluation, one flight or a whole study."""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from companion.errors import InputError
+from companion.pipeline import parse_method
+from companion.scenario import builtin_names, load_scenario
+from tools.evaluate import EvalSettings, run_one
+from tools.replay import check_in_room, load_walk_spec
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Closed-loop, lockstep, faster than real time: a replayed person, the companion's pipeline "
+        "core, and the SITL's dynamics and FaSTrack controller in-process.  One flight (--walk, "
+        "--method), a study (--walks, --methods, --out) or the paper's reproduction "
+        "(--reproduce-paper --out)."
+    )
+    p.add_argument(
+        "--scenario",
+        default="paper-room",
+        help=f"built-in ({', '.join(builtin_names())}) or a TOML file [paper-room]",
+    )
+    p.add_argument("--walk", help="one walk: a file or generate:KIND (straight, detour, ...)")
+    p.add_argument("--method", default="infer", help="infer, fixed:0.05, fixed:10 [infer]")
+    p.add_argument("--walks", help="a study: a directory or a glob of walk files")
+    p.add_argument("--methods", default="infer,fixed:0.05,fixed:10", help="methods of a study")
+    p.add_argument("--reproduce-paper", action="store_true", help="the paper's 3 x 16 x 3 study")
+    p.add_argument("--walkers", type=int, default=16, help="generated walkers per environment")
+    p.add_argument("--seed", type=int, default=0, help="seed of generated walks [0]")
+    p.add_argument("--disturbance", default="none", help="none, gusts, worst, overload:F")
+    p.add_argument("--workers", type=int, default=None, help="processes [all cores]")
+    p.add_argument("--json", type=Path, help="one flight: write its metrics here")
+    p.add_argument("--out", type=Path, help="a study: directory for metrics.json, report, plots")
+    p.add_argument("--quiet", action="store_true")
+
+
+def _methods(text: str) -> list[str]:
+    ms = [m.strip() for m in text.split(",") if m.strip()]
+    if not ms:
+        raise InputError("--methods is empty")
+    for m in ms:
+        parse_method(m)
+    return ms
+
+
+def _walk_files(spec: str) -> list[Path]:
+    p = Path(spec)
+    files = (
+        sorted(x for x in p.iterdir() if x.is_file())
+        if p.is_dir()
+        else [Path(x) for x in sorted(glob.glob(spec))]
+    )
+    if not files:
+        raise InputError(f"--walks {spec!r}: no files")
+    return files
+
+
+def run(args: argparse.Namespace) -> int:
+    from tools.study import Job, paper_jobs, run_jobs, write_report
+
+    settings = EvalSettings(disturbance=args.disturbance, seed=args.seed)
+    from sitl.disturbance import make_disturbance
+    from sitl.factory import load_vehicle_and_certificate
+
+    make_disturbance(args.disturbance, load_vehicle_and_certificate()[0])  # validate early
+    command = "wary eval " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    if args.reproduce_paper or args.walks:
+        if args.out is None:
+            raise InputError("a study needs --out DIR")
+        if args.reproduce_paper:
+            if args.walkers < 1:
+                raise InputError("--walkers must be at least 1")
+            jobs = paper_jobs(args.walkers, settings, seed0=args.seed)
+        else:
+            scenario = load_scenario(args.scenario)
+            methods = _methods(args.methods)
+            jobs = []
+            for f in _walk_files(args.walks):
+                check_in_room(load_walk_spec(str(f), scenario), scenario.room)
+                for m in methods:
+                    jobs.append(Job(scenario.name, args.scenario, f.name, str(f), 0, m, settings))
+        results = run_jobs(jobs, workers=args.workers, progress=not args.quiet)
+        rows = write_report(results, args.out, command)
+        if not args.quiet:
+            print((args.out / "report.md").read_text())
+            print(f"wrote {args.out}/metrics.json, report.md and plots")
+        bad = sum(r["violations"] for r in rows if r["method"] == "infer")
+        return 0 if bad == 0 else 1
+    if not args.walk:
+        raise InputError("give --walk FILE (one flight), --walks (a study) or --reproduce-paper")
+    scenario = load_scenario(args.scenario)
+    parse_method(args.method)
+    walk = load_walk_spec(args.walk, scenario, seed=args.seed)
+    check_in_room(walk, scenario.room)
+    res = run_one(scenario, walk, args.method, settings)
+    res["walk"] = Path(args.walk).name if not args.walk.startswith("generate:") else args.walk
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1))
+    if not args.quiet:
+        for k in ("min_distance_m", "travel_time_s", "reached_goal", "violations",
+                  "max_tracking_error_m", "plans", "fallbacks", "realtime_factor"):  # fmt: skip
+            print(f"{k:22s} {res[k]}")
+    return 0

@@ -1,0 +1,202 @@
+"""The paper's study: many walks x methods, run on all cores; metrics.json, report.md, box plots."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.scenario import Scenario, load_scenario
+from tools.evaluate import EvalSettings, run_one
+from tools.walkio import Walk
+
+# The three environments of the paper (Sec. VII): scenario, walk generator
+ENVIRONMENTS: dict[str, tuple[str, str]] = {
+    "complete": ("paper-room", "straight"),
+    "obstacle": ("paper-obstacle", "detour"),
+    "goal": ("paper-triangle", "triangle"),
+}
+METHODS = ("infer", "fixed:0.05", "fixed:10")
+
+
+@dataclass(frozen=True)
+class Job:
+    env: str
+    scenario: str
+    walk_name: str
+    walk_spec: str  # a path, or generate:KIND with seed
+    seed: int
+    method: str
+    settings: EvalSettings
+
+
+def _load_walk(job: Job, scenario: Scenario) -> Walk:
+    from tools.replay import load_walk_spec
+
+    return load_walk_spec(job.walk_spec, scenario, seed=job.seed)
+
+
+def _run_job(job: Job) -> dict[str, Any]:
+    scenario = load_scenario(job.scenario)
+    walk = _load_walk(job, scenario)
+    res = run_one(scenario, walk, job.method, job.settings)
+    return {"env": job.env, "walk": job.walk_name, **res}
+
+
+def run_jobs(jobs: Sequence[Job], workers: int | None = None, progress: bool = True) -> list[dict]:
+    """Run every job on ``workers`` processes (default: all cores) with a progress bar."""
+    from tqdm import tqdm
+
+    workers = workers or os.cpu_count() or 1
+    results: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), unit="flight", file=sys.stderr, disable=not progress)
+    if workers == 1:
+        for j in jobs:
+            results.append(_run_job(j))
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for r in pool.map(_run_job, jobs, chunksize=1):
+                results.append(r)
+                bar.update(1)
+    bar.close()
+    return results
+
+
+def paper_jobs(n_walkers: int, settings: EvalSettings, seed0: int = 0) -> list[Job]:
+    jobs = []
+    for env, (scen, kind) in ENVIRONMENTS.items():
+        for i in range(n_walkers):
+            for m in METHODS:
+                jobs.append(
+                    Job(env, scen, f"{kind}-{seed0 + i:02d}", f"generate:{kind}", seed0 + i, m,
+                        settings)
+                )  # fmt: skip
+    return jobs
+
+
+def _fmt(v: float | None, nd: int = 2) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
+
+
+def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per environment and method: medians, violations, reached, and paired time differences."""
+    rows = []
+    envs = sorted({r.get("env", "-") for r in results})
+    for env in envs:
+        rs = [r for r in results if r.get("env", "-") == env]
+        by_method: dict[str, dict[str, dict[str, Any]]] = {}
+        for r in rs:
+            by_method.setdefault(r["method"], {})[r["walk"]] = r
+        for m, per_walk in by_method.items():
+            vals = list(per_walk.values())
+            times = [v["travel_time_s"] for v in vals if v["travel_time_s"] is not None]
+            row: dict[str, Any] = {
+                "env": env,
+                "method": m,
+                "runs": len(vals),
+                "min_distance_median_m": float(np.median([v["min_distance_m"] for v in vals])),
+                "min_distance_min_m": float(np.min([v["min_distance_m"] for v in vals])),
+                "travel_time_median_s": float(np.median(times)) if times else None,
+                "reached": sum(1 for v in vals if v["reached_goal"]),
+                "violations": int(sum(v["violations"] for v in vals)),
+                "fallbacks": int(sum(v["fallbacks"] for v in vals)),
+            }
+            if m != "infer" and "infer" in by_method:
+                diffs = [
+                    by_method["infer"][w]["travel_time_s"] - v["travel_time_s"]
+                    for w, v in per_walk.items()
+                    if w in by_method["infer"]
+                    and v["travel_time_s"] is not None
+                    and by_method["infer"][w]["travel_time_s"] is not None
+                ]
+                row["t_infer_minus_t_median_s"] = float(np.median(diffs)) if diffs else None
+            rows.append(row)
+    return rows
+
+
+def write_report(results: list[dict[str, Any]], out: Path, command: str) -> list[dict[str, Any]]:
+    out.mkdir(parents=True, exist_ok=True)
+    clean = [{k: v for k, v in r.items() if k != "trace"} for r in results]
+    (out / "metrics.json").write_text(json.dumps(clean, indent=1))
+    rows = summarise(clean)
+    lines = [
+        "# wary eval report",
+        "",
+        f"Command: `{command}`",
+        "",
+        "| environment | method | runs | median min distance (m) | smallest (m) | "
+        "median travel time (s) | reached | violations | fallbacks | median T_infer - T (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['method']} | {r['runs']} | {_fmt(r['min_distance_median_m'])} | "
+            f"{_fmt(r['min_distance_min_m'])} | {_fmt(r['travel_time_median_s'])} | "
+            f"{r['reached']}/{r['runs']} | {r['violations']} | {r['fallbacks']} | "
+            f"{_fmt(r.get('t_infer_minus_t_median_s'))} |"
+        )
+    walls = [r["wall_s"] for r in clean]
+    sims = [r["sim_s"] for r in clean]
+    lines += [
+        "",
+        f"{len(clean)} flights, {sum(sims):.0f} simulated seconds in {sum(walls):.0f} s of "
+        f"process time (sum over workers).",
+    ]
+    for key in ("forecast_p50_ms", "plan_p50_ms", "plan_max_ms", "forecast_max_ms"):
+        v = [r[key] for r in clean if key in r]
+        if v:
+            lines.append(f"- {key}: median over flights {np.median(v):.2f}")
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    _plots(clean, out)
+    return rows
+
+
+def _plots(results: list[dict[str, Any]], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for env in sorted({r.get("env", "-") for r in results}):
+        rs = [r for r in results if r.get("env", "-") == env]
+        methods = [m for m in METHODS if any(r["method"] == m for r in rs)] or sorted(
+            {r["method"] for r in rs}
+        )
+        fig, ax = plt.subplots(figsize=(5, 4))
+        data = [[r["min_distance_m"] for r in rs if r["method"] == m] for m in methods]
+        ax.boxplot(data, tick_labels=methods)
+        ax.set_ylabel("minimum distance to the person (m)")
+        ax.set_title(f"{env}: safety")
+        fig.tight_layout()
+        fig.savefig(out / f"{env}_min_distance.png", dpi=100)
+        plt.close(fig)
+        infer = {r["walk"]: r for r in rs if r["method"] == "infer"}
+        fixed = [m for m in methods if m != "infer"]
+        if infer and fixed:
+            fig, ax = plt.subplots(figsize=(5, 4))
+            diffs = []
+            for m in fixed:
+                d = []
+                for r in rs:
+                    if r["method"] != m or r["walk"] not in infer:
+                        continue
+                    ti, tf = infer[r["walk"]]["travel_time_s"], r["travel_time_s"]
+                    if ti is not None and tf is not None:
+                        d.append(ti - tf)
+                diffs.append(d)
+            ax.boxplot(diffs, tick_labels=[f"T_infer - T({m})" for m in fixed])
+            ax.axhline(0.0, color="k", lw=0.8)
+            ax.set_ylabel("travel time difference (s); below 0: inference faster")
+            ax.set_title(f"{env}: efficiency")
+            fig.tight_layout()
+            fig.savefig(out / f"{env}_time_difference.png", dpi=100)
+            plt.close(fig)
