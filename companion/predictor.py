@@ -26,6 +26,11 @@ from companion.human_model import action_directions, observed_step_loglik
 from companion.occupancy import Occupancy
 from companion.settings import PredictorSettings
 
+# Stencils depend only on (grid, room, goals, betas, step, headings): share them between predictors
+# of one process (several people, or many evaluation flights), least recently used first out.
+_SHARED_STENCILS: OrderedDict[tuple[object, ...], Stencils] = OrderedDict()
+_SHARED_MAX = 16
+
 
 class SpeedEstimator:
     """The person's walking speed, estimated online (the paper's "bootstrapped" parameter).
@@ -86,7 +91,6 @@ class Predictor:
         self._dirs = action_directions(settings.n_headings)
         self._last_t_s: float | None = None
         self._last_xy_m: NDArray[np.float64] | None = None
-        self._stencils: OrderedDict[int, Stencils] = OrderedDict()
         self._max_cached = max_cached_stencils
         self.updates = 0
         self.skipped_repeats = 0
@@ -153,17 +157,26 @@ class Predictor:
 
     def stencils(self) -> Stencils:
         """The stencils for the current speed estimate (cached per quantised speed)."""
-        key, step_m = self._quantised_step_m()
-        st = self._stencils.get(key)
+        q, step_m = self._quantised_step_m()
+        key = (
+            self.grid,
+            self.room,
+            tuple(map(tuple, self.goals_m.tolist())),
+            tuple(self.betas.tolist()),
+            q,
+            self.settings.speed_quantum,
+            self.settings.n_headings,
+        )
+        st = _SHARED_STENCILS.get(key)
         if st is None:
             st = build_stencils(
                 self.grid, self.room, self.goals_m, self.betas, step_m, self.settings.n_headings
             )
-            self._stencils[key] = st
-            while len(self._stencils) > self._max_cached:
-                self._stencils.popitem(last=False)
+            _SHARED_STENCILS[key] = st
+            while len(_SHARED_STENCILS) > max(_SHARED_MAX, self._max_cached):
+                _SHARED_STENCILS.popitem(last=False)
         else:
-            self._stencils.move_to_end(key)
+            _SHARED_STENCILS.move_to_end(key)
         return st
 
     def forecast(
