@@ -356,8 +356,9 @@ def _octile_delta(cell: float) -> float:
     s = -np.sort(-np.stack([a, b, c]), axis=0)
     octile = s[2] * math.sqrt(3) + (s[1] - s[2]) * math.sqrt(2) + (s[0] - s[1])
     gap = octile - np.sqrt(a * a + b * b + c * c)
-    # the grid maximum plus the largest change of the gap over half a grid step (Lipschitz <= 3)
-    return cell * (float(gap.max()) + 3.0 * 0.5 / 40)
+    # the grid maximum plus the largest change of the gap within half a grid step in max-norm:
+    # the gap's gradient has L1 norm <= 1 + 1 + 1 (octile) + sqrt(3) (Euclid) < 5
+    return cell * (float(gap.max()) + 5.0 * 0.5 / 40)
 
 
 @dataclass
@@ -403,7 +404,8 @@ _STATUS_TEXT = {
 
 
 class Planner:
-    """The safe planner for one room and one tracking-error bound; reuses its work buffers.
+    """The safe planner for one room and one tracking-error bound; reuses its work buffers
+    (so one Planner per thread).
 
     ``bound_m`` are FaSTrack's tracking-error *half*-widths per axis (calibration artifact); the
     planner takes the full box width E = 2 * bound_m (conservative for a box centred on the plan).
@@ -585,10 +587,13 @@ class Planner:
         return plan
 
 
-def _reference_search(prob: _Problem, delta_oct: float) -> tuple[int, FloatArray | None, int]:
+def _reference_search(
+    prob: _Problem, delta_oct: float, use_heuristic: bool = True
+) -> tuple[int, FloatArray | None, int]:
     """Pure-Python twin of kern.astar (same rules, masses from Occupancy.rect_mass).
 
-    States are (ix, iy, iz, k); a goal node is (-1, serial, 0, k).
+    States are (ix, iy, iz, k); a goal node is (-1, serial, 0, k).  ``use_heuristic=False`` is
+    uniform-cost search (Dijkstra), to test the heuristic's admissibility against.
     """
     s = prob.settings
     occ = prob.occ
@@ -612,6 +617,8 @@ def _reference_search(prob: _Problem, delta_oct: float) -> tuple[int, FloatArray
         return out
 
     def heur(st: State) -> float:
+        if not use_heuristic:
+            return 0.0
         x, y, z = pos(st)
         d = sorted((abs(gx - x), abs(gy - y), abs(gz - z)), reverse=True)
         eu = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)

@@ -418,3 +418,29 @@ def test_settings_for_a_scenario_and_a_plan_that_starts_on_the_goal(planner: Pla
     p, v = plan.sample(3.0)
     np.testing.assert_allclose(p, GOAL)
     np.testing.assert_allclose(v, 0.0)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_astar_cost_equals_uniform_cost_search(seed: int) -> None:
+    """The heuristic is admissible: A*'s goal plans cost what Dijkstra's (h = 0) cost, with a
+    walker crossing between start and goal and a forecast that covers the whole horizon."""
+    from companion.planner import _reference_search
+
+    rng = np.random.default_rng(200 + seed)
+    room = Room(0.0, 2.0, 0.0, 2.0, 0.0, 1.0)
+    grid = Grid.over_room(room, 0.1)
+    pl = Planner(PlannerSettings(cell_m=0.1, horizon_s=10.0), room, [0.05, 0.05, 0.05])
+    start = np.array([0.3, rng.uniform(0.3, 1.7), 0.5])
+    goal = np.array([1.7, rng.uniform(0.3, 1.7), 0.5])
+    a = np.array([rng.uniform(0.8, 1.2), 0.0])
+    centers = a + np.arange(61)[:, None] * np.array([0.0, 0.2 * rng.uniform(0.2, 0.5)])
+    occ = blob_occupancy(grid, 0.0, 0.2, centers, rng.uniform(0.05, 0.15))
+    prob = pl.problem(occ, start, goal, 0.0)
+    fast = pl.plan(occ, start, goal, 0.0)
+    assert not prob.allow_leaf and fast.kind == "goal"
+    status, path, expansions = _reference_search(prob, 0.0, use_heuristic=False)
+    assert path is not None and expansions > fast.expansions
+    c0 = pl.settings.c0_m_per_s
+    steps = len(path) - 1
+    dijkstra = np.linalg.norm(np.diff(path, axis=0), axis=1).sum() + c0 * steps * pl.settings.dt_s
+    assert path_cost(fast, c0) == pytest.approx(dijkstra, abs=1e-6)
