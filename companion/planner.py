@@ -809,7 +809,10 @@ def blob_occupancy(
     xs, ys = grid.centers_m()
     d2 = (xs[None] - c[:, 0, None, None]) ** 2 + (ys[None] - c[:, 1, None, None]) ** 2
     occ = np.exp(-0.5 * d2 / sig[:, None, None] ** 2)
-    occ /= occ.sum(axis=(1, 2), keepdims=True)
+    total = occ.sum(axis=(1, 2), keepdims=True)
+    if not np.all(total > 0):
+        raise ValueError("blob_occupancy: a step's blob has no mass on the grid (centre too far)")
+    occ /= total
     s = None if slack is None else np.asarray(slack, dtype=np.float64)
     return Occupancy.from_grids(grid, t0_s, dt_s, occ, s)
 

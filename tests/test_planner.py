@@ -444,3 +444,33 @@ def test_astar_cost_equals_uniform_cost_search(seed: int) -> None:
     steps = len(path) - 1
     dijkstra = np.linalg.norm(np.diff(path, axis=0), axis=1).sum() + c0 * steps * pl.settings.dt_s
     assert path_cost(fast, c0) == pytest.approx(dijkstra, abs=1e-6)
+
+
+def test_closed_loop_with_the_real_predictor_forecast(planner: Planner) -> None:
+    """The predictor's own forecast (4 s at 0.1 s, 5 cm) for a person walking to the known
+    goal across the robot's leg: every plan passes the re-check and the robot arrives."""
+    from companion.predictor import Predictor
+    from companion.settings import PredictorSettings
+
+    pred = Predictor(PredictorSettings.paper(), PAPER_ROOM, [(-0.17, 2.60)])
+    a, b = np.array([1.61, -1.02]), np.array([-0.17, 2.60])
+    length = float(np.linalg.norm(b - a))
+    ref, t, plan, min_d = START.copy(), 0.0, None, math.inf
+    for i in range(250):
+        t = round(0.1 * i, 6)
+        xy = a + min(0.47 * t, length) * (b - a) / length
+        pred.observe(t, xy)
+        if i % 5 == 0:
+            occ = pred.forecast(t, xy)
+            if plan is not None:
+                ref, _ = plan.sample(t)
+            plan = planner.plan(occ, ref, GOAL, t)
+            assert plan.fallback is None
+            check_plan_safe(plan, occ, planner.settings, PAPER_ROOM)
+        assert plan is not None
+        p, _ = plan.sample(t)
+        min_d = min(min_d, float(np.hypot(*(p[:2] - xy))))
+        if np.allclose(p, GOAL, atol=1e-9):
+            break
+    assert np.allclose(p, GOAL, atol=1e-9) and t < 14.0
+    assert min_d > planner.settings.keep_out_side_m / 2 + BOUND_M[0]
