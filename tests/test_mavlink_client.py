@@ -36,6 +36,7 @@ from companion.mavlink.offboard import (
     setpoint_fields,
 )
 from companion.mavlink.telemetry import LandedState, Telemetry
+from companion.mavlink.vehicle import Vehicle, VehicleSettings
 from tests.mavpeer import AutopilotPeer
 from tests.netutil import free_port, wait_until
 
@@ -454,3 +455,40 @@ def test_sitl_killed_and_restarted_is_lost_then_regained():
         sitl.stop()
         hb.close()
         link.close()
+
+
+# -- the assembled vehicle and its link failsafe ------------------------------------------------
+
+
+@pytest.mark.network
+def test_vehicle_failsafe_stops_streaming_on_loss_and_resumes_in_hold():
+    port = free_port(socket.SOCK_DGRAM)
+    put, get = latest_setpoint_cell()
+    put(([0.0, 0.0, 1.0], [0.0, 0.0, 0.0]))
+    settings = VehicleSettings(
+        link=LinkSettings(url=f"udpin:127.0.0.1:{port}"),
+        heartbeat_timeout_s=0.6,
+        heartbeat_rate_hz=5.0,
+    )
+    vehicle = Vehicle(settings, get)
+    peer = AutopilotPeer(f"udpout:127.0.0.1:{port}")
+    try:
+        assert vehicle.wait_autopilot().kind is AutopilotKind.PX4
+        with vehicle.flight():
+            assert vehicle.telemetry.wait(lambda s: s.mode is FlightMode.OFFBOARD, 3.0)
+            peer.beating = False
+            assert wait_until(lambda: any(e.event == "heartbeat_lost" for e in vehicle.events))
+            n = len(peer.setpoints)
+            assert not wait_until(lambda: len(peer.setpoints) > n + 1, 0.3)  # stopped
+            peer.beating = True
+            assert wait_until(lambda: any(e.event == "heartbeat_regained" for e in vehicle.events))
+            assert vehicle.telemetry.wait(lambda s: s.mode is FlightMode.HOLD, 3.0)
+            assert peer.custom_mode == 0x03040000
+            assert wait_until(lambda: len(peer.setpoints) > n + 10, 5.0)  # streaming again
+        assert vehicle.telemetry.wait_landed(3.0)
+        names = [e.event for e in vehicle.events]
+        assert names[:3] == ["autopilot", "heartbeat_lost", "heartbeat_regained"]
+        assert "error" not in names and "hold_failed" not in names
+    finally:
+        peer.close()
+        vehicle.close()
