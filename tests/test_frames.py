@@ -16,13 +16,16 @@ def test_round_trip_and_batch():
     assert enu_to_ned(v).shape == (50, 3)
 
 
-def test_handedness_preserved():
-    # a right-handed triad stays right-handed
-    e = enu_to_ned(np.eye(3))
-    assert np.linalg.det(e) == pytest.approx(-1.0)  # swap + flip is a reflection matrix...
-    # ...applied to both ENU and NED bases, both right-handed: cross(x, y) = z holds in each
-    n, ea, d = np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])
-    np.testing.assert_allclose(np.cross(n, ea), d)
+def test_map_is_a_proper_rotation():
+    # both frames are right-handed, so the map must be a rotation (det +1), not a reflection:
+    # 180 degrees about the axis (1, 1, 0)/sqrt(2); applying it twice is the identity
+    m = enu_to_ned(np.eye(3))
+    assert np.linalg.det(m) == pytest.approx(1.0)
+    np.testing.assert_allclose(m @ m.T, np.eye(3))
+    np.testing.assert_allclose(m @ m, np.eye(3))
+    # east x north = up in ENU; the images satisfy north x east = down in NED
+    e, n, u = enu_to_ned([1.0, 0, 0]), enu_to_ned([0, 1.0, 0]), enu_to_ned([0, 0, 1.0])
+    np.testing.assert_allclose(np.cross(e, n), u)
 
 
 def test_rejects_wrong_shape():
