@@ -11,7 +11,9 @@ ratios, and the tracking numbers of the run so a fast-but-wrong run shows.
 from __future__ import annotations
 
 import json
+import os
 import random
+import statistics
 import time
 from typing import Any
 
@@ -43,25 +45,35 @@ def lockstep_speed(
     seed: int = 0,
     vehicle: str | None = None,
     calibration: str | None = None,
+    repeats: int = 3,
 ) -> dict[str, Any]:
-    """Simulated seconds per wall (and CPU) second of ``SimVehicle`` in lockstep."""
+    """Simulated seconds per wall (and CPU) second of ``SimVehicle`` in lockstep.
+
+    The same ``sim_s`` flight is timed ``repeats`` times; the median wall and CPU times are
+    reported (the machine may be shared).
+    """
     params, cert = load_vehicle_and_certificate(vehicle, calibration)
-    sim = SimVehicle(
-        params,
-        cert,
-        make_disturbance(disturbance, params),
-        seed=seed,
-        physics_hz=physics_hz,
-        control_hz=control_hz,
-        ground_z_m=None,
-    )
-    sim.reset((0.0, 0.0, 1.0))
-    wall0 = time.perf_counter()
-    cpu0 = time.process_time()
-    random_reference_run(sim, sim_s, params.planner_speed_mps, seed, (0.2, 2.0))
-    cpu = time.process_time() - cpu0
-    wall = time.perf_counter() - wall0
+    walls, cpus = [], []
+    for _ in range(max(1, int(repeats))):
+        sim = SimVehicle(
+            params,
+            cert,
+            make_disturbance(disturbance, params),
+            seed=seed,
+            physics_hz=physics_hz,
+            control_hz=control_hz,
+            ground_z_m=None,
+        )
+        sim.reset((0.0, 0.0, 1.0))
+        wall0 = time.perf_counter()
+        cpu0 = time.process_time()
+        random_reference_run(sim, sim_s, params.planner_speed_mps, seed, (0.2, 2.0))
+        cpus.append(time.process_time() - cpu0)
+        walls.append(time.perf_counter() - wall0)
+    wall = statistics.median(walls)
+    cpu = statistics.median(cpus)
     simulated = sim.t_s
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return {
         "what": "sitl.SimVehicle lockstep: dynamics (RK4) + FaSTrack controller + disturbance",
         "disturbance": disturbance,
@@ -75,6 +87,8 @@ def lockstep_speed(
         "max_tracking_error_m": [float(x) for x in sim.max_tracking_error_m],
         "bound_m": [float(x) for x in sim.bound_m],
         "bound_violations": sim.bound_violations,
+        "repeats": len(walls),
+        "load_average_1min": load,
     }
 
 

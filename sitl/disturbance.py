@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import random
 from abc import ABC, abstractmethod
+from math import sqrt
 from typing import Any
 
 from sitl.dynamics import Vec3
@@ -189,8 +190,8 @@ class WorstCase(Disturbance):
         if e <= 0.0 or r_m >= e or r_m <= -e:
             s = _sign(r_m)
             return s if s != 0.0 else (_sign(v_mps) or 1.0)
-        v_hi = -w + math.sqrt(2.0 * a_neg * (e - r_m))
-        v_lo = w - math.sqrt(2.0 * a_pos * (e + r_m))
+        v_hi = -w + sqrt(2.0 * a_neg * (e - r_m))
+        v_lo = w - sqrt(2.0 * a_pos * (e + r_m))
         if r_m >= 0.0:
             return 1.0 if v_mps >= v_lo + self.kappa * (v_hi - v_lo) else -1.0
         return -1.0 if v_mps <= v_hi - self.kappa * (v_hi - v_lo) else 1.0

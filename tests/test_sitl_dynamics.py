@@ -213,3 +213,12 @@ def test_hover_holds_still_without_disturbance(vc):
     assert sim.bound_violations == 0
     assert sim.attitude.thrust_mps2 == pytest.approx(v.gravity_mps2, abs=1e-6)
     assert sim.control_steps == 500  # 100 Hz for 5 s
+
+
+def test_bench_lockstep_speed_reports_numbers():
+    from sitl.bench import lockstep_speed
+
+    d = lockstep_speed(sim_s=2.0, disturbance="worst", repeats=1)
+    assert d["sim_s"] == pytest.approx(2.0)
+    assert d["sim_s_per_wall_s"] > 0 and d["sim_s_per_cpu_s"] > 0  # reported, not asserted on
+    assert d["bound_violations"] == 0 and len(d["max_tracking_error_m"]) == 3

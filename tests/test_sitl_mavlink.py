@@ -383,3 +383,53 @@ def test_signing_key_file_garbage(tmp_path):
 def test_mavlink_url_garbage(url):
     with pytest.raises(SitlError, match="MAVLink URL"):
         parse_url(url)
+
+
+def test_command_int_and_legacy_set_mode(vc):
+    ap = _ap(vc)
+    with LockstepLink(ap) as link:
+        mav = link.client.mav
+        mav.command_int_send(1, 1, 0, 400, 0, 0, 1.0, NAN, NAN, NAN, 0, 0, NAN)  # arm
+        ack = _last(link.step(0.01), "COMMAND_ACK")
+        assert ack.command == 400 and ack.result == ACCEPTED and ap.armed
+        link.run(0.3, each=_stream(link, HOVER_ENU))
+        mav.set_mode_send(1, 1, OFFBOARD)  # SET_MODE (legacy): base_mode custom, PX4 offboard
+        link.step(0.01)
+        assert ap.mode is FlightMode.OFFBOARD
+        mav.set_mode_send(1, 1, 0x01020000)  # main 2 (ALTCTL) not flown: ignored, counted
+        link.step(0.01)
+        assert ap.mode is FlightMode.OFFBOARD and ap.counters["mode_unsupported"] == 1
+        # disarm in the air is refused unless forced (PX4's 21196)
+        link.run(3.0, each=_stream(link, HOVER_ENU))
+        assert link.command(400, 0.0).result == DENIED and ap.armed
+        mav.ping_send(123, 7, 0, 0)
+        pong = _last(link.step(0.01), "PING")
+        assert pong is not None and pong.seq == 7 and pong.target_system == 255
+
+
+def test_sitl_thread_real_time(vc):
+    """The real-time runner on a thread: a pymavlink client sees it and arms it."""
+    import time
+
+    from sitl.mavlink_endpoint import MavlinkEndpoint
+    from sitl.runner import SitlThread
+    from sitl.testing import GcsClient, free_udp_port
+
+    ap = _ap(vc)
+    port = free_udp_port()
+    client = GcsClient(f"udpout:127.0.0.1:{port}")
+    with SitlThread(MavlinkEndpoint(ap, f"udpin:127.0.0.1:{port}"), speedup=10.0) as st:
+        client.heartbeat()
+        client.command_long(400, 1.0)
+        got = []
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not any(
+            m.get_type() == "HEARTBEAT" and m.base_mode & 128 for m in got
+        ):
+            got.extend(client.drain())
+            time.sleep(0.02)
+        assert st.error is None
+    client.close()
+    assert any(m.get_type() == "COMMAND_ACK" and m.result == ACCEPTED for m in got)
+    assert any(m.get_type() == "HEARTBEAT" and m.base_mode & 128 for m in got)
+    assert ap.t_s > 0.0
