@@ -836,19 +836,23 @@ def _static(grid: Grid, occ2d: FloatArray, horizon_s: float, dt_s: float) -> Occ
 
 
 def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
-    """Replan timings at 5 cm in the paper's room: search + fallback (the forecast is given).
+    """Replan timings at 5 cm in the paper's room.
 
-    Typical (``replan_ms``, the median): the robot's leg (-0.27, 2.24, 1.5) -> (-0.27, -0.80, 1.5)
-    while a person walks the diagonal across it; the robot follows its own plan and replans every
-    0.5 s, against the predictor's forecast shape (4 s at 0.1 s) and against a 10 s one.
-    Worst (``replan_worst_ms``: the slowest case's median over ``repeats``, so that another
-    process's noise is not taken for the planner's; ``replan_worst_max_ms`` is the single slowest
-    call): a person parked on the robot's goal (no plan: the goal check proves it before any
-    search) with 4 s and 30 s forecasts; a ring of forecast mass round a free goal with a 30 s
-    forecast (no plan: the search runs to its budget); the same ring plus a person on the robot
-    (boxed in: holding fails, the min-risk motion); the ring plus a person walking up to the
-    robot (budget, then holding fails, then the min-risk motion).  Returns milliseconds of wall
-    time; the ``*_cpu_ms`` twins are this thread's CPU time (robust to a busy machine).
+    Full replan (``replan_ms``, the median): the real predictor (paper settings: 4 s at 0.1 s,
+    5 cm) observes a person walking from (1.61, -1.02) to the known goal (-0.17, 2.60) at
+    0.47 m/s, across the robot's leg (-0.27, 2.24, 1.5) -> (-0.27, -0.80, 1.5); every 0.5 s it
+    forecasts (summed-area tables included) and the planner replans from the reference; the robot
+    follows its plan.  ``forecast_ms`` and ``search_ms`` split it.  ``synthetic_*``: the planner
+    alone against synthetic walker forecasts of 4 s and 10 s.
+    Worst (``replan_worst_ms``): the slowest planner case's median over ``repeats`` (so that
+    another process's noise is not taken for the planner's; ``replan_worst_max_ms`` is the single
+    slowest call), plus the predictor's median forecast time for a person standing on the goal:
+    a person parked on the robot's goal (no plan: the goal check proves it before any search)
+    with 4 s and 30 s forecasts; a ring of forecast mass round a free goal with a 30 s forecast
+    (no plan: the search runs to its budget); the same ring plus a person on the robot (boxed in:
+    holding fails, the min-risk motion); the ring plus a person walking up to the robot (budget,
+    then holding fails, then the min-risk motion).  Returns milliseconds of wall time; the
+    ``*_cpu_ms`` twins are this thread's CPU time (robust to a busy machine).
     """
     s = PlannerSettings.paper()
     bound = np.array([0.05, 0.05, 0.05])
@@ -879,6 +883,7 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
     for occ in cases.values():
         planner.plan(occ, start, goal, 0.0)
 
+    full, full_cpu, fc_ms, search_ms, standing_fc = _bench_with_predictor(planner, repeats)
     typical: list[float] = []
     typical_cpu: list[float] = []
     expansions: list[int] = []
@@ -914,19 +919,76 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
         worst_max = max(worst_max, max(times))
     worst_name = max(worst, key=lambda k: worst[k])
     return {
-        "replan_ms": statistics.median(typical),
-        "replan_p90_ms": float(np.percentile(typical, 90)),
-        "replan_typical_max_ms": max(typical),
-        "replan_worst_ms": worst[worst_name],
-        "replan_worst_max_ms": worst_max,
+        "replan_ms": statistics.median(full),
+        "replan_p90_ms": float(np.percentile(full, 90)),
+        "replan_max_ms": max(full),
+        "forecast_ms": statistics.median(fc_ms),
+        "search_ms": statistics.median(search_ms),
+        "replan_worst_ms": worst[worst_name] + standing_fc,
         "replan_worst_case": worst_name,
-        "replan_cpu_ms": statistics.median(typical_cpu),
-        "replan_worst_cpu_ms": max(worst_cpu.values()),
+        "replan_worst_search_ms": worst[worst_name],
+        "replan_worst_max_ms": worst_max,
+        "standing_forecast_ms": standing_fc,
+        "replan_cpu_ms": statistics.median(full_cpu),
+        "replan_worst_search_cpu_ms": max(worst_cpu.values()),
         **{f"worst_{k}_ms": v for k, v in worst.items()},
-        "replans": len(typical),
+        "synthetic_search_ms": statistics.median(typical),
+        "synthetic_search_p90_ms": float(np.percentile(typical, 90)),
+        "synthetic_search_cpu_ms": statistics.median(typical_cpu),
+        "replans": len(full) + len(typical),
         "median_expansions": int(statistics.median(expansions)),
         "max_expansions_used": max(expansions),
         "cell_m": s.cell_m,
         "max_expansions": s.max_expansions,
         "load_avg_1min": os.getloadavg()[0],  # other jobs on the machine inflate wall times
     }
+
+
+def _bench_with_predictor(
+    planner: Planner, repeats: int
+) -> tuple[list[float], list[float], list[float], list[float], float]:
+    """Closed loop with the real predictor; returns per-replan totals (wall, CPU), forecast and
+    search times, and the median forecast time for a person standing on the robot's goal."""
+    from companion.predictor import Predictor
+    from companion.settings import PredictorSettings
+
+    goal = np.array(PAPER_ROBOT_GOAL_ENU_M)
+    a, b = np.array([1.61, -1.02]), np.array([-0.17, 2.60])
+    length = float(np.linalg.norm(b - a))
+    full: list[float] = []
+    full_cpu: list[float] = []
+    fc_ms: list[float] = []
+    search_ms: list[float] = []
+    for rep in range(repeats + 1):  # the first pass warms the caches up and is not counted
+        pred = Predictor(PredictorSettings.paper(), PAPER_ROOM, [(-0.17, 2.60)])
+        ref = np.array(PAPER_ROBOT_START_ENU_M)
+        plan: Plan | None = None
+        for i in range(300):
+            t = round(0.1 * i, 6)
+            xy = a + min(0.47 * t, length) * (b - a) / length
+            pred.observe(t, xy)
+            if i % 5:
+                continue
+            if plan is not None:
+                ref, _ = plan.sample(t)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            occ = pred.forecast(t, xy)
+            t1 = time.perf_counter()
+            plan = planner.plan(occ, ref, goal, t)
+            t2, c2 = time.perf_counter(), time.thread_time()
+            if rep:
+                full.append((t2 - t0) * 1e3)
+                full_cpu.append((c2 - c0) * 1e3)
+                fc_ms.append((t1 - t0) * 1e3)
+                search_ms.append((t2 - t1) * 1e3)
+            if plan.reached_goal and plan.duration_s < 0.5:
+                break
+    pred = Predictor(PredictorSettings.paper(), PAPER_ROOM, [(-0.17, 2.60)])
+    for i in range(20):
+        pred.observe(0.1 * i, goal[:2])
+    standing = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        pred.forecast(2.0, goal[:2])
+        standing.append((time.perf_counter() - t0) * 1e3)
+    return full, full_cpu, fc_ms, search_ms, statistics.median(standing[1:])
