@@ -423,38 +423,33 @@ def test_offboard_flight_against_wary_sitl():
 @pytest.mark.network
 @pytest.mark.slow
 def test_sitl_killed_and_restarted_is_lost_then_regained():
+    """The Vehicle's failsafe against the real SITL: kill it, restart it on the same port."""
     port = free_port(socket.SOCK_DGRAM)
-    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
     put, get = latest_setpoint_cell()
     put(([-0.27, 2.24, 0.0], [0.0, 0.0, 0.0]))
-    st = SetpointStreamer(link, get)
-    events: list[LinkEvent] = []
-
-    def on_event(event, info):
-        events.append(event)
-        if event is LinkEvent.LOST:
-            st.pause()  # the daemon's failsafe: stop streaming, keep trying
-        elif event is LinkEvent.REGAINED:
-            st.resume()
-
-    hb = Heartbeat(link, on_event=on_event)
+    vehicle = Vehicle(VehicleSettings(link=LinkSettings(url=f"udpin:127.0.0.1:{port}")), get)
     sitl = SitlProcess(port)
+
+    def happened(name: str) -> bool:
+        return any(e.event == name for e in vehicle.events)
+
     try:
-        hb.wait_autopilot(20.0)
+        vehicle.wait_autopilot()
+        assert wait_until(lambda: vehicle.streamer.sent > 10, 5.0)
         sitl.kill()
-        assert wait_until(lambda: LinkEvent.LOST in events, 10.0)
-        sent_while_lost = st.sent
+        assert wait_until(lambda: happened("heartbeat_lost"), 10.0)
+        sent_while_lost = vehicle.streamer.sent
+        assert not wait_until(lambda: vehicle.streamer.sent > sent_while_lost, 0.3)
         sitl = SitlProcess(port)
-        assert wait_until(lambda: LinkEvent.REGAINED in events, 20.0)
-        assert events == [LinkEvent.FIRST, LinkEvent.LOST, LinkEvent.REGAINED]
-        assert wait_until(lambda: st.sent > sent_while_lost + 10, 5.0)
-        # the new autopilot answers commands: switch to hold and see it acknowledged
-        Action(link, AutopilotKind.PX4).hold()
+        assert wait_until(lambda: happened("heartbeat_regained"), 20.0)
+        # resumed in hold (no hold_failed event: the new autopilot ACKed it); setpoints flow again
+        assert vehicle.telemetry.wait(lambda s: s.mode is FlightMode.HOLD, 5.0)
+        assert wait_until(lambda: vehicle.streamer.sent > sent_while_lost + 10, 5.0)
+        names = [e.event for e in vehicle.events]
+        assert names == ["autopilot", "heartbeat_lost", "heartbeat_regained"], names
     finally:
-        st.close()
         sitl.stop()
-        hb.close()
-        link.close()
+        vehicle.close()
 
 
 # -- the assembled vehicle and its link failsafe ------------------------------------------------
