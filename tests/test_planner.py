@@ -130,6 +130,10 @@ def test_goes_round_a_standing_person_at_the_right_clearance(planner: Planner) -
     ts = np.arange(plan.times_s[0], plan.times_s[-1] + 1e-9, 0.05)
     d = np.array([np.hypot(*(plan.sample(t)[0][:2] - her)) for t in ts])
     assert d.min() >= half - planner.settings.cell_m
+    # also under the stricter reading of the clearance, l/2 + E with E the full box width
+    assert (
+        d.min() >= planner.settings.keep_out_side_m / 2 + 2 * BOUND_M[0] - planner.settings.cell_m
+    )
     # and no wider than needed: the closest pass is within two cells of the rectangle's edge
     assert d.min() <= half + 2 * GRID.cell_m + 1e-9
     assert plan.duration_s < 12.2 + 3.0  # a detour, not a long wait
