@@ -283,6 +283,11 @@ def replay(
             off_s = base_s + float(schedule.offset_s[i])
             due_mono_s = started_s + off_s / rate
             if duration_s is not None and off_s / rate > duration_s:
+                if not quiet:
+                    line = progress_line(
+                        i, n, float(schedule.offset_s[i]), schedule.span_s, loop_index, people, rate
+                    )
+                    print("\r" + line + "  (--duration reached)", file=err, flush=True)
                 return pubs.sent
             delay_s = due_mono_s - time.monotonic()
             if delay_s > 0:
