@@ -286,7 +286,7 @@ class Autopilot:
         ):
             self._event(2, f"Failsafe: {self.failsafe}, landing")
             self.land()
-        if self.mode is FlightMode.TAKEOFF and abs(self.position_enu_m[2] - self._hold_p[2]) < 0.05:
+        if self.mode is FlightMode.TAKEOFF and abs(self._ref_p[2] - self._hold_p[2]) < 0.01:
             self.mode = FlightMode.HOLD
             self._event(6, "Takeoff complete, holding")
         if self.armed and self.sim.on_ground and self.mode is FlightMode.LAND:

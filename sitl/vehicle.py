@@ -14,7 +14,8 @@ counts the control steps at which the error was outside the box, ``max_tracking_
 the largest error per axis since ``reset`` (sampled at every physics step).
 
 The ground (``ground_z_m``, default z = 0) is a contact constraint: the vehicle cannot sink into it,
-and while it rests on it (net vertical acceleration pushing down) it does not slide.  Tracking error
+and while it rests on it (net vertical acceleration pushing down) it does not slide and the
+disturbance does not move it.  Tracking error
 is neither checked nor recorded while resting on the ground, where the reference may be below it.
 
 Everything is in the room frame ENU.  NED exists only at the MAVLink boundary.
@@ -38,6 +39,14 @@ _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
 
 def _vec3(value: ArrayLike, what: str) -> Vec3:
+    if isinstance(value, tuple) and len(value) == 3:  # fast path (the autopilot's own tuples)
+        try:
+            x, y, z = float(value[0]), float(value[1]), float(value[2])
+        except (TypeError, ValueError):
+            raise SitlError(f"{what} must be three numbers, got {value!r}") from None
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise SitlError(f"{what} must be finite, got {[x, y, z]}")
+        return (x, y, z)
     a = np.asarray(value, dtype=np.float64)
     if a.shape != (3,):
         raise SitlError(f"{what} must be a 3-vector, got shape {a.shape}")
@@ -210,8 +219,10 @@ class SimVehicle:
                     m[1] = abs(ey)
                 if abs(ez) > m[2]:
                     m[2] = abs(ez)
-            if disturbed:
+            if disturbed and not (on_ground and acc[2] <= 0.0):
                 d_v, d_a = sample(t, (ex, ey, ez), (vx, vy, vz), self._accel_cmd)
+            else:  # resting on the floor: the contact holds the vehicle against the disturbance
+                d_v = d_a = _ZERO3
             ax = acc[0] + d_a[0]
             ay = acc[1] + d_a[1]
             az = acc[2] + d_a[2]

@@ -222,3 +222,18 @@ def test_bench_lockstep_speed_reports_numbers():
     assert d["sim_s"] == pytest.approx(2.0)
     assert d["sim_s_per_wall_s"] > 0 and d["sim_s_per_cpu_s"] > 0  # reported, not asserted on
     assert d["bound_violations"] == 0 and len(d["max_tracking_error_m"]) == 3
+
+
+def test_resting_on_the_floor_the_disturbance_does_not_move_it(vc):
+    v, c = vc
+    sim = SimVehicle(v, c, make_disturbance("worst", v))
+    sim.reset((0.3, 0.4, 0.0))
+    sim.set_reference((0.3, 0.4, 0.0), (0.0, 0.0, 0.0))
+    sim.advance_to(3.0)
+    assert sim.on_ground
+    assert sim.position_enu_m == pytest.approx((0.3, 0.4, 0.0), abs=1e-12)
+    # the reference rises: thrust lifts the vehicle off and the disturbance acts again
+    sim.set_reference((0.3, 0.4, 0.0), (0.0, 0.0, 0.25))
+    sim.advance_to(6.0)
+    assert not sim.on_ground and sim.position_enu_m[2] > 0.5
+    assert sim.bound_violations == 0

@@ -433,3 +433,15 @@ def test_sitl_thread_real_time(vc):
     assert any(m.get_type() == "COMMAND_ACK" and m.result == ACCEPTED for m in got)
     assert any(m.get_type() == "HEARTBEAT" and m.base_mode & 128 for m in got)
     assert ap.t_s > 0.0
+
+
+def test_overload_is_reported_over_mavlink(vc):
+    ap = factory.make_autopilot(vc[0], vc[1], start_enu_m=START_ENU, disturbance="overload:4")
+    with LockstepLink(ap) as link:
+        _takeoff_offboard(link, settle_s=4.0)
+        got = link.run(4.0, each=_stream(link, HOVER_ENU))
+    assert ap.sim.bound_violations > 0
+    texts = [m.text for m in got if m.get_type() == "STATUSTEXT"]
+    assert any("outside bound E" in t for t in texts), texts
+    assert f"viol={ap.sim.bound_violations}" in link.endpoint.status_line()
+    assert link.endpoint.report()["bound_violations"] == ap.sim.bound_violations
