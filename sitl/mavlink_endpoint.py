@@ -356,7 +356,6 @@ class MavlinkEndpoint:
                 "unknown_command",
                 "command_denied",
                 "bad_command_params",
-                "signing_refused",
             )
         )
         if self.signing_policy is not None:

@@ -338,6 +338,8 @@ def test_signing_refuses_unsigned_and_wrong_key(vc, tmp_path):
         assert not ap.armed and ap.counters["setpoints_accepted"] == 0
         refused = link.endpoint.signing_policy.refused
         assert refused["COMMAND_LONG"] == 1 and refused["SET_POSITION_TARGET_LOCAL_NED"] == 4
+        assert ap.counters["signing_refused"] == 5
+        assert "refused=5" in link.endpoint.status_line()
     ap = _ap(vc)
     with LockstepLink(ap, sitl_key=key, client_key=bytes(32 * [7])) as link:  # wrong key
         link.client.command_long(400, 1.0)
