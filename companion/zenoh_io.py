@@ -157,13 +157,25 @@ class Publisher:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.sent = 0
 
-    def put(self, key: str, payload: bytes) -> None:
+    def declare(self, key: str) -> zenoh.Publisher:
+        """The publisher for ``key`` (declared now if new), e.g. to declare keys ahead of time."""
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
             self._publishers[key] = pub
-        pub.put(payload)
+        return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.declare(key).put(payload)
         self.sent += 1
+
+    def any_subscriber(self) -> bool:
+        """Whether a subscriber anywhere matches one of the declared keys (zenoh matching)."""
+        # the runtime returns a MatchingStatus (its stub says bool): read either
+        return any(
+            bool(getattr(p.matching_status, "matching", p.matching_status))
+            for p in self._publishers.values()
+        )
 
     def close(self) -> None:
         for pub in self._publishers.values():

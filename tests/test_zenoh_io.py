@@ -176,3 +176,22 @@ def test_receive_queue_bounded_drops_oldest():
 def test_zenoh_error_type_is_wrapped():
     with pytest.raises(ValueError, match="config file"):
         build_config(ZenohSettings(config_file="/nonexistent/zenoh.json5"))
+
+
+@pytest.mark.network
+def test_publisher_sees_a_matching_subscriber():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    listener = open_session(ZenohSettings.listening(ep))
+    talker = open_session(ZenohSettings.connecting(ep))
+    try:
+        pub = Publisher(talker)
+        pub.declare("wary/humans/h0/pose")
+        assert not pub.any_subscriber()
+        sub = Subscriber(listener, "wary/humans/*/pose", ReceiveQueue())
+        assert wait_until(pub.any_subscriber, 10.0)
+        sub.close()
+        assert wait_until(lambda: not pub.any_subscriber(), 10.0)
+        pub.close()
+    finally:
+        talker.close()
+        listener.close()

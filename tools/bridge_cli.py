@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.errors import InputError
 from companion.messages import PoseMessage, encode_pose, pose_key
-from companion.zenoh_io import DEFAULT_ENDPOINT, ZenohSettings, open_session
+from companion.zenoh_io import DEFAULT_ENDPOINT, Publisher, ZenohSettings, open_session
 
 DEFAULT_Z_M = 1.7  # a walker's head, for walks recorded without height (pilot hats: 1.67 m)
 
@@ -211,41 +211,33 @@ def load_source_walks(args: argparse.Namespace) -> list[Any]:
 
 
 class _Publishers:
+    """Pose publishing with a sequence number per person, over a zenoh_io.Publisher."""
+
     def __init__(self, session: Any) -> None:
-        import zenoh
-
-        self._zenoh = zenoh
-        self._session = session
-        self.by_key: dict[str, Any] = {}
+        self._pub = Publisher(session)
         self.seq: dict[str, int] = {}
-        self.sent = 0
 
-    def declare(self, person_id: str) -> Any:
-        key = pose_key(person_id)
-        pub = self.by_key.get(key)
-        if pub is None:
-            pub = self._session.declare_publisher(
-                key, encoding=self._zenoh.Encoding.APPLICATION_JSON
-            )
-            self.by_key[key] = pub
-            self.seq[person_id] = 0
-        return pub
+    @property
+    def sent(self) -> int:
+        return self._pub.sent
+
+    def declare(self, person_id: str) -> None:
+        self._pub.declare(pose_key(person_id))
+        self.seq.setdefault(person_id, 0)
 
     def publish(self, person_id: str, t_s: float, p: ArrayLike, q: Any = None) -> None:
-        pub = self.declare(person_id)
-        seq = self.seq[person_id]
+        seq = self.seq.get(person_id, 0)
         self.seq[person_id] = seq + 1
         x, y, z = (float(v) for v in np.asarray(p, dtype=np.float64))
-        msg = PoseMessage(person_id, t_s, seq, (x, y, z), q)
-        pub.put(encode_pose(msg))
-        self.sent += 1
+        self._pub.put(
+            pose_key(person_id), encode_pose(PoseMessage(person_id, t_s, seq, (x, y, z), q))
+        )
 
     def any_subscriber(self) -> bool:
-        return any(p.matching_status.matching for p in self.by_key.values())
+        return self._pub.any_subscriber()
 
     def close(self) -> None:
-        for p in self.by_key.values():
-            p.undeclare()
+        self._pub.close()
 
 
 def _wait_subscriber(pubs: _Publishers, timeout_s: float, err: TextIO, quiet: bool) -> None:
