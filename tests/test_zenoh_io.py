@@ -17,6 +17,18 @@ from companion.zenoh_io import (
 )
 from tests.netutil import free_port, wait_until
 
+
+@pytest.fixture
+def pair():
+    """A listening and a connecting session on a free loopback port."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    listener = open_session(ZenohSettings.listening(ep))
+    talker = open_session(ZenohSettings.connecting(ep))
+    yield listener, talker
+    talker.close()
+    listener.close()
+
+
 TLS = {"root_ca_certificate": "/etc/wary/ca.pem", "enable_mtls": True}
 
 
@@ -63,43 +75,37 @@ def test_unbindable_endpoint_is_input_error():
 
 
 @pytest.mark.network
-def test_poses_flow_in_order_over_loopback():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    listener = open_session(ZenohSettings.listening(ep))
-    talker = open_session(ZenohSettings.connecting(ep))
-    try:
-        q = ReceiveQueue()
-        sub = Subscriber(listener, "wary/humans/*/pose", q)
-        assert wait_until(lambda: len(list(talker.info.peers_zid())) == 1, 10.0)
-        pub = Publisher(talker)
-        warmup = encode_pose(PoseMessage("h0", 0.0, 0, (0.0, 0.0, 1.7)))
+def test_poses_flow_in_order_over_loopback(pair):
+    listener, talker = pair
+    q = ReceiveQueue()
+    sub = Subscriber(listener, "wary/humans/*/pose", q)
+    assert wait_until(lambda: len(list(talker.info.peers_zid())) == 1, 10.0)
+    pub = Publisher(talker)
+    warmup = encode_pose(PoseMessage("h0", 0.0, 0, (0.0, 0.0, 1.7)))
 
-        def pump() -> bool:  # a put before the subscription has propagated is lost: retry
-            pub.put(pose_key("h0"), warmup)
-            return len(q) > 0
+    def pump() -> bool:  # a put before the subscription has propagated is lost: retry
+        pub.put(pose_key("h0"), warmup)
+        return len(q) > 0
 
-        assert wait_until(pump, 10.0, 0.05)
-        q.drain()
-        sent = [PoseMessage("h0", 1.0 + 0.01 * i, i + 1, (0.01 * i, 0.0, 1.7)) for i in range(50)]
-        for m in sent:
-            pub.put(pose_key("h0"), encode_pose(m))
-        got: list = []
+    assert wait_until(pump, 10.0, 0.05)
+    q.drain()
+    sent = [PoseMessage("h0", 1.0 + 0.01 * i, i + 1, (0.01 * i, 0.0, 1.7)) for i in range(50)]
+    for m in sent:
+        pub.put(pose_key("h0"), encode_pose(m))
+    got: list = []
 
-        def collect() -> bool:  # late warm-up puts (seq 0) may still arrive first: skip them
-            got.extend(e for e in q.drain() if decode_pose(e[1]).seq > 0)
-            return len(got) >= 50
+    def collect() -> bool:  # late warm-up puts (seq 0) may still arrive first: skip them
+        got.extend(e for e in q.drain() if decode_pose(e[1]).seq > 0)
+        return len(got) >= 50
 
-        assert wait_until(collect, 10.0)
-        assert [k for k, _, _ in got] == ["wary/humans/h0/pose"] * 50
-        assert [decode_pose(p) for _, p, _ in got] == sent
-        stamps = [t for _, _, t in got]
-        assert stamps == sorted(stamps)
-        assert sub.handler_errors == 0
-        sub.close()
-        pub.close()
-    finally:
-        talker.close()
-        listener.close()
+    assert wait_until(collect, 10.0)
+    assert [k for k, _, _ in got] == ["wary/humans/h0/pose"] * 50
+    assert [decode_pose(p) for _, p, _ in got] == sent
+    stamps = [t for _, _, t in got]
+    assert stamps == sorted(stamps)
+    assert sub.handler_errors == 0
+    sub.close()
+    pub.close()
 
 
 @pytest.mark.network
@@ -179,19 +185,13 @@ def test_zenoh_error_type_is_wrapped():
 
 
 @pytest.mark.network
-def test_publisher_sees_a_matching_subscriber():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    listener = open_session(ZenohSettings.listening(ep))
-    talker = open_session(ZenohSettings.connecting(ep))
-    try:
-        pub = Publisher(talker)
-        pub.declare("wary/humans/h0/pose")
-        assert not pub.any_subscriber()
-        sub = Subscriber(listener, "wary/humans/*/pose", ReceiveQueue())
-        assert wait_until(pub.any_subscriber, 10.0)
-        sub.close()
-        assert wait_until(lambda: not pub.any_subscriber(), 10.0)
-        pub.close()
-    finally:
-        talker.close()
-        listener.close()
+def test_publisher_sees_a_matching_subscriber(pair):
+    listener, talker = pair
+    pub = Publisher(talker)
+    pub.declare("wary/humans/h0/pose")
+    assert not pub.any_subscriber()
+    sub = Subscriber(listener, "wary/humans/*/pose", ReceiveQueue())
+    assert wait_until(pub.any_subscriber, 10.0)
+    sub.close()
+    assert wait_until(lambda: not pub.any_subscriber(), 10.0)
+    pub.close()
