@@ -130,6 +130,13 @@ def _key(f, g):  # type: ignore[no-untyped-def]
     return np.int64(math.floor(f * 1e6 + 0.5)) * (_G_MAX + 1) + (_G_MAX - gq)
 
 
+@njit(cache=True, inline="always")
+def _heap_put(hkey, hg, hnode, i, key, g, node):  # type: ignore[no-untyped-def]
+    hkey[i] = key
+    hg[i] = g
+    hnode[i] = node
+
+
 @njit(cache=True)
 def _heap_push(hkey, hg, hnode, size, key, g, node):  # type: ignore[no-untyped-def]
     """Binary-heap insert (sift the hole up, then drop the entry in); returns the new size."""
@@ -138,13 +145,9 @@ def _heap_push(hkey, hg, hnode, size, key, g, node):  # type: ignore[no-untyped-
         p = (i - 1) >> 1
         if hkey[p] <= key:
             break
-        hkey[i] = hkey[p]
-        hg[i] = hg[p]
-        hnode[i] = hnode[p]
+        _heap_put(hkey, hg, hnode, i, hkey[p], hg[p], hnode[p])
         i = p
-    hkey[i] = key
-    hg[i] = g
-    hnode[i] = node
+    _heap_put(hkey, hg, hnode, i, key, g, node)
     return size + 1
 
 
@@ -167,13 +170,9 @@ def _heap_pop(hkey, hg, hnode, size):  # type: ignore[no-untyped-def]
                 c += 1
             if hkey[c] >= key:
                 break
-            hkey[i] = hkey[c]
-            hg[i] = hg[c]
-            hnode[i] = hnode[c]
+            _heap_put(hkey, hg, hnode, i, hkey[c], hg[c], hnode[c])
             i = c
-        hkey[i] = key
-        hg[i] = g
-        hnode[i] = moved
+        _heap_put(hkey, hg, hnode, i, key, g, moved)
     return node, g0, size
 
 
