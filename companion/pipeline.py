@@ -188,7 +188,8 @@ class Pipeline:
             raise ValueError("time must be finite")
         for p in self.persons.values():
             self._ticks(p, now_s)
-        if now_s < self.next_replan_s or self.goal_enu_m is None:
+        # 1 ns tolerance, as the belief ticks: k * dt_control + period must not miss a step
+        if now_s < self.next_replan_s - 1e-9 or self.goal_enu_m is None:
             return False
         self.next_replan_s = now_s + self.settings.replan_period_s
         t0 = time.perf_counter()
