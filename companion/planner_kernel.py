@@ -189,6 +189,16 @@ def _hash_find(tkeys, tstamp, stamp, mask, key, cellkey, k):  # type: ignore[no-
     return slot
 
 
+@njit(cache=True, inline="always")
+def _node_init(n_ix, n_iy, n_iz, n_k, n_closed, n_isgoal, i, ix, iy, iz, k, isgoal):  # type: ignore[no-untyped-def]
+    n_ix[i] = ix
+    n_iy[i] = iy
+    n_iz[i] = iz
+    n_k[i] = k
+    n_closed[i] = False
+    n_isgoal[i] = isgoal
+
+
 @njit(cache=True)
 def astar(  # type: ignore[no-untyped-def]
     sat,
@@ -264,14 +274,9 @@ def astar(  # type: ignore[no-untyped-def]
     n_nodes = 0
     size = 0
     # start node
-    n_ix[0] = sx
-    n_iy[0] = sy
-    n_iz[0] = sz
-    n_k[0] = 0
+    _node_init(n_ix, n_iy, n_iz, n_k, n_closed, n_isgoal, 0, sx, sy, sz, 0, False)
     n_parent[0] = -1
     n_g[0] = 0.0
-    n_closed[0] = False
-    n_isgoal[0] = False
     n_nodes = 1
     cells = nx * ny * nz
     key0 = (sz * ny + sy) * nx + sx
@@ -332,14 +337,9 @@ def astar(  # type: ignore[no-untyped-def]
             if n_nodes >= cap or size >= hcap:
                 return CAPACITY, -1, expansions, n_nodes
             gg = g + math.sqrt(dxg * dxg + dyg * dyg + dzg * dzg) + c0dt
-            n_ix[n_nodes] = ix
-            n_iy[n_nodes] = iy
-            n_iz[n_nodes] = iz
-            n_k[n_nodes] = k1
+            _node_init(n_ix, n_iy, n_iz, n_k, n_closed, n_isgoal, n_nodes, ix, iy, iz, k1, True)
             n_parent[n_nodes] = node
             n_g[n_nodes] = gg
-            n_closed[n_nodes] = False
-            n_isgoal[n_nodes] = True
             size = _heap_push(hkey, hg, hnode, size, _key(gg, gg), gg, n_nodes)
             n_nodes += 1
         # z options
@@ -396,12 +396,20 @@ def astar(  # type: ignore[no-untyped-def]
                             return CAPACITY, -1, expansions, n_nodes
                         existing = n_nodes
                         n_nodes += 1
-                        n_ix[existing] = jx
-                        n_iy[existing] = jy
-                        n_iz[existing] = jz
-                        n_k[existing] = k1
-                        n_closed[existing] = False
-                        n_isgoal[existing] = False
+                        _node_init(
+                            n_ix,
+                            n_iy,
+                            n_iz,
+                            n_k,
+                            n_closed,
+                            n_isgoal,
+                            existing,
+                            jx,
+                            jy,
+                            jz,
+                            k1,
+                            False,
+                        )
                         tvals[slot] = existing
                     n_parent[existing] = node
                     n_g[existing] = g1
