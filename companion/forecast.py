@@ -334,6 +334,116 @@ def _propagate_kernel(
                 cur[iy, ix] = 0.0
 
 
+@numba.njit(cache=True, fastmath=True)
+def _propagate_kernel_r1(
+    gather: np.ndarray,  # (C, 9, ny, nx) float32, slots ordered (dy, dx) row-major in -1..1
+    comp_idx: np.ndarray,
+    comp_w: np.ndarray,
+    start_idx: np.ndarray,
+    start_w: np.ndarray,
+    n_steps: int,
+    trim_line_mass: float,
+    occ: np.ndarray,  # (n_steps+1, ny, nx) float64, zero on entry
+    pruned: np.ndarray,  # (n_steps+1,) float64: weighted mass pruned after step k
+) -> None:
+    """The radius-1 case of _propagate_kernel (a step of at most one cell), written as a pure
+    gather: every target cell is one fused sum of nine products, stored once, and added to the
+    forecast in the same pass.  Buffers carry a one-cell zero border so no bounds are tested."""
+    _, _, ny, nx = gather.shape
+    cur = np.zeros((ny + 2, nx + 2), dtype=np.float32)
+    nxt = np.zeros((ny + 2, nx + 2), dtype=np.float32)
+    for m in range(comp_idx.shape[0]):
+        c = comp_idx[m]
+        wc = comp_w[m]
+        trim = trim_line_mass / wc if wc > 0.0 else 1.0
+        y0, y1, x0, x1 = ny, -1, nx, -1
+        for n in range(start_w.shape[0]):
+            iy, ix = start_idx[n, 0], start_idx[n, 1]
+            cur[iy + 1, ix + 1] += start_w[n]
+            y0, y1 = min(y0, iy), max(y1, iy)
+            x0, x1 = min(x0, ix), max(x1, ix)
+        for iy in range(y0, y1 + 1):
+            for ix in range(x0, x1 + 1):
+                occ[0, iy, ix] += wc * cur[iy + 1, ix + 1]
+        g = gather[c]
+        for k in range(1, n_steps + 1):
+            ny0, ny1 = max(0, y0 - 1), min(ny - 1, y1 + 1)
+            nx0, nx1 = max(0, x0 - 1), min(nx - 1, x1 + 1)
+            occ_k = occ[k]
+            for iy in range(ny0, ny1 + 1):
+                # padded rows of the sources at dy = +1, 0, -1 (source row = iy - dy)
+                rm = cur[iy]  # iy - 1 + 1
+                r0 = cur[iy + 1]
+                rp = cur[iy + 2]
+                out = nxt[iy + 1]
+                for ix in range(nx0, nx1 + 1):
+                    j = ix + 1
+                    acc = (
+                        rp[j + 1] * g[0, iy, ix]
+                        + rp[j] * g[1, iy, ix]
+                        + rp[j - 1] * g[2, iy, ix]
+                        + r0[j + 1] * g[3, iy, ix]
+                        + r0[j] * g[4, iy, ix]
+                        + r0[j - 1] * g[5, iy, ix]
+                        + rm[j + 1] * g[6, iy, ix]
+                        + rm[j] * g[7, iy, ix]
+                        + rm[j - 1] * g[8, iy, ix]
+                    )
+                    out[j] = acc
+                    occ_k[iy, ix] += wc * acc
+            for iy in range(y0, y1 + 1):
+                for ix in range(x0, x1 + 1):
+                    cur[iy + 1, ix + 1] = 0.0
+            # prune edge lines of negligible mass: counted in this step's forecast, missing
+            # from the later ones (carried as slack from step k + 1 on)
+            lost = 0.0
+            changed = True
+            while changed:
+                changed = False
+                s = 0.0
+                for ix in range(nx0, nx1 + 1):
+                    s += nxt[ny0 + 1, ix + 1]
+                if s < trim and ny0 < ny1:
+                    for ix in range(nx0, nx1 + 1):
+                        nxt[ny0 + 1, ix + 1] = 0.0
+                    lost += s
+                    ny0 += 1
+                    changed = True
+                s = 0.0
+                for ix in range(nx0, nx1 + 1):
+                    s += nxt[ny1 + 1, ix + 1]
+                if s < trim and ny1 > ny0:
+                    for ix in range(nx0, nx1 + 1):
+                        nxt[ny1 + 1, ix + 1] = 0.0
+                    lost += s
+                    ny1 -= 1
+                    changed = True
+                s = 0.0
+                for iy in range(ny0, ny1 + 1):
+                    s += nxt[iy + 1, nx0 + 1]
+                if s < trim and nx0 < nx1:
+                    for iy in range(ny0, ny1 + 1):
+                        nxt[iy + 1, nx0 + 1] = 0.0
+                    lost += s
+                    nx0 += 1
+                    changed = True
+                s = 0.0
+                for iy in range(ny0, ny1 + 1):
+                    s += nxt[iy + 1, nx1 + 1]
+                if s < trim and nx1 > nx0:
+                    for iy in range(ny0, ny1 + 1):
+                        nxt[iy + 1, nx1 + 1] = 0.0
+                    lost += s
+                    nx1 -= 1
+                    changed = True
+            pruned[k] += wc * lost
+            cur, nxt = nxt, cur
+            y0, y1, x0, x1 = ny0, ny1, nx0, nx1
+        for iy in range(y0, y1 + 1):
+            for ix in range(x0, x1 + 1):
+                cur[iy + 1, ix + 1] = 0.0
+
+
 @numba.njit(cache=True)
 def _summed_area_kernel(occ: np.ndarray, sat: np.ndarray) -> None:
     n, ny, nx = occ.shape
@@ -423,10 +533,18 @@ def forecast_occupancy(
     if use_kernel:
         occ = np.zeros((n_steps + 1, grid.ny, grid.nx))
         pruned = np.zeros(n_steps + 1)
-        _propagate_kernel(
-            st.gather, st.dy, st.dx, st.radius, comp_idx, comp_w,
-            start_idx, start_w, n_steps, trim_line_mass, occ, pruned,
-        )  # fmt: skip
+        if st.radius == 1:
+            _propagate_kernel_r1(
+                st.gather, comp_idx, comp_w, start_idx, start_w, n_steps, trim_line_mass,
+                occ, pruned,
+            )  # fmt: skip
+            # mass pruned after step k is shown at k and missing from k + 1 on
+            pruned = np.concatenate([[0.0], pruned[:-1]])
+        else:
+            _propagate_kernel(
+                st.gather, st.dy, st.dx, st.radius, comp_idx, comp_w,
+                start_idx, start_w, n_steps, trim_line_mass, occ, pruned,
+            )  # fmt: skip
     else:
         occ = propagate_reference(st, comp_idx, comp_w, start_idx, start_w, n_steps)
         pruned = np.zeros(n_steps + 1)
