@@ -155,6 +155,8 @@ class Pipeline:
     def on_pose(self, person_id: str, t_s: float, xy_m: ArrayLike) -> str:
         """One validated pose sample; returns the tracker verdict (accepted, repeat, gated...)."""
         xy = np.asarray(xy_m, dtype=np.float64).reshape(2)
+        if not (math.isfinite(t_s) and np.all(np.isfinite(xy))):
+            raise ValueError(f"pose of {person_id!r} must be finite, got t={t_s}, xy={xy.tolist()}")
         p = self._person(person_id, t_s)
         self._ticks(p, t_s)
         verdict = p.tracker.update(t_s, xy)
