@@ -488,20 +488,18 @@ class Planner:
         )  # fmt: skip
         if term < 0:
             return int(status), None, int(expansions)
-        pts = []
+        chain = []
         node = int(term)
+        parent = b.n_parent
         while node >= 0:
-            if b.n_isgoal[node]:
-                pts.append(prob.goal.copy())
-            else:
-                pts.append(
-                    np.array(
-                        [prob.x_of[b.n_ix[node]], prob.y_of[b.n_iy[node]], prob.z_of[b.n_iz[node]]]
-                    )
-                )
-            node = int(b.n_parent[node])
-        pts.reverse()
-        return int(status), np.array(pts), int(expansions)
+            chain.append(node)
+            node = int(parent[node])
+        ids = np.array(chain[::-1], dtype=np.int64)
+        path = np.column_stack(
+            [prob.x_of[b.n_ix[ids]], prob.y_of[b.n_iy[ids]], prob.z_of[b.n_iz[ids]]]
+        )
+        path[b.n_isgoal[ids]] = prob.goal  # the off-lattice goal node
+        return int(status), path, int(expansions)
 
     def _search_failed_reason(self, prob: _Problem, status: int, expansions: int) -> str:
         text = _STATUS_TEXT[status] + f" ({expansions} expansions)"
