@@ -94,6 +94,15 @@ def test_orientation_transform():
     h = math.sqrt(0.5)
     q_room = yup.orientation([h, 0.0, h, 0.0])
     np.testing.assert_allclose(q_room, [h, 0.0, 0.0, h], atol=1e-12)
+    # with yaw, a body aligned with the mocap axes is turned by the yaw in the room
+    np.testing.assert_allclose(
+        RoomTransform(up_axis="y", yaw_deg=90.0).orientation([1.0, 0, 0, 0]),
+        [h, 0, 0, h],
+        atol=1e-12,
+    )
+    # a level body stays level: its z axis (room) is up whatever its heading
+    q = yup.orientation([math.cos(0.3), 0.0, math.sin(0.3), 0.0])  # 0.6 rad about Motive's up
+    np.testing.assert_allclose(quat_to_matrix(q) @ [0, 0, 1.0], [0, 0, 1.0], atol=1e-12)
     rng = np.random.default_rng(3)
     for _ in range(20):
         q = rng.normal(size=4)
@@ -143,9 +152,14 @@ def test_mocap_config_garbage(tmp_path, text, match):
         (["--natnet", "10.0.0.1"], "pip install natnet"),
         (["--motioncapture", "vicon", "10.0.0.1"], "pip install motioncapture"),
         (["--natnet", "h", "--body", "hat"], "NAME=PERSON_ID"),
+        (["--natnet", "h", "--mocap-option", "multicast"], "KEY=VALUE"),
+        (["--motioncapture", "kinect", "h"], "unknown mocap type"),
     ],
 )
-def test_cli_errors_are_one_line(capsys, argv, match):
+def test_cli_errors_are_one_line(capsys, monkeypatch, argv, match):
+    # the optional extras may be installed here: hide them, as on a machine without them
+    monkeypatch.setitem(sys.modules, "natnet", None)
+    monkeypatch.setitem(sys.modules, "motioncapture", None)
     assert wary_main(["mocap-bridge", *argv, "--connect", "tcp/127.0.0.1:1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("wary mocap-bridge: error:") and match in err[-1]
@@ -244,3 +258,49 @@ def test_bridge_generated_walk_loops_without_time_going_backwards(listener):
     xy = np.array([m.p_room_m[:2] for m in msgs])
     back_at_start = np.linalg.norm(xy - xy[0], axis=1) < 0.05
     assert np.any(back_at_start[len(msgs) // 4 :])
+
+
+# -- live mocap paths, with the real optional clients (skipped when not installed) -------------
+
+
+def _live_poses(listener, argv, n=20):
+    assert wary_main(["mocap-bridge", *argv, "--quiet", "--connect", listener.ep]) == 0
+    assert wait_until(lambda: listener.collect(n), 5.0)
+    v = PoseValidator(PAPER_ROOM)
+    out = [v.validate(p, rx, k) for k, p, rx in listener.got]
+    assert all(isinstance(o, PoseMessage) for o in out), v.counters()
+    return out
+
+
+@pytest.mark.network
+def test_motioncapture_mock_backend_through_the_bridge(listener):
+    pytest.importorskip("motioncapture", reason="optional extra 'motioncapture' not installed")
+    argv = ["--motioncapture", "mock", "localhost", "--duration", "1.0", "--body", "hat=h0"]
+    argv += ["--mocap-option", "rigid_bodies=hat(1.0,0.5,1.7,1,0,0,0);drone(0,0,0,1,0,0,0)"]
+    argv += ["--mocap-option", "rate=50", "--yaw-deg", "90", "--offset", "0.2", "0.1", "0"]
+    out = _live_poses(listener, argv)
+    assert {o.person_id for o in out} == {"h0"}  # the unmapped drone body is not published
+    # (1.0, 0.5) turned 90 deg -> (-0.5, 1.0), then + (0.2, 0.1)
+    np.testing.assert_allclose(out[-1].p_room_m, (-0.3, 1.1, 1.7), atol=1e-6)
+    h = math.sqrt(0.5)  # the mock body, aligned with the mocap's axes, is turned 90 deg in the room
+    np.testing.assert_allclose(out[-1].q_wxyz, (h, 0.0, 0.0, h), atol=1e-6)
+    assert [o.seq for o in out] == list(range(len(out)))
+
+
+@pytest.mark.network
+def test_natnet_through_the_bridge_against_a_loopback_server(listener):
+    pytest.importorskip("natnet", reason="optional extra 'natnet' not installed")
+    from tests.natnet_fake import FakeNatNet
+
+    h = math.sqrt(0.5)
+    # Motive Y-up: 1.7 m up is y; -2.0 along Motive's z is 2.0 m north; turned 90 deg about y (up)
+    server = FakeNatNet({7: ("hat", (1.0, 1.7, -2.0), (0.0, h, 0.0, h))})
+    try:
+        argv = ["--natnet", "127.0.0.1", "--duration", "1.5", "--body", "hat=h0"]
+        argv += ["--mocap-option", "multicast=0", "--mocap-option", f"command_port={server.port}"]
+        out = _live_poses(listener, argv)
+    finally:
+        server.close()
+    assert {o.person_id for o in out} == {"h0"}
+    np.testing.assert_allclose(out[-1].p_room_m, (1.0, 2.0, 1.7), atol=1e-6)
+    np.testing.assert_allclose(out[-1].q_wxyz, (h, 0.0, 0.0, h), atol=1e-6)  # yaw about room z

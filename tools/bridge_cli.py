@@ -79,6 +79,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mc.add_argument("--yaw-deg", type=float, help="rotation about the room's z (deg)")
     mc.add_argument("--offset", nargs=3, type=float, metavar=("X", "Y", "Z"), help="metres")
     mc.add_argument("--body", action="append", default=[], metavar="NAME=ID", help="body -> id")
+    mc.add_argument(
+        "--mocap-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="client option: NatNet multicast=0|1, local=IP, command_port, data_port; "
+        "motioncapture backend settings (mock: rigid_bodies=..., rate=...)",
+    )
 
     z = parser.add_argument_group("zenoh")
     z.add_argument(
@@ -305,6 +313,7 @@ def run_live(args: argparse.Namespace, pubs: _Publishers, err: TextIO) -> int:
         BodySample,
         load_mocap_config,
         parse_body_map,
+        parse_options,
         run_motioncapture,
         run_natnet,
     )
@@ -317,12 +326,18 @@ def run_live(args: argparse.Namespace, pubs: _Publishers, err: TextIO) -> int:
     if args.natnet and args.up is None and args.mocap_config is None:
         overrides["up_axis"] = "y"  # Motive streams Y-up by default
     cfg = load_mocap_config(args.mocap_config, overrides)
+    options = parse_options(args.mocap_option)
     started_s = time.monotonic()
+    lock = threading.Lock()  # NatNet calls back from two threads
     frames = [0]
     last = [0.0]
     seen: set[str] = set()
 
     def on_frame(frame: list[BodySample]) -> None:
+        with lock:
+            publish_frame(frame)
+
+    def publish_frame(frame: list[BodySample]) -> None:
         now_s = time.time()
         frames[0] += 1
         for body in frame:
@@ -354,9 +369,12 @@ def run_live(args: argparse.Namespace, pubs: _Publishers, err: TextIO) -> int:
         return stop.is_set()
 
     if args.natnet:
-        run_natnet(args.natnet, on_frame, should_stop)
+        run_natnet(args.natnet, on_frame, should_stop, options)
     else:
-        run_motioncapture(args.motioncapture[0], args.motioncapture[1], on_frame, should_stop)
+        mtype, host = args.motioncapture
+        run_motioncapture(mtype, host, on_frame, should_stop, options)
+    if not args.quiet:
+        print(f"\nmocap-bridge: {frames[0]} frames, sent {pubs.sent}", file=err)
     return pubs.sent
 
 

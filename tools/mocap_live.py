@@ -4,7 +4,7 @@ Frames.  A mocap system reports rigid bodies in its own frame.  OptiTrack Motive
 (x, y up, z), right-handed; Vicon, Qualisys and VRPN usually Z-up.  Into the room frame (ENU):
 
 1. up axis: Y-up -> Z-up by (x, y, z) -> (x, -z, y), a proper rotation (det +1) of +90 deg about
-   x; quaternions rotate the same way, q' = r q r* on the vector part (w is unchanged);
+   x; a body's orientation becomes R R_body U^T (its own axes move to z-up too);
 2. yaw: a rotation by ``yaw_deg`` about the room's z (counter-clockwise seen from above);
 3. offset: ``offset_m`` added last.
 
@@ -29,7 +29,6 @@ from __future__ import annotations
 import importlib
 import math
 import re
-import threading
 import time
 import tomllib
 from collections.abc import Callable, Mapping
@@ -43,7 +42,8 @@ from numpy.typing import ArrayLike, NDArray
 from companion.errors import InputError
 
 MOCAP_TYPES = ("vicon", "qualisys", "vrpn", "optitrack", "optitrack_closed_source", "nokov",
-               "motionanalysis")  # fmt: skip
+               "motionanalysis", "mock")  # fmt: skip
+NATNET_NAMES_WAIT_S = 1.0  # frames before the model descriptions arrive are skipped this long
 _ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 # Y-up -> Z-up: (x, y, z) -> (x, -z, y).  Rows are the new axes.
@@ -119,11 +119,13 @@ class RoomTransform:
     def orientation(self, q_wxyz: ArrayLike) -> NDArray[np.float64]:
         """A body orientation (w, x, y, z) in the mocap frame -> in the room frame.
 
-        The body's axes are re-expressed with the world's, R_room = R R_body R^T, so a body
-        aligned with the mocap axes is aligned with the room's axes afterwards.
+        Body -> room is R R_body U^T: R takes mocap vectors into the room, and U^T re-expresses
+        the body's own axes from the mocap's up convention to z-up (a level Motive body has its
+        y axis up; in the room its z axis is up).  So a level body keeps level, and a body aligned
+        with the mocap's axes is turned by ``yaw_deg`` in the room.
         """
-        r = self.rotation
-        return matrix_to_quat(r @ quat_to_matrix(q_wxyz) @ r.T)
+        up = _YUP_TO_ZUP if self.up_axis == "y" else np.eye(3)
+        return matrix_to_quat(self.rotation @ quat_to_matrix(q_wxyz) @ up.T)
 
 
 @dataclass(frozen=True)
@@ -147,6 +149,17 @@ def parse_body_map(items: list[str]) -> dict[str, str]:
         if not eq or not name or not _ID_RE.match(pid):
             raise InputError(f"--body expects NAME=PERSON_ID (id of [A-Za-z0-9_.-]), got {item!r}")
         out[name] = pid
+    return out
+
+
+def parse_options(items: list[str]) -> dict[str, str]:
+    """``["multicast=0", "local=127.0.0.1"]`` -> {"multicast": "0", "local": "127.0.0.1"}."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise InputError(f"--mocap-option expects KEY=VALUE, got {item!r}")
+        out[key.strip()] = value
     return out
 
 
@@ -208,14 +221,24 @@ def _require(module: str, extra: str) -> Any:
 
 
 def run_motioncapture(
-    mocap_type: str, host: str, on_frame: FrameCallback, should_stop: Callable[[], bool]
+    mocap_type: str,
+    host: str,
+    on_frame: FrameCallback,
+    should_stop: Callable[[], bool],
+    options: Mapping[str, str] | None = None,
 ) -> None:
-    """Read frames from libmotioncapture (``motioncapture``) until ``should_stop()``."""
+    """Read frames from libmotioncapture (``motioncapture``) until ``should_stop()``.
+
+    ``options`` are added to the backend's configuration (``hostname`` is ``host``); the
+    ``mock`` backend, for trying the bridge without a system, takes ``rigid_bodies`` such as
+    ``"hat(1.0,2.0,1.7,1,0,0,0)"`` (name(x, y, z, qw, qx, qy, qz)) and ``rate`` (Hz).
+    """
     if mocap_type not in MOCAP_TYPES:
         raise InputError(f"unknown mocap type {mocap_type!r} (known: {', '.join(MOCAP_TYPES)})")
     mc_mod = _require("motioncapture", "mocap")
+    cfg = {"hostname": host, **(options or {})}
     try:
-        mc = mc_mod.connect(mocap_type, {"hostname": host})
+        mc = mc_mod.connect(mocap_type, cfg)
     except Exception as exc:  # noqa: BLE001 - the C++ backend raises plain RuntimeErrors
         raise InputError(f"cannot connect to {mocap_type} at {host}: {exc}") from None
     while not should_stop():
@@ -229,31 +252,76 @@ def run_motioncapture(
         on_frame(frame)
 
 
-def run_natnet(host: str, on_frame: FrameCallback, should_stop: Callable[[], bool]) -> None:
-    """Read frames from an OptiTrack NatNet server (``natnet``) until ``should_stop()``.
+def run_natnet(
+    host: str,
+    on_frame: FrameCallback,
+    should_stop: Callable[[], bool],
+    options: Mapping[str, str] | None = None,
+) -> None:
+    """Read frames from an OptiTrack NatNet server (the ``natnet`` package) until ``should_stop()``.
 
-    Bodies are named by their model name when the client knows it, else by streaming id.
+    ``options``: ``multicast`` (1 = Motive's default multicast stream, 0 = unicast), ``local``
+    (this machine's address on the mocap network; default 0.0.0.0 for multicast, 127.0.0.1 for
+    unicast), ``command_port`` (1510), ``data_port`` (1511), ``multicast_address``
+    (239.255.42.99), ``timeout_s`` (5).  Bodies are named from the server's model descriptions,
+    else by streaming id (frames are held back up to 1 s for the names to arrive); a body whose
+    tracking is not valid is skipped.
     """
     natnet = _require("natnet", "mocap")
+    opts = dict(options or {})
+    known = {"multicast", "local", "command_port", "data_port", "multicast_address", "timeout_s"}
+    unknown = set(opts) - known
+    if unknown:
+        raise InputError(f"unknown NatNet options {sorted(unknown)} (known: {sorted(known)})")
     try:
-        client = natnet.Client.connect(server=host)
-    except Exception as exc:  # noqa: BLE001 - natnet raises its own exception types
-        raise InputError(f"cannot connect to NatNet server {host}: {exc}") from None
+        multicast = opts.get("multicast", "1") not in ("0", "false", "no")
+        client = natnet.NatNetClient(
+            server_ip_address=host,
+            local_ip_address=opts.get("local", "0.0.0.0" if multicast else "127.0.0.1"),
+            multicast_address=opts.get("multicast_address", "239.255.42.99"),
+            command_port=int(opts.get("command_port", "1510")),
+            data_port=int(opts.get("data_port", "1511")),
+            use_multicast=multicast,
+        )
+        timeout_s = float(opts.get("timeout_s", "5"))
+    except ValueError as exc:
+        raise InputError(f"bad NatNet option: {exc}") from None
+    names: dict[int, str] = {}
+    connected_s = [math.inf]
 
-    def callback(rigid_bodies: Any, markers: Any, timing: Any) -> None:
+    def on_descriptions(desc: Any) -> None:
+        names.update({rb.id_num: rb.name for rb in desc.rigid_bodies if rb.name})
+
+    def on_data(data_frame: Any) -> None:
+        if not names and time.monotonic() - connected_s[0] < NATNET_NAMES_WAIT_S:
+            return  # wait briefly for model names rather than publish bodies under their ids
         frame = []
-        for rb in rigid_bodies:
-            if not getattr(rb, "tracking_valid", True):
+        for rb in data_frame.rigid_bodies or ():
+            if rb.tracking_valid is False:
                 continue
-            name = getattr(rb, "name", None) or str(getattr(rb, "id_", "?"))
-            x, y, z = (float(v) for v in rb.position)
-            qx, qy, qz, qw = (float(v) for v in rb.orientation)  # NatNet order: x, y, z, w
+            x, y, z = (float(v) for v in rb.pos)
+            qx, qy, qz, qw = (float(v) for v in rb.rot)  # NatNet order: x, y, z, w
+            name = names.get(rb.id_num, str(rb.id_num))
             frame.append(BodySample(name, (x, y, z), (qw, qx, qy, qz)))
         on_frame(frame)
 
-    client.set_callback(callback)
-    # natnet's spin() blocks for ever: run it on a daemon thread and watch should_stop here
-    spinner = threading.Thread(target=client.spin, name="natnet", daemon=True)
-    spinner.start()
-    while not should_stop() and spinner.is_alive():
-        time.sleep(0.1)
+    client.on_data_description_received_event.handlers.append(on_descriptions)
+    client.on_data_frame_received_event.handlers.append(on_data)
+    try:
+        client.connect(timeout=timeout_s)
+    except (TimeoutError, OSError, natnet.NatNetError) as exc:
+        raise InputError(
+            f"no NatNet server answered at {host} within {timeout_s:g} s ({exc or 'timeout'})"
+        ) from None
+    connected_s[0] = time.monotonic()
+    try:
+        client.request_modeldef()
+        client.run_async()
+        last_request_s = time.monotonic()
+        while not should_stop():
+            time.sleep(0.05)
+            if not names and time.monotonic() - last_request_s > 1.0:
+                client.request_modeldef()  # UDP: ask again until names arrive
+                last_request_s = time.monotonic()
+    finally:
+        client.shutdown()
