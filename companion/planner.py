@@ -881,7 +881,9 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
     for occ in cases.values():
         planner.plan(occ, start, goal, 0.0)
 
-    full, full_cpu, fc_ms, search_ms, standing_fc = _bench_with_predictor(planner, repeats)
+    full, full_cpu, fc_ms, search_ms, standing_fc, standing_fc_cpu = _bench_with_predictor(
+        planner, repeats
+    )
     typical: list[float] = []
     typical_cpu: list[float] = []
     expansions: list[int] = []
@@ -928,6 +930,7 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
         "replan_worst_max_ms": worst_max,
         "standing_forecast_ms": standing_fc,
         "replan_cpu_ms": statistics.median(full_cpu),
+        "replan_worst_cpu_ms": max(worst_cpu.values()) + standing_fc_cpu,
         "replan_worst_search_cpu_ms": max(worst_cpu.values()),
         **{f"worst_{k}_ms": v for k, v in worst.items()},
         "synthetic_search_ms": statistics.median(typical),
@@ -944,7 +947,7 @@ def bench_planner(repeats: int = 5) -> dict[str, float | int | str]:
 
 def _bench_with_predictor(
     planner: Planner, repeats: int
-) -> tuple[list[float], list[float], list[float], list[float], float]:
+) -> tuple[list[float], list[float], list[float], list[float], float, float]:
     """Closed loop with the real predictor; returns per-replan totals (wall, CPU), forecast and
     search times, and the median forecast time for a person standing on the robot's goal."""
     from companion.predictor import Predictor
@@ -985,8 +988,17 @@ def _bench_with_predictor(
     for i in range(20):
         pred.observe(0.1 * i, goal[:2])
     standing = []
+    standing_cpu = []
     for _ in range(repeats + 1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pred.forecast(2.0, goal[:2])
         standing.append((time.perf_counter() - t0) * 1e3)
-    return full, full_cpu, fc_ms, search_ms, statistics.median(standing[1:])
+        standing_cpu.append((time.thread_time() - c0) * 1e3)
+    return (
+        full,
+        full_cpu,
+        fc_ms,
+        search_ms,
+        statistics.median(standing[1:]),
+        statistics.median(standing_cpu[1:]),
+    )
