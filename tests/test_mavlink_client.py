@@ -487,3 +487,17 @@ def test_vehicle_failsafe_stops_streaming_on_loss_and_resumes_in_hold():
     finally:
         peer.close()
         vehicle.close()
+
+
+@pytest.mark.network
+def test_a_failing_event_handler_does_not_stop_our_heartbeat(rig):
+    def boom(event, info):
+        raise RuntimeError("handler bug")
+
+    rig.hb._on_event = boom
+    rig.hb.wait_autopilot(5.0)
+    rig.peer.beating = False  # LOST: the handler raises on the heartbeat thread
+    assert wait_until(lambda: rig.hb.handler_errors >= 1 and not rig.hb.alive, 5.0)
+    n = len(rig.peer.heartbeats_in)
+    assert wait_until(lambda: len(rig.peer.heartbeats_in) >= n + 3, 5.0)  # still beating
+    assert isinstance(rig.hb.last_error, RuntimeError)

@@ -147,6 +147,8 @@ class Heartbeat:
         self.info: AutopilotInfo | None = None
         self.system_status = system_status
         self.sent = 0
+        self.handler_errors = 0
+        self.last_error: BaseException | None = None
         self._first = threading.Event()
         self._stop = threading.Event()
         link.subscribe("HEARTBEAT", self._on_heartbeat)
@@ -176,8 +178,17 @@ class Heartbeat:
         self._link.target_system = info.system_id
         self._link.target_component = info.component_id
         self._first.set()
-        if event is not None and self._on_event is not None:
+        if event is not None:
+            self._notify(event, info)
+
+    def _notify(self, event: LinkEvent, info: AutopilotInfo | None) -> None:
+        if self._on_event is None:
+            return
+        try:
             self._on_event(event, info)
+        except Exception as exc:  # noqa: BLE001 - a bad handler must not stop our heartbeat
+            self.handler_errors += 1
+            self.last_error = exc
 
     def _send(self) -> None:
         self._link.send(
@@ -202,8 +213,8 @@ class Heartbeat:
             with self._lock:
                 event = self.watch.check(now_s)
                 info = self.info
-            if event is not None and self._on_event is not None:
-                self._on_event(event, info)
+            if event is not None:
+                self._notify(event, info)
             self._stop.wait(min(0.1, max(0.0, next_s - time.monotonic())))
 
     def close(self) -> None:

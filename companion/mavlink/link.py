@@ -78,6 +78,7 @@ class Link:
         self.received = 0
         self.reopened = 0
         self.callback_errors = 0
+        self.parse_errors = 0
         self.last_error: BaseException | None = None
         self.t0_monotonic_s = time.monotonic()
         self._thread = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
@@ -146,6 +147,10 @@ class Link:
                 if self._stop.wait(self.settings.reopen_delay_s):
                     break
                 self._reopen()
+                continue
+            except Exception as exc:  # noqa: BLE001 - a parser bug on odd bytes must not deafen us
+                self.parse_errors += 1
+                self.last_error = exc
                 continue
             if msg is None:
                 continue

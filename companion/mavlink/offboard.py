@@ -142,6 +142,7 @@ class SetpointStreamer:
         self.gaps = GapStats()
         self.sent = 0
         self.source_errors = 0
+        self.send_errors = 0
         self.last_error: BaseException | None = None
         self.first_sent_s: float | None = None
         self._thread = threading.Thread(target=self._loop, name="setpoint-streamer", daemon=True)
@@ -175,7 +176,12 @@ class SetpointStreamer:
             self.last_error = exc
         if self._last is None:
             return
-        send_setpoint(self._link, self._last)
+        try:
+            send_setpoint(self._link, self._last)
+        except Exception as exc:  # noqa: BLE001 - e.g. the link reopening: try again next tick
+            self.send_errors += 1
+            self.last_error = exc
+            return
         now_s = time.monotonic()
         if self._last_send_s is not None:
             self.gaps.add(now_s - self._last_send_s)
