@@ -50,6 +50,7 @@ class AutopilotPeer:
         self.commands: list[Received] = []
         self.silent_commands: set[int] = set()
         self.beating = True
+        self.lands = True  # False: LAND is accepted but the vehicle never reports landing
         self._stream_start_s: float | None = None
         self._land_at_s: float | None = None
         self._stop = threading.Event()
@@ -95,7 +96,7 @@ class AutopilotPeer:
             self.custom_mode = mode
             if land:
                 self.landed = m.MAV_LANDED_STATE_LANDING
-                self._land_at_s = now + 0.3
+                self._land_at_s = now + 0.3 if self.lands else None
             self._ack(msg, m.MAV_RESULT_ACCEPTED)
         elif msg.command == m.MAV_CMD_NAV_TAKEOFF:
             self._ack(msg, m.MAV_RESULT_ACCEPTED)

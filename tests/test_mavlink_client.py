@@ -17,6 +17,7 @@ import pytest
 
 from companion.mavlink.action import (
     Action,
+    CommandError,
     CommandRejected,
     CommandTimeout,
     FlightMode,
@@ -501,3 +502,25 @@ def test_a_failing_event_handler_does_not_stop_our_heartbeat(rig):
     n = len(rig.peer.heartbeats_in)
     assert wait_until(lambda: len(rig.peer.heartbeats_in) >= n + 3, 5.0)  # still beating
     assert isinstance(rig.hb.last_error, RuntimeError)
+
+
+@pytest.mark.network
+def test_offboard_flight_never_disarms_a_vehicle_that_has_not_landed(rig):
+    info = rig.hb.wait_autopilot(5.0)
+    tel = Telemetry(rig.link)
+    put, get = latest_setpoint_cell()
+    put(([0.0, 0.0, 1.0], [0.0, 0.0, 0.0]))
+    st = SetpointStreamer(rig.link, get)
+    rig.extra += [st, tel]
+    rig.peer.lands = False
+    with pytest.raises(CommandError, match="did not report landing"):
+        with offboard_flight(Action(rig.link, info.kind), st.streaming_for_s,
+                             lambda: tel.wait_landed(0.5), 0.6):  # fmt: skip
+            assert tel.wait_armed(True, 3.0)
+    disarms = [
+        r.msg
+        for r in rig.peer.commands
+        if r.msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM and r.msg.param1 == 0.0
+    ]
+    assert disarms == [] and rig.peer.armed
+    assert tel.state().mode is FlightMode.LAND

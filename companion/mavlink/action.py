@@ -202,8 +202,11 @@ def offboard_flight(
 
     On entry: waits until setpoints have streamed for ``min_stream_s`` (PX4 rejects offboard
     otherwise), switches to offboard (GUIDED), arms.  On exit, normal or by exception (Ctrl-C
-    included): lands, waits for ``wait_landed()`` if given (e.g. telemetry's ``wait_landed``),
-    then disarms (PX4 also disarms by itself after landing; a refused disarm is ignored).
+    included): lands, then, only once ``wait_landed()`` has returned true, disarms (a refused
+    disarm is ignored: PX4 disarms by itself after landing).  It never disarms a vehicle that has
+    not reported landing: without ``wait_landed``, or when it times out, disarming is left to the
+    autopilot, and a timeout is raised as CommandError (unless another exception is already on its
+    way out).  If the land command itself fails, that error propagates and nothing is disarmed.
     """
     deadline = time.monotonic() + stream_timeout_s
     while streaming_for_s() < min_stream_s:
@@ -212,13 +215,19 @@ def offboard_flight(
         time.sleep(0.02)
     action.start_offboard()
     action.arm()
+    leaving_normally = False
     try:
         yield action
+        leaving_normally = True
     finally:
         action.land()
         if wait_landed is not None:
-            wait_landed()
-        try:
-            action.disarm()
-        except CommandError:
-            pass
+            if wait_landed():
+                try:
+                    action.disarm()
+                except CommandError:
+                    pass
+            elif leaving_normally:
+                raise CommandError(
+                    "the vehicle did not report landing; left armed to the autopilot"
+                )
