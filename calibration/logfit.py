@@ -1,0 +1,231 @@
+"""Empirical tracking-error box from a flight log: an ESTIMATE for autopilots that do not run our
+controller (PX4's own position controller, say).  It is not a guarantee: a log shows only the
+disturbances that happened, not the worst ones that could.
+
+Inputs:
+
+* our CSV log: a header with columns ``t,ref_x,ref_y,ref_z,x,y,z`` (seconds; metres, room frame
+  ENU); other columns are ignored;
+* a PX4 ULog (``.ulg``, read with pyulog): measured ``vehicle_local_position.{x,y,z}`` against the
+  setpoint ``trajectory_setpoint.position[0..2]`` (newer PX4) or
+  ``vehicle_local_position_setpoint.{x,y,z}``, both in PX4's local NED frame, the setpoint held
+  (zero-order) to each position sample's time.  The box is reported in the log's own axes
+  (north, east, down); calibration is a leaf library and does no frame conversion.
+
+The estimate per axis is ``(1 + margin) * max |p - p_ref|`` over the samples (margin 0.25 by
+default), with the 99th percentile and the sample count beside it so a reader can judge.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.errors import CalibrationError
+
+CSV_COLUMNS = ("t", "ref_x", "ref_y", "ref_z", "x", "y", "z")
+DEFAULT_MARGIN = 0.25
+MIN_SAMPLES = 10
+NOT_A_GUARANTEE = (
+    "ESTIMATE, NOT A GUARANTEE: this box covers only the errors this flight showed; "
+    "worse disturbances or manoeuvres can exceed it"
+)
+
+
+@dataclass(frozen=True)
+class LogEstimate:
+    source: str
+    frame: str
+    axes: tuple[str, str, str]
+    samples: int
+    duration_s: float
+    max_abs_m: NDArray[np.float64]
+    p99_abs_m: NDArray[np.float64]
+    margin: float
+
+    @property
+    def estimate_m(self) -> NDArray[np.float64]:
+        return (1.0 + self.margin) * self.max_abs_m
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": "empirical estimate",
+            "guarantee": False,
+            "note": NOT_A_GUARANTEE,
+            "source": self.source,
+            "frame": self.frame,
+            "axes": list(self.axes),
+            "samples": self.samples,
+            "duration_s": self.duration_s,
+            "max_abs_error_m": [float(x) for x in self.max_abs_m],
+            "p99_abs_error_m": [float(x) for x in self.p99_abs_m],
+            "margin": self.margin,
+            "estimate_m": [float(x) for x in self.estimate_m],
+        }
+
+
+def estimate_from_errors(
+    t_s: NDArray[np.float64],
+    err_m: NDArray[np.float64],
+    *,
+    source: str,
+    frame: str,
+    axes: tuple[str, str, str],
+    margin: float = DEFAULT_MARGIN,
+) -> LogEstimate:
+    """The estimate from aligned error samples (n, 3); rejects too few or non-finite samples."""
+    if not 0.0 <= margin <= 10.0:
+        raise CalibrationError(f"margin {margin}: must be in [0, 10]")
+    err = np.asarray(err_m, dtype=float)
+    t = np.asarray(t_s, dtype=float)
+    if err.ndim != 2 or err.shape[1] != 3 or t.shape != (err.shape[0],):
+        raise CalibrationError(f"{source}: expected n x 3 errors with n times")
+    ok = np.all(np.isfinite(err), axis=1) & np.isfinite(t)
+    err, t = err[ok], t[ok]
+    if err.shape[0] < MIN_SAMPLES:
+        raise CalibrationError(
+            f"{source}: only {err.shape[0]} usable samples (need >= {MIN_SAMPLES} with finite "
+            "setpoint and position)"
+        )
+    if np.any(np.diff(t) < 0):
+        raise CalibrationError(f"{source}: time goes backwards")
+    mag = np.abs(err)
+    return LogEstimate(
+        source=source,
+        frame=frame,
+        axes=axes,
+        samples=int(err.shape[0]),
+        duration_s=float(t[-1] - t[0]),
+        max_abs_m=mag.max(axis=0),
+        p99_abs_m=np.percentile(mag, 99.0, axis=0),
+        margin=margin,
+    )
+
+
+def read_csv_log(path: Path, margin: float = DEFAULT_MARGIN) -> LogEstimate:
+    """Our CSV log (columns t,ref_x,ref_y,ref_z,x,y,z; room frame ENU)."""
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            header = reader.fieldnames or []
+            missing = [c for c in CSV_COLUMNS if c not in header]
+            if missing:
+                raise CalibrationError(
+                    f"{path}: CSV log lacks column(s) {missing}; expected {','.join(CSV_COLUMNS)}"
+                )
+            rows = []
+            for line_no, row in enumerate(reader, start=2):
+                try:
+                    rows.append([float(row[c]) for c in CSV_COLUMNS])
+                except (TypeError, ValueError):
+                    raise CalibrationError(
+                        f"{path}:{line_no}: not a number in {[row.get(c) for c in CSV_COLUMNS]}"
+                    ) from None
+    except UnicodeDecodeError:
+        raise CalibrationError(f"{path}: not a UTF-8 CSV file") from None
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read ({exc.strerror})") from None
+    if not rows:
+        raise CalibrationError(f"{path}: CSV log has no data rows")
+    a = np.array(rows)
+    return estimate_from_errors(
+        a[:, 0],
+        a[:, 4:7] - a[:, 1:4],
+        source=str(path),
+        frame="room ENU",
+        axes=("x", "y", "z"),
+        margin=margin,
+    )
+
+
+def read_ulog(path: Path, margin: float = DEFAULT_MARGIN) -> LogEstimate:
+    """A PX4 ULog: local position against the position setpoint, NED (see module docstring)."""
+    from pyulog import ULog  # type: ignore[import-untyped]
+
+    topics = ["vehicle_local_position", "trajectory_setpoint", "vehicle_local_position_setpoint"]
+    try:
+        ulog = ULog(str(path), topics)
+    except Exception as exc:  # pyulog raises several types for a bad file
+        raise CalibrationError(f"{path}: not a readable PX4 ULog ({exc})") from None
+    data = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
+    pos = data.get("vehicle_local_position")
+    if pos is None or not all(k in pos for k in ("timestamp", "x", "y", "z")):
+        raise CalibrationError(f"{path}: ULog has no vehicle_local_position x, y, z")
+    sp = data.get("trajectory_setpoint")
+    if sp is not None and all(f"position[{i}]" in sp for i in range(3)):
+        sp_t = np.asarray(sp["timestamp"], dtype=float)
+        sp_xyz = np.stack([np.asarray(sp[f"position[{i}]"], dtype=float) for i in range(3)], 1)
+        sp_name = "trajectory_setpoint.position"
+    else:
+        sp = data.get("vehicle_local_position_setpoint")
+        if sp is None or not all(k in sp for k in ("x", "y", "z")):
+            raise CalibrationError(
+                f"{path}: ULog has neither trajectory_setpoint.position nor "
+                "vehicle_local_position_setpoint x, y, z"
+            )
+        sp_t = np.asarray(sp["timestamp"], dtype=float)
+        sp_xyz = np.stack([np.asarray(sp[k], dtype=float) for k in ("x", "y", "z")], 1)
+        sp_name = "vehicle_local_position_setpoint"
+    p_t = np.asarray(pos["timestamp"], dtype=float)
+    p_xyz = np.stack([np.asarray(pos[k], dtype=float) for k in ("x", "y", "z")], 1)
+    if sp_t.size == 0 or p_t.size == 0:
+        raise CalibrationError(f"{path}: ULog has no position or setpoint samples")
+    order = np.argsort(sp_t, kind="stable")
+    sp_t, sp_xyz = sp_t[order], sp_xyz[order]
+    idx = np.searchsorted(sp_t, p_t, side="right") - 1  # latest setpoint at or before each sample
+    use = idx >= 0
+    err = p_xyz[use] - sp_xyz[idx[use]]
+    est = estimate_from_errors(
+        p_t[use] * 1e-6,
+        err,
+        source=f"{path} ({sp_name})",
+        frame="PX4 local NED",
+        axes=("north", "east", "down"),
+        margin=margin,
+    )
+    return est
+
+
+def read_log(path: str | Path, margin: float = DEFAULT_MARGIN) -> LogEstimate:
+    """Dispatch on content: a ULog starts with the bytes 'ULog'; anything else is read as CSV."""
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError(f"{p}: no such log file")
+    try:
+        with p.open("rb") as fh:
+            magic = fh.read(4)
+    except OSError as exc:
+        raise CalibrationError(f"{p}: cannot read ({exc.strerror})") from None
+    if magic == b"ULog":
+        return read_ulog(p, margin)
+    return read_csv_log(p, margin)
+
+
+def run_from_log(args: argparse.Namespace) -> int:
+    margin = getattr(args, "margin", None)
+    est = read_log(args.from_log, DEFAULT_MARGIN if margin is None else margin)
+    print(NOT_A_GUARANTEE)
+    print(f"log {est.source}: {est.samples} samples over {est.duration_s:.1f} s, frame {est.frame}")
+    print("axis        max |err| m   p99 |err| m   estimate m (max x (1 + margin))")
+    for i, axis in enumerate(est.axes):
+        print(
+            f"  {axis:<8}  {est.max_abs_m[i]:.4f}        {est.p99_abs_m[i]:.4f}        "
+            f"{est.estimate_m[i]:.4f}"
+        )
+    print(f"margin {est.margin:.0%}; half-widths: |p - p_ref| <= estimate per axis")
+    if getattr(args, "json", None):
+        try:
+            Path(args.json).write_text(json.dumps(est.to_dict(), indent=2) + "\n", "utf-8")
+        except OSError as exc:
+            raise CalibrationError(f"{args.json}: cannot write JSON ({exc.strerror})") from None
+    if not math.isfinite(float(est.estimate_m.max())):
+        raise CalibrationError("non-finite estimate")
+    return 0
