@@ -27,7 +27,7 @@ from companion.mavlink.action import (
     set_mode_params,
 )
 from companion.mavlink.heartbeat import AutopilotKind, Heartbeat, HeartbeatWatch, LinkEvent
-from companion.mavlink.link import Link, LinkSettings, mavlink2
+from companion.mavlink.link import Link, LinkSettings, load_sign_key, mavlink2
 from companion.mavlink.offboard import (
     TYPE_MASK_POS_VEL,
     TYPE_MASK_POS_VEL_YAW,
@@ -365,10 +365,12 @@ def test_companion_udpout_to_listening_autopilot():
 class SitlProcess:
     """`wary sitl` as a separate process sending to our listening link."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, *extra: str) -> None:
         env = dict(os.environ, PYTHONPATH=str(REPO))
         cmd = [sys.executable, "-m", "tools.cli", "sitl", "--mavlink", f"udpout:127.0.0.1:{port}"]
-        self.proc = subprocess.Popen([*cmd, "--quiet"], env=env, stdout=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [*cmd, "--quiet", *extra], env=env, stdout=subprocess.PIPE, text=True
+        )
 
     def stop(self) -> str:
         """SIGINT (a clean stop); returns what it printed (its counters line)."""
@@ -524,3 +526,64 @@ def test_offboard_flight_never_disarms_a_vehicle_that_has_not_landed(rig):
     ]
     assert disarms == [] and rig.peer.armed
     assert tel.state().mode is FlightMode.LAND
+
+
+def test_sign_key_files(tmp_path):
+    good = tmp_path / "k"
+    good.write_text("  " + "ab" * 32 + "\n")
+    assert load_sign_key(good) == bytes([0xAB]) * 32
+    for text, what in (("ab" * 31, "64 hex"), ("zz" * 32, "64 hex")):
+        (tmp_path / "bad").write_text(text)
+        with pytest.raises(ValueError, match=what):
+            load_sign_key(tmp_path / "bad")
+    with pytest.raises(ValueError, match="cannot read"):
+        load_sign_key(tmp_path / "missing")
+    with pytest.raises(ValueError, match="32 bytes"):
+        LinkSettings(sign_key=b"short")
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_signed_link_commands_a_signing_sitl_and_unsigned_or_wrong_keys_cannot(tmp_path):
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(os.urandom(32).hex())
+    key = load_sign_key(key_file)
+    port = free_port(socket.SOCK_DGRAM)
+    sitl = SitlProcess(port, "--sign-key", str(key_file))
+    links = []
+    try:
+        # unsigned: hears the autopilot, but its commands are dropped without an answer
+        plain = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
+        links.append(plain)
+        hb = Heartbeat(plain)
+        links.append(hb)
+        info = hb.wait_autopilot(20.0)
+        with pytest.raises(CommandTimeout):
+            Action(plain, info.kind, ack_timeout_s=0.3, retries=2).hold()
+        hb.close()
+        plain.close()
+        links.clear()
+        # signed with the right key: commands are acknowledged
+        signed = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}", sign_key=key))
+        hb = Heartbeat(signed)
+        links += [hb, signed]
+        info = hb.wait_autopilot(10.0)
+        Action(signed, info.kind).hold()
+        assert signed.bad_data == 0
+        hb.close()
+        signed.close()
+        links.clear()
+        # a wrong key: the autopilot's signed messages are refused, so no autopilot is seen
+        wrong = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}", sign_key=os.urandom(32)))
+        hb = Heartbeat(wrong)
+        links += [hb, wrong]
+        with pytest.raises(TimeoutError):
+            hb.wait_autopilot(1.5)
+        assert wrong.bad_data > 0
+    finally:
+        for x in links:
+            x.close()
+        out = sitl.stop()
+    counters = json.loads(out.split("counters", 1)[1].strip().splitlines()[0])
+    # the SITL refused exactly the unsigned link's two COMMAND_LONG tries
+    assert counters["signing_refused_by_type"] == {"COMMAND_LONG": 2}, counters

@@ -8,6 +8,9 @@ URLs are pymavlink's: ``udpin:127.0.0.1:14540`` listens (replies go to whoever s
 
 A socket error on receive closes and reopens the connection (after ``reopen_delay_s``), so a dead
 link is retried for ever rather than ending the daemon.
+
+Signing (MAVLink 2): with ``sign_key`` every message we send is signed, and only messages carrying a
+valid signature with that key are accepted (pymavlink's signing; the rest count as ``bad_data``).
 """
 
 from __future__ import annotations
@@ -16,7 +19,8 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect
@@ -42,8 +46,11 @@ class LinkSettings:
     source_component: int = COMPANION_COMPONENT_ID
     recv_timeout_s: float = 0.05
     reopen_delay_s: float = 0.5
+    sign_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing secret
 
     def __post_init__(self) -> None:
+        if self.sign_key is not None and len(self.sign_key) != 32:
+            raise InputError(f"MAVLink signing key must be 32 bytes, got {len(self.sign_key)}")
         if not self.url.startswith(URL_PREFIXES):
             raise InputError(
                 f"MAVLink URL must start with one of {URL_PREFIXES}, got {self.url!r} "
@@ -55,6 +62,18 @@ class LinkSettings:
             raise InputError(f"MAVLink URL needs host:port, got {self.url!r}")
         if not (0 < self.source_system < 256 and 0 <= self.source_component < 256):
             raise InputError("MAVLink system id must be 1-255 and component id 0-255")
+
+
+def load_sign_key(path: str | Path) -> bytes:
+    """A MAVLink 2 signing secret from a file of 64 hex characters (whitespace around allowed)."""
+    p = Path(path)
+    try:
+        text = p.read_text().strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"signing key {p}: cannot read it ({exc})") from None
+    if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
+        raise InputError(f"signing key {p}: expected 64 hex characters (a 32-byte secret)")
+    return bytes.fromhex(text)
 
 
 class Link:
@@ -79,6 +98,7 @@ class Link:
         self.reopened = 0
         self.callback_errors = 0
         self.parse_errors = 0
+        self.bad_data = 0
         self.last_error: BaseException | None = None
         self.t0_monotonic_s = time.monotonic()
         self._thread = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
@@ -92,6 +112,9 @@ class Link:
             )
         except OSError as exc:
             raise InputError(f"cannot open MAVLink {s.url}: {exc}") from None
+        if s.sign_key is not None:
+            # sign all we send; accept only correctly signed messages (no unsigned callback)
+            conn.setup_signing(s.sign_key, sign_outgoing=True, allow_unsigned_callback=None)
         return conn
 
     # -- subscriptions ------------------------------------------------------------------------
@@ -155,7 +178,8 @@ class Link:
             if msg is None:
                 continue
             msg_type = msg.get_type()
-            if msg_type == "BAD_DATA":
+            if msg_type == "BAD_DATA":  # garbage, or unsigned/badly signed when signing is on
+                self.bad_data += 1
                 continue
             self.received += 1
             with self._subs_lock:
