@@ -89,12 +89,11 @@ class TrackingCertificate:
         [thrust_min - g, thrust_max - g].  Call it once per control period and hold the result.
         """
         cx, cy, cz = self.controllers
+        r = np.asarray(rel_pos_m, dtype=float).tolist()
+        v = np.asarray(vel_mps, dtype=float).tolist()
+        u = np.asarray(ref_vel_mps, dtype=float).tolist()
         return np.array(
-            (
-                cx.accel(float(rel_pos_m[0]), float(vel_mps[0]), float(ref_vel_mps[0])),
-                cy.accel(float(rel_pos_m[1]), float(vel_mps[1]), float(ref_vel_mps[1])),
-                cz.accel(float(rel_pos_m[2]), float(vel_mps[2]), float(ref_vel_mps[2])),
-            )
+            (cx.accel(r[0], v[0], u[0]), cy.accel(r[1], v[1], u[1]), cz.accel(r[2], v[2], u[2]))
         )
 
     def manifest(self) -> dict[str, Any]:

@@ -26,9 +26,9 @@ from calibration.vehicle import AxisSystem, VehicleParams
 #: Relative margin added to the bisected sampled-data bound (the feasibility check is on samples).
 SAMPLED_MARGIN = 1e-4
 DEFAULT_CONTROL_PERIOD_S = 0.01
-DEFAULT_RESOLUTION = 201
+DEFAULT_RESOLUTION = 101
 
-Progress = Callable[[str, float], None]  # (stage description, fraction done of this stage)
+Progress = Callable[[str, float], None]  # (stage description, overall fraction done)
 
 
 def compute_certificate(
@@ -53,7 +53,7 @@ def compute_certificate(
     residual = 0.0
     tables: dict[str, np.ndarray] = {}
     info: dict[str, object] = {"barrier_iterations": {}, "grid": {}}
-    for name, sys in distinct.items():
+    for index, (name, sys) in enumerate(distinct.items()):
         res = exact_bound(sys)
         exact[name] = res.bound_m
         info["barrier_iterations"][name] = res.iterations  # type: ignore[index]
@@ -70,9 +70,9 @@ def compute_certificate(
         if resolution:
             from calibration.hji import solve_axis
 
-            def stage(frac: float, _n: str = name) -> None:
+            def stage(frac: float, _n: str = name, _i: int = index) -> None:
                 if progress is not None:
-                    progress(f"grid HJI {_n}", frac)
+                    progress(f"grid HJI {_n}", (_i + frac) / len(distinct))
 
             sol = solve_axis(sys, resolution, progress=stage)
             grid[name] = sol.bound_m

@@ -27,6 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--control-rate-hz", type=float, default=100.0, help="rate the controller runs at"
     )
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=None,
+        help="with --from-log: relative margin on the largest observed error (default 0.25)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,7 +64,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     def progress(stage: str, frac: float) -> None:
         if bar is not None:
             bar.set_description(stage)
-            bar.n = round(100 * frac)
+            bar.n = max(bar.n, round(100 * frac))
             bar.refresh()
 
     t0 = time.perf_counter()

@@ -34,7 +34,7 @@ invariant under this controller with the hold: |r| <= L for ever, for any planne
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -79,14 +79,20 @@ class AxisController:
     dt_s: float  # control period (zero-order hold) the filter is exact for
     kp_per_s2: float = 4.0
     kd_per_s: float = 4.0
+    # derived constants (cached: accel() runs at the control rate)
+    alpha_pos_mps2: float = field(init=False, repr=False, compare=False)
+    alpha_neg_mps2: float = field(init=False, repr=False, compare=False)
 
-    @property
-    def alpha_pos_mps2(self) -> float:
-        return self.accel_pos_max_mps2 - self.da_max_mps2
-
-    @property
-    def alpha_neg_mps2(self) -> float:
-        return self.accel_neg_max_mps2 - self.da_max_mps2
+    def __post_init__(self) -> None:
+        for name in ("w_max_mps", "da_max_mps2", "box_m", "dt_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0.0):
+                raise ValueError(f"AxisController {name} = {getattr(self, name)}: must be >= 0")
+        if not (self.box_m > 0.0 and self.dt_s > 0.0):
+            raise ValueError("AxisController box_m and dt_s must be positive")
+        if not min(self.accel_pos_max_mps2, self.accel_neg_max_mps2) > self.da_max_mps2:
+            raise ValueError("AxisController: control authority must exceed the disturbance")
+        object.__setattr__(self, "alpha_pos_mps2", self.accel_pos_max_mps2 - self.da_max_mps2)
+        object.__setattr__(self, "alpha_neg_mps2", self.accel_neg_max_mps2 - self.da_max_mps2)
 
     def bounds(self, r_m: float, v_mps: float) -> tuple[float, float]:
         """[a_lo, a_hi]: the accelerations that keep the state in S_L over the next hold."""
