@@ -1,0 +1,107 @@
+"""``wary companion --config FILE``: the companion daemon (see docs/daemon.md).
+
+Example (a SITL sending to 14540, a bridge connecting to 7447)::
+
+    wary sitl --mavlink udpout:127.0.0.1:14540 &
+    wary companion --config demo
+    wary mocap-bridge --generate straight --connect tcp/127.0.0.1:7447
+
+Ctrl-C (or SIGTERM) lands the vehicle, then exits; a second one exits without waiting for the
+landing.  One status line per phase change; at the end a ``summary {json}`` line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+from typing import Any
+
+from companion.config import CONFIG_DIR, load_config
+from companion.errors import InputError
+from companion.zenoh_io import ZenohSettings
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    shipped = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
+    parser.add_argument(
+        "--config", required=True, metavar="FILE", help=f"daemon TOML (or a shipped one: {shipped})"
+    )
+    parser.add_argument("--mavlink", metavar="URL", help="override [mavlink] url")
+    parser.add_argument(
+        "--listen", action="append", default=[], metavar="EP", help="override [zenoh] listen"
+    )
+    parser.add_argument(
+        "--connect", action="append", default=[], metavar="EP", help="override [zenoh] connect"
+    )
+    parser.add_argument("--log", metavar="FILE", help="override [log] path ('' for none)")
+    parser.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=8765,
+        type=int,
+        metavar="PORT",
+        help="serve the live view over the Foxglove WebSocket protocol (default port 8765)",
+    )
+    parser.add_argument("--drone-id", metavar="ID", help="override drone_id")
+    parser.add_argument(
+        "--wait-for-person", type=float, metavar="S", help="override [flight] wait_for_person_s"
+    )
+
+
+def build_config(args: argparse.Namespace) -> Any:
+    cfg = load_config(args.config)
+    over: dict[str, Any] = {}
+    if args.mavlink:
+        from companion.mavlink.link import LinkSettings
+
+        LinkSettings(url=args.mavlink)
+        over["mavlink"] = dataclasses.replace(cfg.mavlink, url=args.mavlink)
+    if args.listen or args.connect:
+        over["zenoh"] = ZenohSettings(
+            mode=cfg.zenoh.mode,
+            listen=tuple(args.listen) or cfg.zenoh.listen,
+            connect=tuple(args.connect) or cfg.zenoh.connect,
+            multicast_scouting=cfg.zenoh.multicast_scouting,
+            json5=cfg.zenoh.json5,
+            config_file=cfg.zenoh.config_file,
+        )
+    if args.log is not None:
+        over["log_path"] = args.log or None
+    if args.foxglove is not None:
+        if not 0 <= args.foxglove < 65536:
+            raise InputError(f"--foxglove port must be 0-65535, got {args.foxglove}")
+        over["foxglove_port"] = args.foxglove
+    if args.drone_id is not None:
+        from companion.messages import _check_id
+
+        _check_id(args.drone_id, "--drone-id")
+        over["drone_id"] = args.drone_id
+    if args.wait_for_person is not None:
+        if not args.wait_for_person >= 0:
+            raise InputError(f"--wait-for-person must be >= 0 s, got {args.wait_for_person}")
+        over["flight"] = dataclasses.replace(cfg.flight, wait_for_person_s=args.wait_for_person)
+    return dataclasses.replace(cfg, **over)
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.daemon import Daemon
+
+    cfg = build_config(args)
+    # a thread that wakes for its setpoint tick should get the GIL within ~1 ms, not 5 ms
+    sys.setswitchinterval(0.001)
+    daemon = Daemon(cfg)
+
+    def on_signal(signum: int, frame: Any) -> None:
+        if daemon.stop_event.is_set():
+            daemon.abort_event.set()
+        daemon.stop_event.set()
+
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    try:
+        return daemon.run()
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)

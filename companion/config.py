@@ -1,0 +1,312 @@
+"""The companion daemon's configuration: one TOML file (see docs/daemon.md).
+
+::
+
+    drone_id = "d0"
+    scenario = "demo-crossing"      # a built-in name or a path; OR inline [room] [human] [robot]
+                                    # [safety] tables exactly as in a scenario file
+
+    [zenoh]                         # companion.zenoh_io.ZenohSettings.from_mapping, passed through
+    listen = ["tcp/127.0.0.1:7447"]
+    # mode, connect, multicast_scouting, config_file, tls = {...}, access_control = {...}, json5
+
+    [mavlink]
+    url = "udpin:127.0.0.1:14540"   # pymavlink URL
+    setpoint_rate_hz = 50.0
+    heartbeat_timeout_s = 1.5
+    autopilot_timeout_s = 60.0      # wait this long for the first autopilot heartbeat
+    telemetry_rate_hz = 50.0        # LOCAL_POSITION_NED rate asked of the autopilot
+
+    [flight]
+    arm = true                      # arm (after >= 1 s of setpoints and offboard/GUIDED)
+    takeoff = true                  # climb to takeoff_alt_m in offboard before the mission
+    takeoff_alt_m = 1.5             # default: the robot start's z
+    land = true                     # land when the goal is reached (and on Ctrl-C/SIGTERM)
+    goal = [x, y, z]                # default: the scenario's robot goal; a Zenoh goal replaces it
+    start_on = "first_pose"         # or "ready": when to start flying to the goal
+    wait_for_person_s = 30.0        # start_on = first_pose: start anyway after this long
+    hold_at_goal_s = 1.0            # hover at the goal this long before landing
+    exit_after_land = true
+
+    [failsafe]
+    person_lost_after_s = 1.0       # no accepted pose this long -> the person may be anywhere
+    lost_speed_mps = 1.5            # ... within this speed times the time unseen
+    resume_offboard_after_regain = false  # heartbeat regained: hold (default) or carry on
+
+    [pipeline]
+    method = "infer"                # or fixed:BETA
+    replan_period_s = 0.2
+
+    [log]
+    path = "wary-flight.mcap"       # "" for no flight log
+
+    [foxglove]
+    port = 8765                     # --foxglove overrides; absent = no live view
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from companion.errors import InputError
+from companion.mavlink.link import LinkSettings
+from companion.messages import _check_id
+from companion.scenario import Scenario, load_scenario, parse_scenario
+from companion.zenoh_io import DEFAULT_ENDPOINT, ZenohSettings
+
+CONFIG_DIR = Path(__file__).with_name("configs")
+START_ON = ("first_pose", "ready")
+_SCENARIO_TABLES = ("room", "human", "robot", "safety", "obstacles", "name")
+_TOP = {"drone_id", "scenario", "zenoh", "mavlink", "flight", "failsafe", "pipeline", "log",
+        "foxglove", *_SCENARIO_TABLES}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    url: str = "udpin:127.0.0.1:14540"
+    setpoint_rate_hz: float = 50.0
+    heartbeat_timeout_s: float = 1.5
+    autopilot_timeout_s: float = 60.0
+    telemetry_rate_hz: float = 50.0
+    system_id: int = 1
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    arm: bool = True
+    takeoff: bool = True
+    takeoff_alt_m: float | None = None
+    land: bool = True
+    goal_enu_m: tuple[float, float, float] | None = None
+    start_on: str = "first_pose"
+    wait_for_person_s: float = 30.0
+    hold_at_goal_s: float = 1.0
+    exit_after_land: bool = True
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    person_lost_after_s: float = 1.0
+    lost_speed_mps: float = 1.5
+    resume_offboard_after_regain: bool = False
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Everything ``wary companion`` needs; built by :func:`load_config` / :func:`parse_config`."""
+
+    scenario: Scenario
+    drone_id: str = "d0"
+    zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings.listening())
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    flight: FlightConfig = field(default_factory=FlightConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    method: str = "infer"
+    replan_period_s: float = 0.2
+    log_path: str | None = "wary-flight.mcap"
+    foxglove_port: int | None = None
+    source: str = "<config>"
+
+    @property
+    def goal_enu_m(self) -> tuple[float, float, float]:
+        return self.flight.goal_enu_m or self.scenario.robot_goal_m
+
+    @property
+    def takeoff_alt_m(self) -> float:
+        alt = self.flight.takeoff_alt_m
+        return float(self.scenario.robot_start_m[2] if alt is None else alt)
+
+    def with_overrides(self, **kw: Any) -> DaemonConfig:
+        return replace(self, **kw)
+
+
+def _table(data: Mapping[str, Any], key: str, where: str) -> dict[str, Any]:
+    t = data.get(key, {})
+    if not isinstance(t, Mapping):
+        raise InputError(f"{where}: [{key}] must be a table")
+    return dict(t)
+
+
+def _only(table: Mapping[str, Any], known: set[str], where: str) -> None:
+    unknown = set(table) - known
+    if unknown:
+        raise InputError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+
+
+def _pos(table: Mapping[str, Any], key: str, default: float, where: str, lo: float = 0.0,
+         hi: float = math.inf) -> float:  # fmt: skip
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise InputError(f"{where} {key}: expected a finite number, got {v!r}")
+    if not lo < float(v) <= hi:
+        raise InputError(f"{where} {key}: {v} is outside ({lo}, {hi}]")
+    return float(v)
+
+
+def _bool(table: Mapping[str, Any], key: str, default: bool, where: str) -> bool:
+    v = table.get(key, default)
+    if not isinstance(v, bool):
+        raise InputError(f"{where} {key}: expected true or false, got {v!r}")
+    return v
+
+
+def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonConfig:
+    """Parsed TOML -> :class:`DaemonConfig`; the first thing wrong is one clear InputError."""
+    _only(data, _TOP, source)
+    # -- scenario: by name/path, or inline tables
+    inline = any(k in data for k in ("room", "human", "robot"))
+    if "scenario" in data and inline:
+        raise InputError(f"{source}: give either scenario = NAME or inline [room] [human] "
+                         "[robot] tables, not both")  # fmt: skip
+    if "scenario" in data:
+        name = data["scenario"]
+        if not isinstance(name, str):
+            raise InputError(f"{source} scenario: expected a name or path, got {name!r}")
+        path = Path(name)
+        if path.suffix and not path.is_absolute() and source not in ("<config>", ""):
+            path = Path(source).parent / path
+        scenario = load_scenario(path if path.suffix else name)
+    elif inline:
+        scenario = parse_scenario({k: data[k] for k in _SCENARIO_TABLES if k in data}, source)
+    else:
+        raise InputError(f"{source}: needs scenario = NAME (e.g. paper-room) or inline [room] "
+                         "[human] [robot] tables")  # fmt: skip
+    drone_id = data.get("drone_id", "d0")
+    _check_id(drone_id, f"{source} drone_id")
+
+    zt = _table(data, "zenoh", source)
+    zenoh = (
+        ZenohSettings.from_mapping(zt, f"{source} [zenoh]")
+        if zt
+        else ZenohSettings.listening(DEFAULT_ENDPOINT)
+    )
+
+    mt = _table(data, "mavlink", source)
+    w = f"{source} [mavlink]"
+    _only(mt, {"url", "setpoint_rate_hz", "heartbeat_timeout_s", "autopilot_timeout_s",
+               "telemetry_rate_hz", "system_id"}, w)  # fmt: skip
+    url = mt.get("url", MavlinkConfig.url)
+    if not isinstance(url, str):
+        raise InputError(f"{w} url: expected a string like udpin:127.0.0.1:14540, got {url!r}")
+    LinkSettings(url=url)  # validates the URL
+    sysid = mt.get("system_id", 1)
+    if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 < sysid < 256:
+        raise InputError(f"{w} system_id: expected 1-255, got {sysid!r}")
+    mav = MavlinkConfig(
+        url=url,
+        setpoint_rate_hz=_pos(mt, "setpoint_rate_hz", 50.0, w, 1.0 - 1e-9, 1000.0),
+        heartbeat_timeout_s=_pos(mt, "heartbeat_timeout_s", 1.5, w, 0.0, 60.0),
+        autopilot_timeout_s=_pos(mt, "autopilot_timeout_s", 60.0, w, 0.0, 3600.0),
+        telemetry_rate_hz=_pos(mt, "telemetry_rate_hz", 50.0, w, 0.0, 1000.0),
+        system_id=sysid,
+    )
+
+    ft = _table(data, "flight", source)
+    w = f"{source} [flight]"
+    _only(ft, {"arm", "takeoff", "takeoff_alt_m", "land", "goal", "start_on",
+               "wait_for_person_s", "hold_at_goal_s", "exit_after_land"}, w)  # fmt: skip
+    room = scenario.room
+    goal = None
+    if "goal" in ft:
+        g = ft["goal"]
+        if not (isinstance(g, list) and len(g) == 3 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in g
+        )):  # fmt: skip
+            raise InputError(f"{w} goal: expected [x, y, z] finite metres, got {g!r}")
+        goal = (float(g[0]), float(g[1]), float(g[2]))
+        if not (room.contains_xy(goal[0], goal[1]) and room.z_min_m <= goal[2] <= room.z_max_m):
+            raise InputError(f"{w} goal {list(goal)} is outside the room")
+    alt = None
+    if "takeoff_alt_m" in ft:
+        alt = _pos(ft, "takeoff_alt_m", 1.0, w, room.z_min_m, room.z_max_m)
+    start_on = ft.get("start_on", "first_pose")
+    if start_on not in START_ON:
+        raise InputError(f"{w} start_on: one of {START_ON}, got {start_on!r}")
+    arm = _bool(ft, "arm", True, w)
+    takeoff = _bool(ft, "takeoff", True, w)
+    if takeoff and not arm:
+        raise InputError(f"{w}: takeoff = true needs arm = true")
+    flight = FlightConfig(
+        arm=arm,
+        takeoff=takeoff,
+        takeoff_alt_m=alt,
+        land=_bool(ft, "land", True, w),
+        goal_enu_m=goal,
+        start_on=start_on,
+        wait_for_person_s=_pos(ft, "wait_for_person_s", 30.0, w, -1e-9, 3600.0),
+        hold_at_goal_s=_pos(ft, "hold_at_goal_s", 1.0, w, -1e-9, 3600.0),
+        exit_after_land=_bool(ft, "exit_after_land", True, w),
+    )
+
+    st = _table(data, "failsafe", source)
+    w = f"{source} [failsafe]"
+    _only(st, {"person_lost_after_s", "lost_speed_mps", "resume_offboard_after_regain"}, w)
+    fs = FailsafeConfig(
+        person_lost_after_s=_pos(st, "person_lost_after_s", 1.0, w, 0.0, 60.0),
+        lost_speed_mps=_pos(st, "lost_speed_mps", 1.5, w, 0.0, 20.0),
+        resume_offboard_after_regain=_bool(st, "resume_offboard_after_regain", False, w),
+    )
+
+    pt = _table(data, "pipeline", source)
+    w = f"{source} [pipeline]"
+    _only(pt, {"method", "replan_period_s"}, w)
+    method = pt.get("method", "infer")
+    if not isinstance(method, str):
+        raise InputError(f"{w} method: expected infer or fixed:BETA, got {method!r}")
+    from companion.pipeline import parse_method
+
+    try:
+        parse_method(method)
+    except ValueError as exc:
+        raise InputError(f"{w} {exc}") from None
+    replan = _pos(pt, "replan_period_s", 0.2, w, 0.0, 10.0)
+
+    lt = _table(data, "log", source)
+    _only(lt, {"path"}, f"{source} [log]")
+    log_path = lt.get("path", "wary-flight.mcap")
+    if not isinstance(log_path, str):
+        raise InputError(f"{source} [log] path: expected a path string, got {log_path!r}")
+
+    fx = _table(data, "foxglove", source)
+    _only(fx, {"port"}, f"{source} [foxglove]")
+    port = None
+    if "port" in fx:
+        p = fx["port"]
+        if isinstance(p, bool) or not isinstance(p, int) or not 0 <= p < 65536:
+            raise InputError(f"{source} [foxglove] port: expected 0-65535, got {p!r}")
+        port = p
+    return DaemonConfig(
+        scenario=scenario,
+        drone_id=drone_id,
+        zenoh=zenoh,
+        mavlink=mav,
+        flight=flight,
+        failsafe=fs,
+        method=method,
+        replan_period_s=replan,
+        log_path=log_path or None,
+        foxglove_port=port,
+        source=source,
+    )
+
+
+def load_config(path_or_name: str | Path) -> DaemonConfig:
+    """A config file by path, or a shipped one by name (``companion/configs/NAME.toml``)."""
+    text = str(path_or_name)
+    path = Path(text)
+    if not path.suffix and (CONFIG_DIR / f"{text}.toml").exists():
+        path = CONFIG_DIR / f"{text}.toml"
+    try:
+        raw = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read companion config {text}: {exc}") from None
+    try:
+        data = tomllib.loads(raw)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML: {exc}") from None
+    return parse_config(data, source=str(path))

@@ -1,0 +1,810 @@
+"""The companion daemon: Zenoh poses in, the pipeline core, MAVLink setpoints out.
+
+A thin imperative shell round :class:`companion.pipeline.Pipeline` (which never reads a clock).
+Threads, and what each may touch:
+
+- zenoh's callback threads: only push ``(key, payload, rx_wall_s)`` onto bounded queues
+  (:class:`companion.intake.PoseIntake`, :class:`~companion.intake.GoalIntake`);
+- **core loop** (``_core_loop``, ~100 Hz): drains the queues (validate, log, ``on_pose``), calls
+  ``pipeline.step(now)``, and after each replan puts the new plan in :class:`PlanCell` under a
+  lock, publishes plan / belief / forecast / state on Zenoh and logs them.  It is the only thread
+  that calls the pipeline;
+- **setpoint streamer** (:class:`companion.mavlink.offboard.SetpointStreamer`, 50 Hz): reads the
+  latest plan from the cell and samples it at its own time; it never waits for the core loop, so
+  a slow forecast or plan cannot stall it (its send gaps are measured);
+- MAVLink receive and heartbeat threads (:mod:`companion.mavlink`): flags only;
+- **main thread** (:meth:`Daemon.run`): the mission as a sequence of waits: autopilot heartbeat,
+  setpoints for >= 1 s, offboard (PX4) / GUIDED (ArduPilot), arm, take off, fly to the goal,
+  land.  Every wait returns early on a stop request (Ctrl-C / SIGTERM: land, then exit) or a lost
+  heartbeat (stop streaming, keep reconnecting, resume in hold).
+
+Time base.  The pipeline runs on the receiver's monotonic clock.  Pose stamps are wall-clock
+seconds (the bridge stamps the time a sample is due, docs/bridge.md); each is shifted by the
+wall-minus-monotonic offset measured when the daemon starts (``t_mono = t_wall - offset``).  The
+validator compares stamps with the wall clock at arrival, so a stamp cannot be far off "now".
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any, TextIO
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import DaemonConfig
+from companion.daemon_core import CoreProcess, PoseItem, TickResult
+from companion.flightlog import FlightLog
+from companion.intake import GoalIntake, PoseIntake
+from companion.mavlink.action import Action, CommandError
+from companion.mavlink.heartbeat import AutopilotInfo, AutopilotKind, Heartbeat, LinkEvent
+from companion.mavlink.link import Link, LinkSettings, Message, mavlink2
+from companion.mavlink.offboard import SetpointStreamer
+from companion.mavlink.telemetry import LandedState, Telemetry, local_position_enu
+from companion.pipeline import PipelineSettings, _hold_plan
+from companion.planner import Plan
+from companion.tracker import TrackerSettings
+from companion.zenoh_io import Publisher, open_session
+
+ARRIVE_TOL_M = 0.1  # the vehicle within this of the goal (and the reference on it): arrived
+TAKEOFF_TOL_M = 0.05
+CORE_PERIOD_S = 0.01
+STATE_PERIOD_S = 0.2
+
+
+class Stop(Exception):
+    """A stop was requested (signal): land, then exit."""
+
+
+class LinkLost(Exception):
+    """The autopilot's heartbeat was lost during a wait."""
+
+
+def state_key(drone_id: str, what: str) -> str:
+    """``wary/drones/<id>/<what>``: state, plan, belief, forecast (published by the daemon)."""
+    return f"wary/drones/{drone_id}/{what}"
+
+
+def static_plan(pos_enu_m: NDArray[np.float64], t_s: float, kind: str = "hold") -> Plan:
+    """A plan that stays at one point from t_s on (the pipeline's own hold plan, renamed)."""
+    plan = _hold_plan(np.asarray(pos_enu_m, dtype=np.float64).reshape(3), t_s)
+    return plan if kind == "hold" else replace(plan, kind=kind)
+
+
+def ramp_plan(
+    from_enu_m: NDArray[np.float64], to_enu_m: NDArray[np.float64], speed_mps: float, t_s: float
+) -> Plan:
+    """A straight line at ``speed_mps`` (the planner's per-axis limit) from one point to another,
+    then hold: the takeoff climb.  Velocity is the segment's (position = integral of velocity)."""
+    a = np.asarray(from_enu_m, dtype=np.float64).reshape(3)
+    b = np.asarray(to_enu_m, dtype=np.float64).reshape(3)
+    if not speed_mps > 0:
+        raise ValueError(f"ramp speed must be > 0, got {speed_mps}")
+    dist_m = float(np.max(np.abs(b - a)))  # per-axis limit: the slowest axis sets the time
+    if dist_m < 1e-6:
+        return static_plan(b, t_s, "takeoff")
+    dur_s = dist_m / speed_mps
+    return Plan(
+        times_s=np.array([t_s, t_s + dur_s]),
+        positions_enu_m=np.stack([a, b]),
+        velocities_enu_mps=np.stack([(b - a) / dur_s, np.zeros(3)]),
+        max_marginal=0.0,
+        sum_marginal=0.0,
+        fallback=None,
+        expansions=0,
+        reached_goal=False,
+        kind="takeoff",
+    )
+
+
+@dataclass
+class _PlanMeta:
+    plan_id: int
+    pose_t_wall_s: float | None  # stamp of the newest pose the plan was made with
+    pose_rx_wall_s: float | None
+    made_wall_s: float
+
+
+class PlanCell:
+    """The latest plan and its metadata, shared by the core loop (writes) and the streamer (reads).
+
+    The lock is held only to swap or read two references, so neither side waits on the other's
+    computation.
+    """
+
+    def __init__(self, plan: Plan) -> None:
+        self._lock = threading.Lock()
+        self._plan = plan
+        self._meta = _PlanMeta(0, None, None, time.time())
+
+    def put(self, plan: Plan, meta: _PlanMeta) -> None:
+        with self._lock:
+            self._plan, self._meta = plan, meta
+
+    def get(self) -> tuple[Plan, _PlanMeta]:
+        with self._lock:
+            return self._plan, self._meta
+
+
+class LatencyStats:
+    """Pose published -> first setpoint sent from a plan that used it (seconds, wall clock)."""
+
+    def __init__(self, keep: int = 100_000) -> None:
+        self.e2e_s: deque[float] = deque(maxlen=keep)
+        self.transit_s: deque[float] = deque(maxlen=keep)
+
+    def summary(self) -> dict[str, float]:
+        out: dict[str, float] = {"count": float(len(self.e2e_s))}
+        for name, values in (("e2e", self.e2e_s), ("transit", self.transit_s)):
+            v = np.asarray(list(values))
+            if v.size:
+                out[f"{name}_p50_ms"] = float(np.percentile(v, 50) * 1e3)
+                out[f"{name}_p99_ms"] = float(np.percentile(v, 99) * 1e3)
+                out[f"{name}_max_ms"] = float(v.max() * 1e3)
+        return out
+
+
+class _OneItem:
+    """What PoseIntake.poll reads of its queue (drain, overflowed), holding one item."""
+
+    def __init__(self, item: tuple[str, bytes, float], overflowed: int) -> None:
+        self._items = [item]
+        self.overflowed = overflowed
+
+    def drain(self) -> list[tuple[str, bytes, float]]:
+        out, self._items = self._items, []
+        return out
+
+
+class Daemon:
+    """``wary companion``: build with a config, call :meth:`run` (blocks until the end)."""
+
+    def __init__(self, cfg: DaemonConfig, out: TextIO | None = None) -> None:
+        self.cfg = cfg
+        self.out = out if out is not None else sys.stdout
+        self.stop_event = threading.Event()
+        self.abort_event = threading.Event()  # a second signal: do not wait for the landing
+        self.wall_minus_mono_s = time.time() - time.monotonic()
+        sc = cfg.scenario
+        self.pipeline_settings = _pipeline_settings(cfg)
+        self.phase = "starting"
+        self.events: list[str] = []
+        self.log: FlightLog | None = FlightLog(cfg.log_path) if cfg.log_path else None
+        self.fox: Any = None
+        if cfg.foxglove_port is not None:
+            from companion.foxglove_view import FoxgloveView
+
+            self.fox = FoxgloveView(cfg.foxglove_port)
+        self.session = open_session(cfg.zenoh)
+        self.publisher = Publisher(self.session)
+        self._pose_lock = threading.Lock()
+        self.core: CoreProcess | None = None
+        self._core_dead = False
+        self._pending: list[PoseItem] = []
+        self._goal_sent = False
+        self.last_status: dict[str, Any] = {}
+        self.verdicts: dict[str, int] = {}
+        self.poses_after_ready = 0
+        self.ready_mono_s: float | None = None
+        self.newest_pose: tuple[float, float] | None = None  # (t_wall, rx_wall)
+        self._current_rx_s = 0.0  # arrival (wall) of the pose being handed to the pipeline
+        self.intake = PoseIntake(self.session, sc.room, self._on_pose, log=self.log)
+        self.goal_intake = GoalIntake(self.session, cfg.drone_id, sc.room)
+        self.goal_enu_m = np.asarray(cfg.goal_enu_m, dtype=np.float64)
+        self.goal_changed = False
+        self.mission_active = False
+        self.reached_goal = False
+        self.mission_start_mono_s: float | None = None
+        self.travel_time_s: float | None = None
+        self.latency = LatencyStats()
+        self._last_used_plan = -1
+        self._sp_log: deque[tuple[int, list[float], list[float], int]] = deque(maxlen=10_000)
+        self._tel_log: deque[tuple[int, Any]] = deque(maxlen=10_000)
+        # MAVLink
+        self.link = Link(LinkSettings(url=cfg.mavlink.url, source_system=cfg.mavlink.system_id))
+        self.link.subscribe("LOCAL_POSITION_NED", self._on_local_position)
+        self.link.subscribe("STATUSTEXT", self._on_statustext)
+        self.telemetry = Telemetry(self.link)
+        self._link_lost = threading.Event()
+        self._link_regained = threading.Event()
+        self.kind = AutopilotKind.PX4
+        self.action: Action | None = None
+        self._plan_ids = itertools.count(1)
+        self._mission_lock = threading.Lock()  # mission_active + cell writes, core vs main
+        self.cell = PlanCell(static_plan(np.zeros(3), time.monotonic()))
+        self._streaming_enabled = False  # nothing is sent before the first hold point is known
+        self.streamer = SetpointStreamer(
+            self.link, self._setpoint_source, rate_hz=cfg.mavlink.setpoint_rate_hz
+        )
+        self.heartbeat = Heartbeat(
+            self.link, timeout_s=cfg.mavlink.heartbeat_timeout_s, on_event=self._on_link_event
+        )
+        self._core_stop = threading.Event()
+        self._core_thread: threading.Thread | None = None
+        self.core_errors = 0
+        self.core_last_error: str | None = None
+
+    # ---------------------------------------------------------------- helpers
+    def mono(self) -> float:
+        return time.monotonic()
+
+    def say(self, text: str) -> None:
+        """One status line on stdout (and in the log's /events)."""
+        line = f"wary companion: {text}"
+        print(line, file=self.out, flush=True)
+        self.events.append(text)
+        if self.log is not None:
+            self.log.log("/events", {"text": text, "phase": self.phase}, time.time_ns())
+
+    def _set_phase(self, phase: str) -> None:
+        self.phase = phase
+        self.say(f"phase {phase}")
+
+    # ---------------------------------------------------------------- callbacks (other threads)
+    def _on_pose(self, person_id: str, t_wall_s: float, xy_m: NDArray[np.float64]) -> None:
+        # called from the core loop (PoseIntake.poll), never from zenoh's thread; the pose goes
+        # to the core process with the next tick, on the monotonic time base
+        t_s = t_wall_s - self.wall_minus_mono_s
+        self._pending.append(
+            (person_id, t_s, float(xy_m[0]), float(xy_m[1]), t_wall_s, self._current_rx_s)
+        )
+        if self.ready_mono_s is not None:
+            self.poses_after_ready += 1
+
+    def _on_local_position(self, msg: Message) -> None:
+        self._tel_log.append((time.time_ns(), msg))
+
+    def _on_statustext(self, msg: Message) -> None:
+        text = str(getattr(msg, "text", ""))
+        if self.log is not None:
+            self.log.log("/autopilot_text", {"severity": int(msg.severity), "text": text},
+                         time.time_ns())  # fmt: skip
+
+    def _on_link_event(self, event: LinkEvent, info: AutopilotInfo | None) -> None:
+        # heartbeat thread (LOST) or receive thread (FIRST/REGAINED): flags only, never commands
+        if event is LinkEvent.LOST:
+            self.streamer.pause()
+            self._link_regained.clear()
+            self._link_lost.set()
+        elif event is LinkEvent.REGAINED:
+            self._link_regained.set()
+        if self.log is not None:
+            self.log.log("/events", {"text": f"autopilot heartbeat {event.value}"}, time.time_ns())
+
+    def _setpoint_source(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """Streamer thread: sample the latest plan at now.  Only reads."""
+        if not self._streaming_enabled:
+            return None
+        plan, meta = self.cell.get()
+        now_s = time.monotonic()
+        pos, vel = plan.sample(max(now_s, float(plan.times_s[0])))
+        if meta.plan_id != self._last_used_plan:
+            self._last_used_plan = meta.plan_id
+            if meta.pose_t_wall_s is not None:
+                sent_wall_s = time.time()
+                self.latency.e2e_s.append(sent_wall_s - meta.pose_t_wall_s)
+                if meta.pose_rx_wall_s is not None:
+                    self.latency.transit_s.append(meta.pose_rx_wall_s - meta.pose_t_wall_s)
+        self._sp_log.append((time.time_ns(), pos.tolist(), vel.tolist(), meta.plan_id))
+        return pos, vel
+
+    # ---------------------------------------------------------------- the core loop
+    def _start_core(self, start_enu_m: NDArray[np.float64]) -> None:
+        sc = self.cfg.scenario
+        from calibration.artifact import load_certificate
+
+        cert = load_certificate()
+        self.bound_m = np.asarray(cert.bound_m, dtype=np.float64)
+        self.core = CoreProcess(
+            self.pipeline_settings,
+            sc.room,
+            sc.goals_m,
+            cert.bound_m,
+            start_enu_m,
+            self.mono(),
+            warm_goal_enu_m=self.goal_enu_m,
+        )
+        self._core_thread = threading.Thread(target=self._core_loop, name="core", daemon=True)
+        self._core_thread.start()
+
+    def _core_loop(self) -> None:
+        next_state_s = 0.0
+        while not self._core_stop.is_set():
+            t_loop = self.mono()
+            try:
+                self._core_once()
+                if t_loop >= next_state_s:
+                    next_state_s = t_loop + STATE_PERIOD_S
+                    self._publish_state()
+            except Exception as exc:  # noqa: BLE001 - the loop must survive; counted and logged
+                self.core_errors += 1
+                self.core_last_error = f"{type(exc).__name__}: {exc}"
+                if self.log is not None:
+                    self.log.log("/events", {"text": f"core error {self.core_last_error}"},
+                                 time.time_ns())  # fmt: skip
+            core = self.core
+            left = CORE_PERIOD_S - (self.mono() - t_loop)
+            if core is not None and core.in_flight:
+                res = core.poll(max(0.0, left))
+                if res is not None:
+                    self._on_result(res)
+                left = CORE_PERIOD_S - (self.mono() - t_loop)
+            if left > 0:
+                self._core_stop.wait(left)
+
+    def _core_once(self) -> None:
+        core = self.core
+        assert core is not None
+        self._poll_poses()
+        goal = self.goal_intake.poll()
+        if goal is not None:
+            self.goal_enu_m = np.asarray(goal.p_room_m, dtype=np.float64)
+            self.goal_changed = True
+            self.reached_goal = False
+            self.say(f"goal from zenoh {list(goal.p_room_m)}")
+        self._drain_logs()
+        if not core.alive:
+            if not self._core_dead:
+                self._core_dead = True
+                self.core_errors += 1
+                self.core_last_error = "core process died"
+                self.say("error: the pipeline core process died; holding")
+                self._put_plan(static_plan(self.cell.get()[0].sample(self.mono())[0], self.mono()))
+            return
+        if core.in_flight:
+            return
+        send_goal = None
+        if self.mission_active and (self.goal_changed or not self._goal_sent):
+            send_goal = self.goal_enu_m.copy()
+            self.goal_changed = False
+            self._goal_sent = True
+        poses, self._pending = self._pending, []
+        core.tick(self.mono(), poses, send_goal)
+
+    def _on_result(self, res: TickResult) -> None:
+        for k, v in res.verdicts.items():
+            self.verdicts[k] = self.verdicts.get(k, 0) + v
+        if res.replanned and res.plan is not None:
+            with self._mission_lock:
+                if self.mission_active:
+                    meta = _PlanMeta(next(self._plan_ids), res.newest_pose_t_wall_s,
+                                     res.newest_pose_rx_wall_s, time.time())  # fmt: skip
+                    self.cell.put(res.plan, meta)
+            self.last_status = res.status
+            self._publish_plan(res)
+        if self.mission_active and not self.reached_goal and res.reached_goal_ref:
+            st = self.telemetry.state()
+            if st.pos_enu_m is not None and np.linalg.norm(st.pos_enu_m - self.goal_enu_m) <= (
+                ARRIVE_TOL_M
+            ):
+                self.reached_goal = True
+                if self.mission_start_mono_s is not None:
+                    self.travel_time_s = res.now_s - self.mission_start_mono_s
+
+    def _poll_poses(self) -> None:
+        # PoseIntake.poll drains its queue, validates and calls _on_pose.  To know each accepted
+        # pose's arrival time (the transit part of the latency report), hand it the queued items
+        # one at a time through a one-item stand-in queue.
+        real = self.intake.queue
+        try:
+            for item in real.drain():
+                self._current_rx_s = item[2]
+                self.intake.queue = _OneItem(item, real.overflowed)  # type: ignore[assignment]
+                self.intake.poll()
+        finally:
+            self.intake.queue = real
+
+    def _publish(self, what: str, obj: dict[str, Any]) -> None:
+        try:
+            payload = json.dumps(_plain(obj), separators=(",", ":"), allow_nan=False).encode()
+            self.publisher.put(state_key(self.cfg.drone_id, what), payload)
+        except Exception as exc:  # noqa: BLE001 - a transport hiccup must not stop the loop
+            self.core_last_error = f"publish {what}: {exc}"
+
+    def _publish_plan(self, res: TickResult) -> None:
+        plan = res.plan
+        assert plan is not None
+        off = self.wall_minus_mono_s
+        step = max(1, len(plan.times_s) // 40)
+        plan_obj = {
+            "t0": res.now_s + off,
+            "kind": plan.kind,
+            "fallback": plan.fallback,
+            "max_marginal": plan.max_marginal,
+            "reached_goal": plan.reached_goal,
+            "t": [round(float(t) + off, 3) for t in plan.times_s[::step]],
+            "p": np.round(plan.positions_enu_m[::step], 3).tolist(),
+        }
+        belief = {"t": res.now_s + off, "people": res.status.get("people", {})}
+        forecast = dict(res.forecast)
+        if forecast:
+            forecast["t0"] = forecast["t0"] + off
+        self._publish("plan", plan_obj)
+        self._publish("belief", belief)
+        self._publish("forecast", forecast)
+        t_ns = time.time_ns()
+        if self.log is not None:
+            self.log.log("/plan", plan_obj, t_ns)
+            self.log.log("/belief", belief, t_ns)
+            self.log.log("/forecast", forecast, t_ns)
+        if self.fox is not None:
+            self._fox_publish(res, plan_obj, belief, t_ns)
+
+    def _fox_publish(
+        self, res: TickResult, plan_obj: dict[str, Any], belief: dict[str, Any], t_ns: int
+    ) -> None:
+        try:
+            self.fox.log("/plan", plan_obj, t_ns)
+            self.fox.log("/belief", belief, t_ns)
+            f = res.forecast
+            if res.peak_grid is not None and f:
+                self.fox.log_forecast(res.peak_grid, f["x0_m"], f["y0_m"], f["cell_m"], t_ns)
+            people = {pid: m.p_room_m for pid, m in self.intake.last_accepted.items()}
+            st = self.telemetry.state()
+            drone = None if st.pos_enu_m is None else st.pos_enu_m.tolist()
+            self.fox.log_scene(people, drone, self.cfg.scenario.keep_out_side_m, t_ns)
+        except Exception as exc:  # noqa: BLE001 - the live view is best effort
+            self.core_last_error = f"foxglove: {exc}"
+
+    def _state_obj(self) -> dict[str, Any]:
+        st = self.telemetry.state()
+        return {
+            "t": time.time(),
+            "phase": self.phase,
+            "mode": None if st.mode is None else st.mode.value,
+            "armed": st.armed,
+            "landed": st.landed.name.lower(),
+            "pos": None if st.pos_enu_m is None else np.round(st.pos_enu_m, 4).tolist(),
+            "vel": None if st.vel_enu_mps is None else np.round(st.vel_enu_mps, 4).tolist(),
+            "goal": self.goal_enu_m.tolist(),
+            "reached_goal": self.reached_goal,
+            "link_alive": self.heartbeat.alive,
+            "poses": self.intake.counters(),
+            "setpoints_sent": self.streamer.sent,
+        }
+
+    def _publish_state(self) -> None:
+        obj = self._state_obj()
+        self._publish("state", obj)
+        if self.fox is not None:
+            try:
+                self.fox.log("/telemetry", obj, time.time_ns())
+            except Exception as exc:  # noqa: BLE001
+                self.core_last_error = f"foxglove: {exc}"
+
+    def _drain_logs(self) -> None:
+        sps = list(self._sp_log)
+        self._sp_log.clear()  # (a setpoint appended between these two lines is lost from the log)
+        tels = list(self._tel_log)
+        self._tel_log.clear()
+        if self.log is None:
+            return
+        for t_ns, pos, vel, pid in sps:
+            self.log.log("/setpoint", {"p": pos, "v": vel, "plan": pid}, t_ns)
+        for t_ns, msg in tels:
+            p_enu, v_enu = local_position_enu(msg)
+            self.log.log(
+                "/telemetry",
+                {"p": p_enu.tolist(), "v": v_enu.tolist(), "time_boot_ms": int(msg.time_boot_ms)},
+                t_ns,
+            )
+
+    # ---------------------------------------------------------------- waits (main thread)
+    def _check(self) -> None:
+        if self.stop_event.is_set():
+            raise Stop()
+        if self._link_lost.is_set():
+            raise LinkLost()
+
+    def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = self.mono() + timeout_s
+        while not cond():
+            self._check()
+            if self.mono() > deadline:
+                raise TimeoutError(f"{what} within {timeout_s:g} s")
+            time.sleep(0.02)
+
+    def _put_plan(self, plan: Plan, mission_active: bool = False) -> None:
+        """Main thread: stop the mission's plans reaching the cell, then put this one."""
+        with self._mission_lock:
+            self.mission_active = mission_active
+            self.cell.put(plan, _PlanMeta(next(self._plan_ids), None, None, time.time()))
+
+    def _hold_here(self, kind: str = "hold") -> NDArray[np.float64]:
+        st = self.telemetry.state()
+        assert st.pos_enu_m is not None
+        pos = st.pos_enu_m.copy()
+        self._put_plan(static_plan(pos, self.mono(), kind))
+        return pos
+
+    # ---------------------------------------------------------------- the mission
+    def run(self) -> int:
+        """The whole flight; returns the exit status (0 clean, 1 on a failure to start)."""
+        code = 0
+        try:
+            self._connect()
+            self._fly()
+        except Stop:
+            self.say("stop requested")
+        except (TimeoutError, CommandError) as exc:
+            self.say(f"error: {exc}")
+            code = 1
+        finally:
+            self._shutdown()
+        return code
+
+    def _connect(self) -> None:
+        cfg = self.cfg
+        self._set_phase("waiting_autopilot")
+        deadline = self.mono() + cfg.mavlink.autopilot_timeout_s
+        while True:
+            try:
+                info = self.heartbeat.wait_autopilot(0.1)
+                break
+            except TimeoutError:
+                if self.stop_event.is_set():
+                    raise Stop() from None
+                if self.mono() > deadline:
+                    raise TimeoutError(
+                        f"no autopilot heartbeat on {cfg.mavlink.url} within "
+                        f"{cfg.mavlink.autopilot_timeout_s:g} s"
+                    ) from None
+        self.kind = info.kind if info.kind is not AutopilotKind.OTHER else AutopilotKind.PX4
+        self.action = Action(self.link, self.kind)
+        self.say(f"autopilot {info.kind.value} system {info.system_id}")
+        self._link_lost.clear()
+        try:
+            self.action.command_long(
+                mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                float(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+                1e6 / cfg.mavlink.telemetry_rate_hz,
+            )
+        except CommandError as exc:
+            self.say(f"telemetry rate not set: {exc}")
+        self._wait(lambda: self.telemetry.state().pos_enu_m is not None, 10.0,
+                   "no LOCAL_POSITION_NED")  # fmt: skip
+        here = self.telemetry.state().pos_enu_m
+        assert here is not None
+        start = np.array([here[0], here[1], self.cfg.takeoff_alt_m])
+        if not self.cfg.flight.takeoff:
+            start = here.copy()
+        sc_start = np.asarray(self.cfg.scenario.robot_start_m)
+        if np.linalg.norm(start[:2] - sc_start[:2]) > 0.3:
+            self.say(f"note: vehicle at {np.round(here, 2).tolist()}, scenario start "
+                     f"{sc_start.tolist()}: flying from where the vehicle is")  # fmt: skip
+        self.start_enu_m = start
+        self._start_core(start)
+        self._hold_here()
+        self._streaming_enabled = True
+
+    def _fly(self) -> None:
+        while True:
+            try:
+                self._mission()
+                return
+            except LinkLost:
+                self._recover()
+                if not self.cfg.failsafe.resume_offboard_after_regain:
+                    self._set_phase("hold")
+                    self.say("holding after link loss; Ctrl-C/SIGTERM lands and exits")
+                    self.stop_event.wait()
+                    raise Stop() from None
+
+    def _recover(self) -> None:
+        """Heartbeat lost: streaming is paused (by the callback).  Keep reconnecting (the link
+        reopens on socket errors; heartbeats are awaited), then resume streaming in hold."""
+        self._set_phase("link_lost")
+        while not self._link_regained.wait(0.1):
+            if self.stop_event.is_set():
+                raise Stop()
+        self._link_lost.clear()
+        self._link_regained.clear()
+        info = self.heartbeat.info
+        sysid = None if info is None else info.system_id
+        self.say(f"autopilot heartbeat regained (system {sysid})")
+        # the autopilot may have restarted: hold where it says it is
+        t_wait = self.mono() + 3.0
+        before = self.telemetry.state().position_rx_s
+        while self.mono() < t_wait:
+            s = self.telemetry.state()
+            if s.position_rx_s is not None and (before is None or s.position_rx_s > before):
+                break
+            time.sleep(0.02)
+        self._hold_here()
+        self.streamer.resume()
+        assert self.action is not None
+        try:
+            self.action.hold()
+        except CommandError as exc:
+            self.say(f"hold after regain refused: {exc}")
+
+    def _mission(self) -> None:
+        cfg = self.cfg
+        f = cfg.flight
+        assert self.action is not None
+        action = self.action
+        st = self.telemetry.state()
+        airborne = st.landed is LandedState.IN_AIR or (
+            st.pos_enu_m is not None and st.pos_enu_m[2] > 0.2 and st.armed
+        )
+        if f.arm and not (st.armed and airborne):
+            self._set_phase("arming")
+            self._wait(lambda: self.streamer.streaming_for_s() >= 1.0, 5.0,
+                       "setpoints did not stream for 1 s")  # fmt: skip
+            action.start_offboard()
+            action.arm()
+            self._wait(lambda: self.telemetry.state().armed, 3.0, "vehicle did not arm")
+        else:
+            self._wait(lambda: self.streamer.streaming_for_s() >= 1.0, 5.0,
+                       "setpoints did not stream for 1 s")  # fmt: skip
+            action.start_offboard()
+        if f.takeoff and not airborne:
+            self._set_phase("takeoff")
+            here = self.telemetry.state().pos_enu_m
+            assert here is not None
+            if self.kind is AutopilotKind.ARDUPILOT:
+                action.takeoff(cfg.takeoff_alt_m)  # GUIDED takes off on the command
+            ramp = ramp_plan(here, self.start_enu_m, cfg.scenario.robot_speed_mps, self.mono())
+            self._put_plan(ramp)
+            climb_s = ramp.duration_s + 10.0
+
+            def at_start() -> bool:
+                p = self.telemetry.state().pos_enu_m
+                return p is not None and bool(np.linalg.norm(p - self.start_enu_m) <= TAKEOFF_TOL_M)
+
+            self._wait(at_start, climb_s, "takeoff did not reach its altitude")
+        self.ready_mono_s = self.mono()
+        self._set_phase("ready")
+        if f.start_on == "first_pose":
+            deadline = self.mono() + f.wait_for_person_s
+            self._set_phase("waiting_person")
+            while self.poses_after_ready == 0 and self.mono() < deadline:
+                self._check()
+                time.sleep(0.005)
+        self.mission_start_mono_s = self.mono()
+        with self._mission_lock:
+            self.mission_active = True  # the core loop sets the goal and replans now
+        self._set_phase("mission")
+        self._wait(lambda: self.reached_goal, 600.0, "goal not reached")
+        self.say(f"goal reached after {self.travel_time_s:.2f} s")
+        if f.hold_at_goal_s > 0:
+            end = self.mono() + f.hold_at_goal_s
+            self._wait(lambda: self.mono() >= end, f.hold_at_goal_s + 1.0, "hold at goal")
+        if f.land:
+            self._land()
+            if not f.exit_after_land:
+                self._set_phase("landed")
+                self.stop_event.wait()
+        else:
+            self._set_phase("at_goal")
+            self.stop_event.wait()
+
+    def _land(self) -> None:
+        assert self.action is not None
+        self._set_phase("landing")
+        self._hold_here("land")
+        try:
+            self.action.land()
+        except CommandError as exc:
+            self.say(f"land refused: {exc}")
+            return
+        deadline = self.mono() + 30.0
+        while self.mono() < deadline and not self.abort_event.is_set():
+            s = self.telemetry.state()
+            if s.landed is LandedState.ON_GROUND and (s.pos_enu_m is None or s.pos_enu_m[2] < 0.1):
+                break
+            if not self.heartbeat.alive:
+                self.say("link lost while landing: the autopilot lands on its own failsafe")
+                return
+            time.sleep(0.05)
+        self._set_phase("landed")
+        self.streamer.pause()
+        try:
+            self.action.disarm()
+        except CommandError:
+            pass  # PX4 disarms by itself after landing
+
+    def _shutdown(self) -> None:
+        """Land if flying (Ctrl-C / SIGTERM / error), then close everything and print a summary."""
+        try:
+            st = self.telemetry.state()
+            flying = st.armed and st.landed is not LandedState.ON_GROUND
+            if (
+                flying
+                and self.heartbeat.alive
+                and self.action is not None
+                and self.phase not in ("landed",)
+            ):
+                self._land()
+        except Exception as exc:  # noqa: BLE001 - shutting down regardless
+            self.say(f"landing on shutdown failed: {exc}")
+        self._core_stop.set()
+        if self._core_thread is not None:
+            self._core_thread.join(timeout=5.0)
+        self.streamer.close()
+        core_summary = self.core.summary() if self.core is not None else {}
+        if self.core is not None:
+            self.core.close()
+        summary = self.summary()
+        summary.update(core_summary)
+        self.say("summary " + json.dumps(_plain(summary), sort_keys=True))
+        if self.log is not None:
+            self.log.log("/summary", summary, time.time_ns())
+        for close in (self.streamer.close, self.heartbeat.close, self.telemetry.close,
+                      self.link.close, self.intake.close, self.goal_intake.close,
+                      self.publisher.close, self.session.close):  # fmt: skip
+            try:
+                close()
+            except Exception:  # noqa: BLE001,S110 - best effort on the way out
+                pass
+        if self.fox is not None:
+            try:
+                self.fox.close()
+            except Exception:  # noqa: BLE001,S110
+                pass
+        if self.log is not None:
+            self.log.close()
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "phase": self.phase,
+            "reached_goal": self.reached_goal,
+            "travel_time_s": self.travel_time_s,
+            "setpoint_gaps": self.streamer.gaps.summary(),
+            "setpoints_sent": self.streamer.sent,
+            "poses": self.intake.counters(),
+            "goals_dropped": dict(self.goal_intake.dropped),
+            "latency": self.latency.summary(),
+            "heartbeat_losses": self.heartbeat.watch.losses,
+            "core_errors": self.core_errors,
+            "core_last_error": self.core_last_error,
+            "wall_minus_mono_s": self.wall_minus_mono_s,
+            "core_process_errors": [] if self.core is None else self.core.errors[-3:],
+        }
+        return out
+
+
+def _pipeline_settings(cfg: DaemonConfig) -> PipelineSettings:
+    """The same settings ``tools.evaluate.run_one`` derives from a scenario (so both paths agree),
+    plus the daemon's failsafe and pipeline tables."""
+    sc = cfg.scenario
+    base = PipelineSettings()
+    return replace(
+        base,
+        method=cfg.method,
+        replan_period_s=cfg.replan_period_s,
+        lost_speed_mps=cfg.failsafe.lost_speed_mps,
+        tracker=replace(TrackerSettings(), lost_after_s=cfg.failsafe.person_lost_after_s),
+        planner=replace(
+            base.planner,
+            p_th=sc.p_th,
+            keep_out_side_m=sc.keep_out_side_m,
+            speed_mps=sc.robot_speed_mps,
+        ),
+    )
+
+
+def _plain(obj: Any) -> Any:
+    """JSON-able: numpy -> lists/floats, non-finite floats -> None."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _plain(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+__all__ = ["Daemon", "LatencyStats", "PlanCell", "ramp_plan", "state_key"]

@@ -1,0 +1,558 @@
+"""``wary demo``: the whole system on this machine, as three separate processes on 127.0.0.1.
+
+1. ``wary sitl`` (the PX4-like MAVLink quadrotor) on the floor at the scenario's robot start;
+2. ``wary companion --config demo`` (``companion/configs/demo.toml``): it waits for the
+   autopilot, streams setpoints, switches to offboard, arms, climbs to 1.5 m and waits for a
+   person;
+3. then ``wary mocap-bridge`` replays a person walking across the drone's path in the paper's room
+   (scenario ``demo-crossing``: a generated walk, or ``--walk FILE``) on Zenoh.
+
+The companion flies to its goal round her and lands; the demo then prints a summary and draws
+the flight.  Free ports are picked, so several demos can run side by side.
+
+Where the numbers come from (all from the companion's MCAP flight log, ``flight.mcap``):
+
+- the drone's true position: the SITL's LOCAL_POSITION_NED telemetry (50 Hz, converted to the
+  room frame with ``frames.ned_to_enu`` by the companion), logged on ``/telemetry`` with the
+  wall time it arrived;
+- the person's true position: the poses the bridge replayed, as the companion accepted them
+  (``/poses``: the walk's samples, stamped with the wall time they were due), interpolated;
+- min distance, violations (telemetry samples inside the keep-out square of side l round the
+  person) and travel time (from the first pose to the first telemetry sample within 0.1 m of the
+  goal) are then computed exactly as ``tools.evaluate.run_one`` computes them in lockstep;
+- setpoint gaps, drops per reason and the pose -> setpoint latency from the companion's
+  ``summary`` line.
+
+``--compare`` also runs ``tools.evaluate.run_one`` (the lockstep path, same core) on the same walk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from companion.errors import InputError
+from companion.scenario import Scenario, load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO_SCENARIO = "demo-crossing"
+DEMO_CONFIG = "demo"
+ARRIVE_TOL_M = 0.1  # as tools.evaluate.EvalSettings.arrive_tol_m
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# -- the walk ------------------------------------------------------------------------------------
+
+
+def demo_walk(scenario: Scenario, walk_path: str | None = None, seed: int = 0) -> Any:
+    """The walk to replay: ``walk_path`` (any format tools.walkio reads) or the scenario's
+    generated one (``generate:straight`` from its human start to its known goal)."""
+    from tools.replay import check_in_room, load_walk_spec
+
+    spec = walk_path or scenario.walk or "generate:straight"
+    walk = load_walk_spec(spec, scenario, seed=seed)
+    check_in_room(walk, scenario.room)
+    return walk
+
+
+def with_standing_tail(walk: Any, tail_s: float, seed: int = 0) -> Any:
+    """The walk, then the person standing where she stopped for ``tail_s`` (sub-millimetre
+    jitter, at the walk's rate): what ``tools.evaluate.run_one`` feeds after a recording ends,
+    so that the tracker keeps seeing her instead of declaring her lost."""
+    from tools.walkio import Walk, drop_repeats
+
+    w = drop_repeats(walk)
+    t = w.t_s - w.t_s[0]
+    rate_dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.05
+    rate_dt = min(max(rate_dt, 0.01), 0.1)
+    t_after = np.arange(t[-1] + rate_dt, t[-1] + tail_s + 1e-9, rate_dt)
+    jitter = np.random.default_rng(seed).normal(0.0, 3e-4, (t_after.size, 2))
+    xy = np.concatenate([w.xy_m, w.xy_m[-1] + jitter])
+    return Walk(w.person_id, np.concatenate([t, t_after]), xy, None, f"{w.source}+standing")
+
+
+# -- the processes -------------------------------------------------------------------------------
+
+
+class Proc:
+    """A ``wary`` subcommand as a child process; its stdout lines are collected."""
+
+    def __init__(self, name: str, argv: list[str], log_dir: Path) -> None:
+        self.name = name
+        env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+        self._err: IO[str] = open(log_dir / f"{name}.stderr", "w")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", *argv],
+            stdout=subprocess.PIPE,
+            stderr=self._err,
+            text=True,
+            env=env,
+            cwd=str(log_dir),
+        )
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append(line.rstrip("\n"))
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait_line(self, predicate: Callable[[str], bool], timeout_s: float) -> str | None:
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        with self._cond:
+            while True:
+                for line in self.lines[seen:]:
+                    if predicate(line):
+                        return line
+                seen = len(self.lines)
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and not self._reader.is_alive()):
+                    return None
+                self._cond.wait(min(left, 0.1))
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def signal(self, sig: int = signal.SIGINT) -> None:
+        if self.alive():
+            self.proc.send_signal(sig)
+
+    def kill(self) -> None:
+        if self.alive():
+            self.proc.kill()
+        self.proc.wait()
+
+    def wait(self, timeout_s: float) -> int | None:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGINT, then SIGKILL after timeout_s."""
+        self.signal(signal.SIGINT)
+        rc = self.wait(timeout_s)
+        if rc is None:
+            self.kill()
+            rc = self.proc.returncode
+        self._reader.join(timeout=2.0)
+        self._err.close()
+        return int(rc)
+
+
+@dataclass
+class Rig:
+    """SITL + companion + bridge on free loopback ports, in ``work_dir``."""
+
+    scenario: Scenario
+    work_dir: Path
+    config: str = DEMO_CONFIG
+    mav_port: int = 0
+    zenoh_port: int = 0
+
+    def __post_init__(self) -> None:
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        self.mav_port = self.mav_port or free_port(socket.SOCK_DGRAM)
+        self.zenoh_port = self.zenoh_port or free_port()
+        self.sitl: Proc | None = None
+        self.companion: Proc | None = None
+        self.bridge: Proc | None = None
+        self.log_path = self.work_dir / "flight.mcap"
+
+    @property
+    def zenoh_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def start_sitl(self, *extra: str) -> Proc:
+        x, y, _ = self.scenario.robot_start_m
+        self.sitl = Proc(
+            "sitl",
+            ["sitl", "--mavlink", f"udpout:127.0.0.1:{self.mav_port}", f"--start={x},{y},0",
+             "--quiet", *extra],
+            self.work_dir,
+        )  # fmt: skip
+        return self.sitl
+
+    def start_companion(self, *extra: str) -> Proc:
+        self.companion = Proc(
+            "companion",
+            ["companion", "--config", self.config, "--mavlink",
+             f"udpin:127.0.0.1:{self.mav_port}", "--listen", self.zenoh_endpoint,
+             "--log", str(self.log_path), *extra],
+            self.work_dir,
+        )  # fmt: skip
+        return self.companion
+
+    def start_bridge(self, walk_csv: Path, *extra: str) -> Proc:
+        self.bridge = Proc(
+            "bridge",
+            ["mocap-bridge", "--walk", str(walk_csv), "--connect", self.zenoh_endpoint,
+             "--quiet", *extra],
+            self.work_dir,
+        )  # fmt: skip
+        return self.bridge
+
+    def wait_phase(self, phase: str, timeout_s: float) -> bool:
+        assert self.companion is not None
+        return (
+            self.companion.wait_line(lambda s: s == f"wary companion: phase {phase}", timeout_s)
+            is not None
+        )
+
+    def companion_summary(self) -> dict[str, Any]:
+        assert self.companion is not None
+        for line in reversed(self.companion.lines):
+            if line.startswith("wary companion: summary "):
+                return dict(json.loads(line.split("summary ", 1)[1]))
+        return {}
+
+    def sitl_counters(self) -> dict[str, Any]:
+        if self.sitl is None:
+            return {}
+        for line in reversed(self.sitl.lines):
+            if "counters" in line:
+                return dict(json.loads(line.split("counters", 1)[1]))
+        return {}
+
+    def close(self) -> None:
+        for p in (self.bridge, self.companion, self.sitl):
+            if p is not None and p.alive():
+                p.stop()
+
+
+# -- analysis ------------------------------------------------------------------------------------
+
+
+def analyse_flight(log_path: Path, scenario: Scenario) -> dict[str, Any]:
+    """Min distance, violations, travel time from the flight log (module docstring)."""
+    from companion.flightlog import read_log
+
+    tel_t, tel_p, pose_t, pose_xy, events = [], [], [], [], []
+    land_t = math.inf
+    for r in read_log(log_path):
+        if r.topic == "/telemetry":
+            tel_t.append(r.log_time_ns * 1e-9)
+            tel_p.append(r.data["p"])
+        elif r.topic == "/poses":
+            pose_t.append(float(r.data["t"]))
+            pose_xy.append(r.data["p"][:2])
+        elif r.topic == "/events":
+            events.append((r.log_time_ns * 1e-9, r.data.get("text", "")))
+            if r.data.get("text") == "phase landing" and not math.isfinite(land_t):
+                land_t = r.log_time_ns * 1e-9
+    out: dict[str, Any] = {"telemetry_samples": len(tel_t), "poses_logged": len(pose_t)}
+    if not tel_t:
+        return out
+    tt = np.asarray(tel_t)
+    tp = np.asarray(tel_p)
+    out["robot_t_s"], out["robot_p_m"] = tt, tp
+    if not pose_t:
+        return out
+    pt = np.asarray(pose_t)
+    pxy = np.asarray(pose_xy)
+    out["person_t_s"], out["person_xy_m"] = pt, pxy
+    t0 = float(pt[0])
+    sel = (tt >= t0) & (tt <= min(land_t, float(pt[-1])))
+    if not np.any(sel):
+        return out
+    hx = np.interp(tt[sel], pt, pxy[:, 0])
+    hy = np.interp(tt[sel], pt, pxy[:, 1])
+    dx, dy = tp[sel, 0] - hx, tp[sel, 1] - hy
+    d = np.hypot(dx, dy)
+    half = 0.5 * scenario.keep_out_side_m
+    i = int(np.argmin(d))
+    goal = np.asarray(scenario.robot_goal_m)
+    at_goal = np.nonzero(np.linalg.norm(tp - goal, axis=1) <= ARRIVE_TOL_M)[0]
+    at_goal = at_goal[tt[at_goal] >= t0]
+    out.update(
+        {
+            "min_distance_m": float(d[i]),
+            "min_distance_at_s": float(tt[sel][i] - t0),
+            "min_robot_xy_m": tp[sel][i, :2].tolist(),
+            "min_person_xy_m": [float(hx[i]), float(hy[i])],
+            "violations": int(np.sum((np.abs(dx) < half) & (np.abs(dy) < half))),
+            "travel_time_s": float(tt[at_goal[0]] - t0) if at_goal.size else None,
+            "reached_goal": bool(at_goal.size),
+            "t0_wall_s": t0,
+        }
+    )
+    return out
+
+
+def plot_flight(path: Path, scenario: Scenario, flight: dict[str, Any], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    r = scenario.room
+    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    ax.add_patch(Rectangle((r.x_min_m, r.y_min_m), r.x_max_m - r.x_min_m, r.y_max_m - r.y_min_m,
+                           fill=False, lw=1.5, ec="k"))  # fmt: skip
+    for ob in scenario.obstacles:
+        ax.add_patch(Rectangle((ob.x_m[0], ob.y_m[0]), ob.x_m[1] - ob.x_m[0],
+                               ob.y_m[1] - ob.y_m[0], color="0.8"))  # fmt: skip
+    if "person_xy_m" in flight:
+        h = flight["person_xy_m"]
+        ax.plot(h[:, 0], h[:, 1], "-", color="tab:red", label="person (replayed)")
+    if "robot_p_m" in flight:
+        p = flight["robot_p_m"]
+        ax.plot(p[:, 0], p[:, 1], "-", color="tab:blue", label="drone (SITL telemetry)")
+    for g in scenario.goals_m:
+        ax.plot(g[0], g[1], "*", color="tab:red", ms=12)
+    s, g = scenario.robot_start_m, scenario.robot_goal_m
+    ax.plot(s[0], s[1], "o", color="tab:blue", ms=8, label="drone start")
+    ax.plot(g[0], g[1], "*", color="tab:blue", ms=12, label="drone goal")
+    if "min_distance_m" in flight:
+        l_m = scenario.keep_out_side_m
+        hx, hy = flight["min_person_xy_m"]
+        rx, ry = flight["min_robot_xy_m"]
+        ax.add_patch(Rectangle((hx - l_m / 2, hy - l_m / 2), l_m, l_m, fill=False, ec="tab:red",
+                               ls="--", label=f"keep-out (l = {l_m} m)"))  # fmt: skip
+        ax.plot([hx, rx], [hy, ry], ":", color="k",
+                label=f"min distance {flight['min_distance_m']:.2f} m")  # fmt: skip
+    ax.set_aspect("equal")
+    ax.set_xlim(r.x_min_m - 0.1, r.x_max_m + 0.1)
+    ax.set_ylim(r.y_min_m - 0.1, r.y_max_m + 0.1)
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# -- one flight ----------------------------------------------------------------------------------
+
+
+def fly_demo(
+    work_dir: Path,
+    scenario_name: str = DEMO_SCENARIO,
+    walk_path: str | None = None,
+    seed: int = 0,
+    tail_s: float = 12.0,
+    timeout_s: float = 150.0,
+    out: IO[str] | None = None,
+    during: Callable[[Rig], None] | None = None,
+) -> dict[str, Any]:
+    """One demo flight over real processes; returns the summary (and the traces for plotting).
+
+    ``during(rig)`` (tests) runs once the bridge has started, e.g. to kill it or send garbage.
+    """
+    from tools.walkio import save_walk_csv
+
+    say = (lambda s: print(s, file=out, flush=True)) if out is not None else (lambda s: None)
+    scenario = load_scenario(scenario_name)
+    walk = with_standing_tail(demo_walk(scenario, walk_path, seed), tail_s, seed)
+    walk_csv = work_dir / "walk.csv"
+    work_dir.mkdir(parents=True, exist_ok=True)
+    save_walk_csv(walk_csv, walk)
+    rig = Rig(scenario, work_dir)
+    t_start = time.monotonic()
+    try:
+        say(f"wary demo: SITL (MAVLink udp 127.0.0.1:{rig.mav_port}), companion (Zenoh "
+            f"{rig.zenoh_endpoint}), work dir {work_dir}")  # fmt: skip
+        rig.start_sitl()
+        rig.start_companion()
+        if not rig.wait_phase("waiting_person", 90.0):
+            raise RuntimeError(
+                "the companion did not get ready (see "
+                f"{work_dir / 'companion.stderr'}):\n" + "\n".join(_lines(rig.companion))
+            )
+        say("wary demo: drone hovering at its start; the person starts walking")
+        rig.start_bridge(walk_csv)
+        if during is not None:
+            during(rig)
+        assert rig.companion is not None
+        rc = rig.companion.wait(max(1.0, timeout_s - (time.monotonic() - t_start)))
+        if rc is None:
+            say("wary demo: the companion did not finish in time; stopping it (it lands)")
+            rig.companion.stop(30.0)
+    finally:
+        rig.close()
+    wall_s = time.monotonic() - t_start
+    comp = rig.companion_summary()
+    flight = analyse_flight(rig.log_path, scenario)
+    gaps = comp.get("setpoint_gaps", {})
+    poses = comp.get("poses", {})
+    dropped = sum(v for k, v in poses.items() if k not in ("accepted", "received"))
+    lat = comp.get("latency", {})
+    summary: dict[str, Any] = {
+        "scenario": scenario.name,
+        "walk": walk_path or scenario.walk,
+        "min_distance_m": flight.get("min_distance_m"),
+        "travel_time_s": flight.get("travel_time_s"),
+        "reached_goal": bool(flight.get("reached_goal", False)) and bool(comp.get("reached_goal")),
+        "violations": flight.get("violations"),
+        "max_setpoint_gap_ms": gaps.get("max_ms"),
+        "setpoint_gap_p99_ms": gaps.get("p99_ms"),
+        "poses_dropped": dropped,
+        "poses_accepted": poses.get("accepted"),
+        "latency_p50_ms": lat.get("e2e_p50_ms"),
+        "latency_p99_ms": lat.get("e2e_p99_ms"),
+        "transit_p50_ms": lat.get("transit_p50_ms"),
+        "plans": comp.get("plans"),
+        "fallbacks": comp.get("fallbacks"),
+        "sitl_bound_violations": rig.sitl_counters().get("bound_violations"),
+        "companion_exit": rig.companion.proc.returncode if rig.companion else None,
+        "wall_s": wall_s,
+    }
+    summary["_flight"] = flight
+    summary["_companion"] = comp
+    summary["_walk"] = walk
+    summary["_scenario"] = scenario
+    summary["_rig"] = rig
+    return summary
+
+
+def _lines(p: Proc | None) -> list[str]:
+    return [] if p is None else p.lines[-20:]
+
+
+def public(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary without the private traces (JSON-able)."""
+    return {k: v for k, v in summary.items() if not k.startswith("_")}
+
+
+def compare_with_lockstep(summary: dict[str, Any]) -> dict[str, Any]:
+    """``tools.evaluate.run_one`` on the same walk (the one the bridge replayed)."""
+    from tools.evaluate import EvalSettings, run_one
+
+    walk = summary["_walk"]
+    scenario = summary["_scenario"]
+    r = run_one(scenario, walk, "infer", EvalSettings(extra_time_s=5.0))
+    return {
+        "min_distance_m": r["min_distance_m"],
+        "travel_time_s": r["travel_time_s"],
+        "violations": r["violations"],
+        "reached_goal": r["reached_goal"],
+    }
+
+
+def bench_latency(work_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """For ``wary bench``: one demo flight; pose published -> first setpoint sent from a plan
+    that used it (median, p99, ms), its transit part (published -> received), and the largest
+    setpoint gap (ms).  Takes about 45 s."""
+    with tempfile.TemporaryDirectory(prefix="wary-bench-") as tmp:
+        s = fly_demo(Path(work_dir) if work_dir else Path(tmp), tail_s=8.0)
+    return {
+        "latency_p50_ms": s["latency_p50_ms"],
+        "latency_p99_ms": s["latency_p99_ms"],
+        "transit_p50_ms": s["transit_p50_ms"],
+        "max_setpoint_gap_ms": s["max_setpoint_gap_ms"],
+        "setpoint_gap_p99_ms": s["setpoint_gap_p99_ms"],
+        "min_distance_m": s["min_distance_m"],
+        "violations": s["violations"],
+    }
+
+
+# -- the CLI -------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--walk", metavar="FILE", help="replay this walk instead of the bundled one"
+    )
+    parser.add_argument("--scenario", default=DEMO_SCENARIO, help="scenario (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the generated walk")
+    parser.add_argument("--json", metavar="OUT", help="write the summary as JSON")
+    parser.add_argument("--plot", metavar="OUT.png", help="the flight's picture (default: none)")
+    parser.add_argument("--work-dir", metavar="DIR", help="keep logs here (default: a temp dir)")
+    parser.add_argument(
+        "--compare", action="store_true", help="also run the lockstep evaluation on the same walk"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.walk is not None and not Path(args.walk).exists():
+        raise InputError(f"--walk {args.walk}: no such file")
+    for opt in ("json", "plot"):
+        v = getattr(args, opt)
+        if v is not None and not Path(v).resolve().parent.is_dir():
+            raise InputError(f"--{opt} {v}: directory {Path(v).resolve().parent} does not exist")
+    load_scenario(args.scenario)
+    out = sys.stdout
+    tmp = None
+    if args.work_dir:
+        work = Path(args.work_dir)
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="wary-demo-")
+        work = Path(tmp.name)
+    try:
+        s = fly_demo(work, args.scenario, args.walk, args.seed, out=out)
+        pub = public(s)
+        if args.compare:
+            pub["lockstep"] = compare_with_lockstep(s)
+        _print_summary(pub, out)
+        if args.plot:
+            f = s["_flight"]
+            plot_flight(Path(args.plot), s["_scenario"], f,
+                        f"wary demo ({s['_scenario'].name}): min distance "
+                        f"{_fmt(pub['min_distance_m'])} m, travel {_fmt(pub['travel_time_s'])} s, "
+                        f"{pub['violations']} violations")  # fmt: skip
+            print(f"wary demo: picture {args.plot}", file=out)
+        if args.json:
+            Path(args.json).write_text(json.dumps(pub, indent=2, sort_keys=True) + "\n")
+            print(f"wary demo: summary {args.json}", file=out)
+        if args.work_dir:
+            print(f"wary demo: flight log {work / 'flight.mcap'}", file=out)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    ok = bool(pub["reached_goal"]) and pub["violations"] == 0
+    return 0 if ok else 1
+
+
+def _fmt(v: Any) -> str:
+    return "n/a" if v is None else f"{v:.2f}"
+
+
+def _print_summary(s: dict[str, Any], out: IO[str]) -> None:
+    lines = [
+        f"  min distance       {_fmt(s['min_distance_m'])} m",
+        f"  travel time        {_fmt(s['travel_time_s'])} s (reached goal: {s['reached_goal']})",
+        f"  violations         {s['violations']} (keep-out entries); SITL bound violations "
+        f"{s['sitl_bound_violations']}",
+        f"  setpoint gaps      max {_fmt(s['max_setpoint_gap_ms'])} ms, p99 "
+        f"{_fmt(s['setpoint_gap_p99_ms'])} ms (50 Hz: 20 ms)",
+        f"  pose -> setpoint   median {_fmt(s['latency_p50_ms'])} ms, p99 "
+        f"{_fmt(s['latency_p99_ms'])} ms (transit median {_fmt(s['transit_p50_ms'])} ms)",
+        f"  poses              {s['poses_accepted']} accepted, {s['poses_dropped']} dropped",
+        f"  plans              {s['plans']} ({s['fallbacks']} fallbacks); wall {s['wall_s']:.1f} s",
+    ]
+    if "lockstep" in s:
+        ls = s["lockstep"]
+        lines.append(
+            f"  lockstep (eval)    min distance {_fmt(ls['min_distance_m'])} m, travel "
+            f"{_fmt(ls['travel_time_s'])} s, {ls['violations']} violations"
+        )
+    print("wary demo: summary\n" + "\n".join(lines), file=out, flush=True)
