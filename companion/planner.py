@@ -27,10 +27,11 @@ created.  A plan that reaches the goal must be able to *hold* at the goal, with 
 <= p_th, from its arrival to the end of the forecast (``Plan.sample`` holds at the end, so the
 hold is part of the plan).  If the forecast ends before the planner's own horizon, a plan may end
 at the forecast's last step without reaching the goal (a "progress" plan, cost g + admissible
-cost-to-go); the pipeline replans long before that step.  When the forecast covers the planner's
-whole horizon and no safe path reaches the goal, there is no plan and the planner falls back:
-hold if holding at the start passes to the horizon, otherwise the motion (in the plane, over
-``fallback_horizon_s``) that minimises the largest marginal, ties broken by the smaller sum.
+cost-to-go); the pipeline replans long before that step.  When no plan passes (the forecast
+covers the planner's whole horizon and no safe path reaches the goal, or no safe path of any kind
+exists, or the search budget runs out), the planner falls back: hold if holding at the start
+passes to the horizon, otherwise the motion (in the plane, over ``fallback_horizon_s``) that
+minimises the largest marginal, ties broken by the smaller sum.
 
 Known approximations (documented in docs/planner.md): safety is checked at the lattice states
 (every dt_s), not in between; the paper's rectangle ignores z (people are tall); the marginal
@@ -537,6 +538,19 @@ class Planner:
         future = marg[1:]
         if kind is None:
             kind = "goal" if reached else "progress"
+            # invariants of a regular plan, checked on the way out (not stripped by python -O)
+            if future.size and float(future.max()) > prob.settings.p_th:
+                raise AssertionError(
+                    f"planner invariant: a planned state has marginal {future.max()}"
+                )
+            b = self.bound_m
+            r = self.room
+            lo = np.array([r.x_min_m, r.y_min_m, r.z_min_m]) + b - 1e-9
+            hi = np.array([r.x_max_m, r.y_max_m, r.z_max_m]) - b + 1e-9
+            if np.any(path[1:] < lo) or np.any(path[1:] > hi):
+                raise AssertionError("planner invariant: a planned state's E-box leaves the room")
+            if np.any(np.abs(vel) > prob.settings.speed_mps * (1 + 1e-6)):
+                raise AssertionError("planner invariant: a planned move exceeds the speed limit")
         return Plan(
             times_s=times,
             positions_enu_m=path,

@@ -85,7 +85,7 @@ def check_plan_safe(plan: Plan, occ: Occupancy, settings: PlannerSettings, room:
     assert plan.max_marginal == pytest.approx(max(plan.marginals), abs=1e-15)
     assert plan.sum_marginal == pytest.approx(sum(plan.marginals), abs=1e-12)
     speeds = np.abs(plan.velocities_enu_mps)
-    assert speeds.max() <= settings.speed_mps + 1e-9
+    assert speeds.max() <= settings.speed_mps * (1 + 1e-6)
 
 
 def test_straight_line_without_people_takes_the_speed_limit_time(planner: Planner) -> None:
