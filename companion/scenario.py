@@ -15,6 +15,7 @@ A scenario is a TOML file (see ``docs/scenarios.md``)::
     start = [-0.27, 2.24, 1.5]
     goal = [-0.27, -0.80, 1.5]
     speed_mps = 0.25          # per axis
+    start_delay_s = 0.0       # the robot leaves this long after the walk starts
     [safety]
     keep_out_side_m = 0.3     # l
     p_th = 0.01
@@ -53,6 +54,7 @@ class Scenario:
     robot_start_m: tuple[float, float, float]
     robot_goal_m: tuple[float, float, float]
     robot_speed_mps: float = 0.25
+    robot_start_delay_s: float = 0.0
     keep_out_side_m: float = 0.3
     p_th: float = 0.01
     human_start_m: tuple[float, float] | None = None
@@ -118,6 +120,8 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         if not (room.contains_xy(p[0], p[1]) and room.z_min_m <= p[2] <= room.z_max_m):
             raise InputError(f"{source} [robot] {what} = {list(p)} is outside the room")
     speed = _number(robot.get("speed_mps", 0.25), f"{source} [robot] speed_mps", 0.0, 10.0)
+    delay_raw = robot.get("start_delay_s", 0.0)
+    delay = 0.0 if delay_raw == 0 else _number(delay_raw, f"{source} [robot] start_delay_s", 0, 1e4)
     safety = data.get("safety", {})
     side = _number(safety.get("keep_out_side_m", 0.3), f"{source} [safety] keep_out_side_m", 0, 10)
     p_th = _number(safety.get("p_th", 0.01), f"{source} [safety] p_th", 0.0, 1.0)
@@ -144,6 +148,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         robot_start_m=start,  # type: ignore[arg-type]
         robot_goal_m=goal,  # type: ignore[arg-type]
         robot_speed_mps=speed,
+        robot_start_delay_s=delay,
         keep_out_side_m=side,
         p_th=p_th,
         human_start_m=human_start,  # type: ignore[arg-type]

@@ -9,7 +9,8 @@ fraction of that in wall time.  Computation time is measured (wall clock) but do
 simulated time.
 
 Metrics (ground-plane distance between the person's true position and the robot's true one):
-min_distance_m, travel_time_s (first time the robot is within ``arrive_tol_m`` of its goal),
+min_distance_m, travel_time_s (from the robot setting off, after the scenario's start delay, to
+the first time it is within ``arrive_tol_m`` of its goal),
 reached_goal, violations (control steps with the robot inside the keep-out square of side l round
 the person), max_tracking_error_m (per axis), plans, fallbacks, timing percentiles.
 """
@@ -78,7 +79,8 @@ def run_one(
     start = np.asarray(scenario.robot_start_m, dtype=np.float64)
     goal = np.asarray(scenario.robot_goal_m, dtype=np.float64)
     sim.reset(start)
-    core = Pipeline(ps, scenario.room, scenario.goals_m, cert.bound_m, start, goal, t0_s=0.0)
+    delay_s = scenario.robot_start_delay_s
+    core = Pipeline(ps, scenario.room, scenario.goals_m, cert.bound_m, start, None, t0_s=0.0)
     truth, walk_end_s = _truth(walk)
     t_samples = walk.t_s - walk.t_s[0]
     xy_samples = walk.xy_m
@@ -91,7 +93,7 @@ def run_one(
     t_samples = np.concatenate([t_samples, t_after])
     xy_samples = np.concatenate([xy_samples, xy_samples[-1] + jitter])
     i_sample = 0
-    t_end = min(es.max_time_s, walk_end_s + es.extra_time_s)
+    t_end = min(es.max_time_s, max(walk_end_s, scenario.robot_start_delay_s) + es.extra_time_s)
     half_l = 0.5 * scenario.keep_out_side_m
     n_steps = int(math.ceil(t_end / es.control_dt_s))
     min_d = math.inf
@@ -104,6 +106,8 @@ def run_one(
         while i_sample < len(t_samples) and t_samples[i_sample] <= t + 1e-9:
             core.on_pose(walk.person_id, float(t_samples[i_sample]), xy_samples[i_sample])
             i_sample += 1
+        if core.goal_enu_m is None and t >= delay_s - 1e-9:
+            core.set_goal(goal)  # the robot sets off (after the scenario's start delay)
         core.step(t)
         ref_pos, ref_vel = core.setpoint(t)
         sim.set_reference(ref_pos, ref_vel)
@@ -121,7 +125,7 @@ def run_one(
             trace["ref"].append(np.asarray(ref_pos).tolist())
             trace["human"].append(human.tolist())
         if travel is None and np.linalg.norm(robot - goal) <= es.arrive_tol_m:
-            travel = t
+            travel = t - delay_s
             if t >= walk_end_s:
                 break
         if travel is not None and t >= walk_end_s:
