@@ -478,3 +478,17 @@ def test_closed_loop_with_the_real_predictor_forecast(planner: Planner) -> None:
             break
     assert np.allclose(p, GOAL, atol=1e-9) and t < 14.0
     assert min_d > planner.settings.keep_out_side_m / 2 + BOUND_M[0]
+
+
+def test_mass_that_left_the_grid_counts_where_the_rectangle_leaves_the_grid() -> None:
+    base = empty_forecast(100)
+    off = Occupancy(base.grid, 0.0, 0.2, base.sat, base.slack, out_of_room=np.full(101, 0.05))
+    near_wall = np.array([-0.27, PAPER_ROOM.y_min_m + 0.1, 1.5])  # its rectangle leaves the grid
+    pl = Planner(PlannerSettings.paper(), PAPER_ROOM, BOUND_M)
+    plan = pl.plan(off, START, near_wall, 0.0)
+    assert not plan.reached_goal and plan.fallback is not None and "keep-out" in plan.fallback
+    assert pl.plan(off, START, GOAL, 0.0).reached_goal  # away from the walls it does not count
+    lax = Planner(
+        dataclasses.replace(PlannerSettings.paper(), count_off_grid_mass=False), PAPER_ROOM, BOUND_M
+    )
+    assert lax.plan(off, START, near_wall, 0.0).reached_goal
