@@ -669,6 +669,11 @@ class Daemon:
             while self.poses_after_ready == 0 and self.mono() < deadline:
                 self._check()
                 time.sleep(0.005)
+        delay_s = float(getattr(cfg.scenario, "robot_start_delay_s", 0.0))
+        if delay_s > 0:  # the scenario's start delay after the person appears (as run_one)
+            self._set_phase("start_delay")
+            end = self.mono() + delay_s
+            self._wait(lambda: self.mono() >= end, delay_s + 1.0, "start delay")
         self.mission_start_mono_s = self.mono()
         with self._mission_lock:
             self.mission_active = True  # the core loop sets the goal and replans now

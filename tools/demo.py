@@ -101,6 +101,7 @@ class Proc:
         self.name = name
         env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
         self._err: IO[str] = open(log_dir / f"{name}.stderr", "w")  # noqa: SIM115
+        self._out: IO[str] = open(log_dir / f"{name}.stdout", "w")  # noqa: SIM115
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "tools.cli", *argv],
             stdout=subprocess.PIPE,
@@ -110,6 +111,7 @@ class Proc:
             cwd=str(log_dir),
         )
         self.lines: list[str] = []
+        self.closed = False
         self._cond = threading.Condition()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -119,6 +121,9 @@ class Proc:
         for line in self.proc.stdout:
             with self._cond:
                 self.lines.append(line.rstrip("\n"))
+                if not self.closed:
+                    self._out.write(line)
+                    self._out.flush()
                 self._cond.notify_all()
         with self._cond:
             self._cond.notify_all()
@@ -163,7 +168,10 @@ class Proc:
             self.kill()
             rc = self.proc.returncode
         self._reader.join(timeout=2.0)
-        self._err.close()
+        with self._cond:
+            self._err.close()
+            self._out.close()
+            self.closed = True
         return int(rc)
 
 
@@ -243,15 +251,19 @@ class Rig:
 
     def close(self) -> None:
         for p in (self.bridge, self.companion, self.sitl):
-            if p is not None and p.alive():
+            if p is not None and not p.closed:
                 p.stop()
 
 
 # -- analysis ------------------------------------------------------------------------------------
 
 
-def analyse_flight(log_path: Path, scenario: Scenario) -> dict[str, Any]:
-    """Min distance, violations, travel time from the flight log (module docstring)."""
+def analyse_flight(
+    log_path: Path, scenario: Scenario, person_id: str | None = None
+) -> dict[str, Any]:
+    """Min distance, violations, travel time from the flight log (module docstring).
+
+    ``person_id``: whose poses are the person's truth (default: the first pose's id)."""
     from companion.flightlog import read_log
 
     tel_t, tel_p, pose_t, pose_xy, events = [], [], [], [], []
@@ -261,6 +273,10 @@ def analyse_flight(log_path: Path, scenario: Scenario) -> dict[str, Any]:
             tel_t.append(r.log_time_ns * 1e-9)
             tel_p.append(r.data["p"])
         elif r.topic == "/poses":
+            if person_id is None:
+                person_id = r.data["id"]
+            if r.data["id"] != person_id:
+                continue
             pose_t.append(float(r.data["t"]))
             pose_xy.append(r.data["p"][:2])
         elif r.topic == "/events":
@@ -289,8 +305,9 @@ def analyse_flight(log_path: Path, scenario: Scenario) -> dict[str, Any]:
     half = 0.5 * scenario.keep_out_side_m
     i = int(np.argmin(d))
     goal = np.asarray(scenario.robot_goal_m)
+    delay_s = float(getattr(scenario, "robot_start_delay_s", 0.0))
     at_goal = np.nonzero(np.linalg.norm(tp - goal, axis=1) <= ARRIVE_TOL_M)[0]
-    at_goal = at_goal[tt[at_goal] >= t0]
+    at_goal = at_goal[tt[at_goal] >= t0 + delay_s]
     out.update(
         {
             "min_distance_m": float(d[i]),
@@ -298,7 +315,7 @@ def analyse_flight(log_path: Path, scenario: Scenario) -> dict[str, Any]:
             "min_robot_xy_m": tp[sel][i, :2].tolist(),
             "min_person_xy_m": [float(hx[i]), float(hy[i])],
             "violations": int(np.sum((np.abs(dx) < half) & (np.abs(dy) < half))),
-            "travel_time_s": float(tt[at_goal[0]] - t0) if at_goal.size else None,
+            "travel_time_s": float(tt[at_goal[0]] - t0 - delay_s) if at_goal.size else None,
             "reached_goal": bool(at_goal.size),
             "t0_wall_s": t0,
         }
@@ -401,7 +418,7 @@ def fly_demo(
         rig.close()
     wall_s = time.monotonic() - t_start
     comp = rig.companion_summary()
-    flight = analyse_flight(rig.log_path, scenario)
+    flight = analyse_flight(rig.log_path, scenario, walk.person_id)
     gaps = comp.get("setpoint_gaps", {})
     poses = comp.get("poses", {})
     dropped = sum(v for k, v in poses.items() if k not in ("accepted", "received"))
