@@ -469,6 +469,10 @@ class Daemon:
             "link_alive": self.heartbeat.alive,
             "poses": self.intake.counters(),
             "setpoints_sent": self.streamer.sent,
+            "people": {
+                pid: {"t": m.t_s, "seq": m.seq, "p": list(m.p_room_m)}
+                for pid, m in list(self.intake.last_accepted.items())
+            },
         }
 
     def _publish_state(self) -> None:
