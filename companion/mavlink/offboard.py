@@ -137,6 +137,7 @@ class SetpointStreamer:
         self._yaw = yaw_ned_rad
         self._stop = threading.Event()
         self._paused = threading.Event()
+        self._tick_lock = threading.Lock()
         self._last: SetpointFields | None = None
         self._last_send_s: float | None = None
         self.gaps = GapStats()
@@ -159,9 +160,11 @@ class SetpointStreamer:
         return time.monotonic() - self.first_sent_s
 
     def pause(self) -> None:
-        self._paused.set()
-        self._last_send_s = None
-        self.first_sent_s = None
+        """Stop sending; when this returns no further setpoint goes out until resume()."""
+        with self._tick_lock:  # waits for a tick in flight, so none is sent after we return
+            self._paused.set()
+            self._last_send_s = None
+            self.first_sent_s = None
 
     def resume(self) -> None:
         self._paused.clear()
@@ -193,8 +196,9 @@ class SetpointStreamer:
     def _loop(self) -> None:
         next_s = time.monotonic()
         while not self._stop.is_set():
-            if not self._paused.is_set():
-                self._tick()
+            with self._tick_lock:
+                if not self._paused.is_set():
+                    self._tick()
             next_s += self._period_s
             delay_s = next_s - time.monotonic()
             if delay_s < -self._period_s:  # starved by the OS: resync, do not burst
