@@ -49,8 +49,15 @@ def simulate(
     fine_dt_s: float = 1e-3,
     seed: int = 0,
     adversaries: tuple[str, ...] = ADVERSARIES,
+    start: str = "kernel",
 ) -> MonteCarloResult:
-    """Largest |r| over ``runs`` trajectories per adversary, from random starts in the kernel."""
+    """Largest |r| over ``runs`` trajectories per adversary.
+
+    ``start`` = "kernel": random states of the safe set S_L, its boundary included;
+    "origin": r = 0, v = 0 (to see how close the adversaries can push the error to the bound).
+    """
+    if start not in ("kernel", "origin"):
+        raise ValueError(f"start {start!r}: expected 'kernel' or 'origin'")
     hold = max(1, round(ctrl.dt_s / fine_dt_s))
     if abs(hold * fine_dt_s - ctrl.dt_s) > 1e-9:
         raise ValueError("fine_dt_s must divide the control period")
@@ -59,6 +66,8 @@ def simulate(
     per: dict[str, float] = {}
     for adv in adversaries:
         r, v = _starts(ctrl, runs, rng)
+        if start == "origin":
+            r, v = np.zeros(runs), np.zeros(runs)
         n = r.size
         # planner/disturbance state for the stochastic adversaries
         up = rng.choice([-1.0, 1.0], n) * planner_speed_mps

@@ -93,8 +93,20 @@ def test_monte_carlo_never_leaves_the_bound(sys):
     res = simulate(c, 0.25, 0.1, 0.1, runs=16, duration_s=3.0, fine_dt_s=2e-3, seed=11)
     assert set(res.per_adversary_m) == set(ADVERSARIES)
     assert res.max_abs_r_m <= cert_box * (1 + 1e-9), res.per_adversary_m
-    # and the adversaries push it close to the bound: the bound is not loose
-    assert res.max_abs_r_m >= 0.97 * cert_box
+    # from the origin, the adversaries push the error onto the bound itself: it is tight
+    tight = simulate(
+        c,
+        0.25,
+        0.1,
+        0.1,
+        runs=8,
+        duration_s=3.0,
+        fine_dt_s=2e-3,
+        seed=5,
+        adversaries=("square", "greedy"),
+        start="origin",
+    )
+    assert cert_box * (1 - 1e-3) <= tight.max_abs_r_m <= cert_box * (1 + 1e-9)
 
 
 def test_sampling_matters_continuous_bound_is_beaten_at_100hz():
