@@ -704,14 +704,18 @@ class Daemon:
             self.action.land()
         except CommandError as exc:
             self.say(f"land refused: {exc}")
+            if self._link_lost.is_set() and not self.stop_event.is_set():
+                raise LinkLost() from None
             return
         deadline = self.mono() + 30.0
         while self.mono() < deadline and not self.abort_event.is_set():
             s = self.telemetry.state()
             if s.landed is LandedState.ON_GROUND and (s.pos_enu_m is None or s.pos_enu_m[2] < 0.1):
                 break
-            if not self.heartbeat.alive:
-                self.say("link lost while landing: the autopilot lands on its own failsafe")
+            if self._link_lost.is_set():
+                self.say("link lost while landing (the autopilot's own failsafe lands it)")
+                if not self.stop_event.is_set():
+                    raise LinkLost()
                 return
             time.sleep(0.05)
         self._set_phase("landed")

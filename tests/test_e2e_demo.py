@@ -3,19 +3,31 @@ MAVLink -> SITL (``tools.demo.fly_demo``), and the same flight against the locks
 
 from __future__ import annotations
 
+import json
 import math
+import time
 
 import numpy as np
 import pytest
+import zenoh
 
-from tools.demo import compare_with_lockstep, fly_demo, public
+from companion.zenoh_io import ZenohSettings, open_session
+from tools.demo import Rig, compare_with_lockstep, fly_demo, public
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
+SENT: dict[str, int] = {}
+
+
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    s = fly_demo(tmp_path_factory.mktemp("e2e"), tail_s=8.0)
+    # while she walks, garbage and a 2 kHz flood arrive on the pose keys: none of it may reach
+    # the filter, so the flight must still match the lockstep run (which sees no garbage)
+    def during(rig: Rig) -> None:
+        _garbage_sender(rig.zenoh_endpoint, SENT)
+
+    s = fly_demo(tmp_path_factory.mktemp("e2e"), tail_s=8.0, during=during)
     print("\ne2e flight:", public(s))
     return s
 
@@ -27,7 +39,7 @@ def test_drone_reaches_goal_round_the_crossing_person(flight):
     assert flight["reached_goal"]
     assert flight["violations"] == 0
     assert flight["sitl_bound_violations"] == 0
-    assert flight["poses_dropped"] == 0 and flight["poses_accepted"] > 150
+    assert flight["poses_accepted"] > 150
     # she really crossed the drone's line (y = 0.8) between its start and goal ...
     h = f["person_xy_m"]
     y_line = sc.robot_start_m[1]
@@ -54,3 +66,89 @@ def test_real_time_flight_agrees_with_lockstep_eval(flight):
     # the same core on the same walk: minimum distance within a few centimetres
     assert abs(ls["min_distance_m"] - flight["min_distance_m"]) < 0.05
     assert abs(ls["travel_time_s"] - flight["travel_time_s"]) < 1.0
+
+
+def test_garbage_and_flood_on_the_pose_keys_are_dropped_and_counted(flight):
+    s, sent = flight, SENT
+    c = s["_companion"]["poses"]
+    print("\ngarbage:", public(s), "\nsent:", sent, "\ncounted:", c)
+    assert s["companion_exit"] == 0
+    assert s["reached_goal"] and s["violations"] == 0
+    assert c["not_json"] >= sent["random_bytes"]  # (some flood bytes may overflow the queue)
+    assert c["non_finite"] >= sent["nan"]
+    assert c["wrong_version"] >= sent["version"]
+    assert c["outside_room"] >= sent["teleport_10m"]
+    assert c["teleport"] >= sent["teleport_2m"]
+    # a re-sent latest pose is a duplicate, or older than one accepted since
+    assert c["time_backwards"] + c["duplicate"] >= sent["backwards"] + sent["duplicate"]
+    flood = sent["flood_bytes"] + sent["flood_schema"]
+    assert flood > 1500
+    dropped = sum(v for k, v in c.items() if k not in ("accepted", "received"))
+    assert dropped >= sum(sent.values()) - c["queue_overflow"]
+    # the real person was tracked throughout: every pose she sent that was not rate limited
+    assert c["accepted"] > 150
+    assert math.isfinite(s["min_distance_m"]) and s["min_distance_m"] > 0.15
+
+
+def _garbage_sender(endpoint: str, sent: dict[str, int]) -> None:
+    """Random bytes, NaN, wrong version, a 10 m and a 2 m teleport, time going backwards, a
+    duplicate, and a 2 kHz flood, on the pose keys (while the real person walks).  Her latest
+    accepted pose is read from the companion's state (wary/drones/d0/state)."""
+    session = open_session(ZenohSettings(connect=(endpoint,)))
+    latest: dict[str, dict] = {}
+
+    def on_state(smp: zenoh.Sample) -> None:
+        people = json.loads(smp.payload.to_bytes()).get("people", {})
+        if "h0" in people:
+            latest["h0"] = people["h0"]
+
+    sub = session.declare_subscriber("wary/drones/d0/state", on_state)
+    rng = np.random.default_rng(7)
+    try:
+        deadline = time.monotonic() + 10.0
+        while "h0" not in latest and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert "h0" in latest, "the companion's state never showed h0"
+
+        def put(key: str, payload: bytes, what: str) -> None:
+            session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+            sent[what] = sent.get(what, 0) + 1
+
+        k0 = "wary/humans/h0/pose"
+        for _ in range(3):
+            put(k0, rng.bytes(int(rng.integers(1, 300))), "random_bytes")
+            h = latest["h0"]
+            last = {"v": 1, "id": "h0", "t": h["t"], "seq": h["seq"], "frame": "room",
+                    "p": h["p"], "q": None}  # fmt: skip
+            put(k0, json.dumps(last).encode(), "duplicate")
+            nan = b'{"v":1,"id":"h0","t":%.6f,"seq":1,"frame":"room","p":[NaN,0.5,1.7]}' % (
+                time.time()
+            )
+            put(k0, nan, "nan")
+            put("wary/humans/g1/pose", json.dumps(dict(last, id="g1", v=2)).encode(), "version")
+            far = dict(last, t=time.time(), p=[last["p"][0] + 10.0, last["p"][1], last["p"][2]])
+            put(k0, json.dumps(far).encode(), "teleport_10m")
+            y2 = last["p"][1] + 2.0 if last["p"][1] < 0.5 else last["p"][1] - 2.0
+            jump = dict(last, t=time.time(), p=[last["p"][0], y2, last["p"][2]])
+            put(k0, json.dumps(jump).encode(), "teleport_2m")
+            back = dict(last, t=last["t"] - 0.5)
+            put(k0, json.dumps(back).encode(), "backwards")
+            time.sleep(0.3)
+        # 2 kHz flood for 1.5 s: junk, and valid-looking poses of a person with a fresh id each
+        t_end = time.monotonic() + 1.5
+        next_s = time.monotonic()
+        i = 0
+        while time.monotonic() < t_end:
+            i += 1
+            if i % 2:
+                put(f"wary/humans/f{i % 5}/pose", rng.bytes(64), "flood_bytes")
+            else:
+                put(k0, b'{"v":1,"id":"h0","t":"soon","seq":0,"frame":"room","p":[0,0,1]}',
+                    "flood_schema")  # fmt: skip
+            next_s += 0.0005
+            delay = next_s - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    finally:
+        sub.undeclare()
+        session.close()
