@@ -257,10 +257,10 @@ def astar(  # type: ignore[no-untyped-def]
     does not depend on z inside the room, so a monotone altitude profile loses nothing).
     Step cost: move length (m) + c0dt.  A successor is rejected when its tracking-error box
     leaves the room (not generated) or its marginal exceeds p_th (checked lazily when the state
-    is first popped: it is then closed, never expanded, never a terminal).  Terminals: the exact goal reached from a
-    lattice node within one cell per axis at a step >= k_goal (holding there is safe to the
-    horizon, checked by the caller), or - if ``allow_leaf`` - any node at step n_steps, at cost
-    g + h.  Returns (status, terminal_node, expansions, nodes).
+    is first popped: it is then closed, never expanded, never a terminal).  Terminals: the
+    exact goal reached from a lattice node within one cell per axis at a step >= k_goal (holding
+    there is safe to the horizon, checked by the caller), or - if ``allow_leaf`` - any node at
+    step n_steps, at cost g + h.  Returns (status, terminal_node, expansions, nodes).
     """
     nx = xvalid.shape[0]
     ny = yvalid.shape[0]
