@@ -25,6 +25,7 @@ against.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numba
@@ -505,7 +506,7 @@ def choose_components(
 
 def forecast_occupancy(
     grid: Grid,
-    st: Stencils,
+    st: Stencils | Sequence[Stencils],
     probs: NDArray[np.float64],
     xy_now_m: NDArray[np.float64],
     t0_s: float,
@@ -518,11 +519,17 @@ def forecast_occupancy(
 ) -> Occupancy:
     """Forecast from the person at ``xy_now_m`` (t0_s) under belief ``probs`` (goal-major).
 
-    With ``cov_now_m2`` the start is that Gaussian round xy_now_m (a filter's uncertainty, which
-    grows during a tracking dropout), otherwise a point.
+    ``st`` may be several stencil groups (e.g. the known goals' and the heading goal's): their
+    hypotheses follow each other in ``probs.ravel()`` in the order given.  With ``cov_now_m2``
+    the start is that Gaussian round xy_now_m (a filter's uncertainty, which grows during a
+    tracking dropout), otherwise a point.
     """
     if not np.all(np.isfinite(xy_now_m)):
         raise ValueError("forecast start must be finite")
+    groups = [st] if isinstance(st, Stencils) else list(st)
+    sizes = [g.gather.shape[0] for g in groups]
+    if sum(sizes) != probs.size:
+        raise ValueError(f"belief has {probs.size} hypotheses, stencils {sum(sizes)}")
     comp_idx, comp_w, dropped = choose_components(probs, drop_weight)
     if cov_now_m2 is None:
         start_idx, start_w = start_splat(grid, xy_now_m)
@@ -530,24 +537,29 @@ def forecast_occupancy(
     else:
         start_idx, start_w, tail = start_gaussian(grid, xy_now_m, cov_now_m2)
     dropped += tail
-    if use_kernel:
-        occ = np.zeros((n_steps + 1, grid.ny, grid.nx))
-        pruned = np.zeros(n_steps + 1)
-        if st.radius == 1:
+    occ = np.zeros((n_steps + 1, grid.ny, grid.nx))
+    pruned = np.zeros(n_steps + 1)
+    offset = 0
+    for g, size in zip(groups, sizes, strict=True):
+        sel = (comp_idx >= offset) & (comp_idx < offset + size)
+        idx, w = comp_idx[sel] - offset, comp_w[sel]
+        offset += size
+        if idx.size == 0:
+            continue
+        if not use_kernel:
+            occ += propagate_reference(g, idx, w, start_idx, start_w, n_steps)
+        elif g.radius == 1:
+            pr = np.zeros(n_steps + 1)
             _propagate_kernel_r1(
-                st.gather, comp_idx, comp_w, start_idx, start_w, n_steps, trim_line_mass,
-                occ, pruned,
-            )  # fmt: skip
+                g.gather, idx, w, start_idx, start_w, n_steps, trim_line_mass, occ, pr
+            )
             # mass pruned after step k is shown at k and missing from k + 1 on
-            pruned = np.concatenate([[0.0], pruned[:-1]])
+            pruned[1:] += pr[:-1]
         else:
             _propagate_kernel(
-                st.gather, st.dy, st.dx, st.radius, comp_idx, comp_w,
+                g.gather, g.dy, g.dx, g.radius, idx, w,
                 start_idx, start_w, n_steps, trim_line_mass, occ, pruned,
             )  # fmt: skip
-    else:
-        occ = propagate_reference(st, comp_idx, comp_w, start_idx, start_w, n_steps)
-        pruned = np.zeros(n_steps + 1)
     sat = np.zeros((n_steps + 1, grid.ny + 1, grid.nx + 1))
     _summed_area_kernel(occ, sat)
     slack = dropped + np.cumsum(pruned)

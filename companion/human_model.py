@@ -57,6 +57,16 @@ def q_of_step(pos_m: ArrayLike, step_vec_m: ArrayLike, goal_m: ArrayLike, step_m
     return float(-(np.linalg.norm(u) + np.linalg.norm(x + u - g)) / step_m)
 
 
+HEADING_GOAL_DISTANCE_M = 1.0e4
+
+
+def heading_goal(pos_m: ArrayLike, heading_unit: ArrayLike) -> NDArray[np.float64]:
+    """A goal far along a heading: Q(x, u; x + D h) = -|u| + u . h - D + O(L^2 / D), so the policy
+    it induces is "keep walking along h", the same everywhere (D = 10 km)."""
+    h = np.asarray(heading_unit, dtype=np.float64)
+    return np.asarray(pos_m, dtype=np.float64) + HEADING_GOAL_DISTANCE_M * h
+
+
 def log_policy(q: NDArray[np.float64], beta: float | NDArray[np.float64]) -> NDArray[np.float64]:
     """log P(u | x; beta, g) from Q over the last axis (eq. 2), numerically stable."""
     z = np.asarray(beta, dtype=np.float64)[..., None] * q

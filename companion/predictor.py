@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from companion.belief import Belief
 from companion.forecast import Stencils, build_stencils, forecast_occupancy
 from companion.grid import Grid, Room
-from companion.human_model import action_directions, observed_step_loglik
+from companion.human_model import action_directions, heading_goal, observed_step_loglik
 from companion.occupancy import Occupancy
 from companion.settings import PredictorSettings
 
@@ -86,7 +86,10 @@ class Predictor:
             raise ValueError(f"goals must be finite (x, y) pairs, got {self.goals_m.tolist()}")
         self.betas = np.asarray(settings.beta_values, dtype=np.float64)
         self.grid = grid if grid is not None else Grid.over_room(room, settings.cell_m)
-        self.belief = Belief(settings.beta_values, self.goals_m.shape[0], settings.beta_prior)
+        n_goals = self.goals_m.shape[0] + (1 if settings.heading_goal else 0)
+        self.belief = Belief(settings.beta_values, n_goals, settings.beta_prior)
+        # the heading hypothesis: an exponential average of her unit steps (None: not walked yet)
+        self._heading_vec: NDArray[np.float64] | None = None
         self.speed = SpeedEstimator(settings)
         self._dirs = action_directions(settings.n_headings)
         self._last_t_s: float | None = None
@@ -129,12 +132,42 @@ class Predictor:
             ll = observed_step_loglik(
                 self._last_xy_m, step, self.goals_m, self.betas, model_step_m, self._dirs
             )
+            if self.settings.heading_goal:
+                # scored against the heading she had *before* this step (no peeking)
+                h = self.heading_unit()
+                if h is None:
+                    ll_h = np.full((1, self.betas.size), -math.log(self._dirs.shape[0]))
+                else:
+                    g = heading_goal(self._last_xy_m, h)[None, :]
+                    ll_h = observed_step_loglik(
+                        self._last_xy_m, step, g, self.betas, model_step_m, self._dirs
+                    )
+                ll = np.vstack([ll, ll_h])
+                self._update_heading(step, step_len, dt)
             self.belief.measurement_update(ll)
         else:
             self.skipped_repeats += 1
         self._last_t_s, self._last_xy_m = t_s, xy
         self.updates += 1
         return UpdateReport(t_s, measured, step_len, self.speed.used_mps)
+
+    def heading_unit(self) -> NDArray[np.float64] | None:
+        """Her recent walking direction (unit vector), or None before she has walked."""
+        v = self._heading_vec
+        if v is None:
+            return None
+        n = float(np.hypot(v[0], v[1]))
+        return None if n < 1e-6 else v / n
+
+    def _update_heading(self, step: NDArray[np.float64], step_len: float, dt_s: float) -> None:
+        if step_len / dt_s < self.settings.speed_walking_min_mps:
+            return  # standing: keep the last heading
+        u = step / step_len
+        if self._heading_vec is None:
+            self._heading_vec = u.copy()
+        else:
+            alpha = 1.0 - math.exp(-dt_s / self.settings.heading_tau_s)
+            self._heading_vec = self._heading_vec + alpha * (u - self._heading_vec)
 
     def coast(self, t_s: float) -> None:
         """An update period with no new measurement: only the HMM time update runs.
@@ -150,18 +183,41 @@ class Predictor:
 
     # -- forecast -----------------------------------------------------------------------------
     def _quantised_step_m(self) -> tuple[int, float]:
+        """The forecast's step length: the estimated speed times ``forecast_speed_margin``,
+        rounded *up* to the speed quantum, so that the forecast never reaches less far than the
+        estimate says she walks."""
         q = self.settings.speed_quantum
-        raw = self.speed.used_mps * self.settings.dt_s
-        key = round(math.log(raw / self.grid.cell_m) / math.log1p(q))
+        raw = self.speed.used_mps * self.settings.forecast_speed_margin * self.settings.dt_s
+        key = math.ceil(math.log(raw / self.grid.cell_m) / math.log1p(q) - 1e-9)
         return key, self.grid.cell_m * (1.0 + q) ** key
 
     def stencils(self) -> Stencils:
-        """The stencils for the current speed estimate (cached per quantised speed)."""
+        """The known goals' stencils for the current speed estimate (cached per quantised speed)."""
+        return self._stencils_for(self.goals_m)
+
+    def heading_stencils(self) -> Stencils:
+        """The heading hypothesis' stencils: a far goal along her heading quantised to
+        ``heading_quanta`` directions, from the room's centre (the policy is the same everywhere
+        but at the walls)."""
+        h = self.heading_unit()
+        n = self.settings.heading_quanta
+        ang = 0.0 if h is None else math.atan2(h[1], h[0])
+        aq = 2.0 * math.pi * round(ang / (2.0 * math.pi / n)) / n
+        centre = np.array(
+            [
+                0.5 * (self.room.x_min_m + self.room.x_max_m),
+                0.5 * (self.room.y_min_m + self.room.y_max_m),
+            ]
+        )
+        g = heading_goal(centre, np.array([math.cos(aq), math.sin(aq)]))
+        return self._stencils_for(np.round(g[None, :], 6))
+
+    def _stencils_for(self, goals_m: NDArray[np.float64]) -> Stencils:
         q, step_m = self._quantised_step_m()
         key = (
             self.grid,
             self.room,
-            tuple(map(tuple, self.goals_m.tolist())),
+            tuple(map(tuple, goals_m.tolist())),
             tuple(self.betas.tolist()),
             q,
             self.settings.speed_quantum,
@@ -170,7 +226,7 @@ class Predictor:
         st = _SHARED_STENCILS.get(key)
         if st is None:
             st = build_stencils(
-                self.grid, self.room, self.goals_m, self.betas, step_m, self.settings.n_headings
+                self.grid, self.room, goals_m, self.betas, step_m, self.settings.n_headings
             )
             _SHARED_STENCILS[key] = st
             while len(_SHARED_STENCILS) > max(_SHARED_MAX, self._max_cached):
@@ -189,9 +245,12 @@ class Predictor:
         """Occupancy for steps k = 0..n_steps at t_s + k*dt_s, starting from xy_m (optionally a
         Gaussian of covariance cov_m2 round it)."""
         s = self.settings
+        groups = [self.stencils()]
+        if s.heading_goal:
+            groups.append(self.heading_stencils())
         return forecast_occupancy(
             self.grid,
-            self.stencils(),
+            groups,
             self.belief.probs,
             np.asarray(xy_m, dtype=np.float64).reshape(2),
             t_s,

@@ -30,6 +30,14 @@ class PredictorSettings:
         (exponential average with time constant speed_tau_s over steps faster than
         speed_walking_min_mps); the estimate is held within [speed_min_mps, speed_max_mps]
         and the raw value is reported beside it.
+    forecast_speed_margin: the forecast walks at this multiple of the estimated speed (rounded up
+        to ``speed_quantum``), because the estimate lags a person who speeds up.
+    heading_goal: add one goal hypothesis "she keeps walking the way she is heading" (a goal
+        at infinity along her recent heading, estimated online from her steps with time
+        constant heading_tau_s and quantised to heading_quanta directions for the forecast).
+        Our extension of the paper's goal set (its Sec. IV-C "online model updates"): a person
+        walking straight to a goal the robot does not know is then explained, and forecast,
+        instead of being read as a random walk round where she stands.
     drop_weight: total belief weight of (beta, goal) components the forecast may skip for speed;
         the skipped weight is carried as slack, so rectangle masses stay upper bounds.
     trim_line_mass: an edge row/column of a component's window whose mass is below this is
@@ -51,6 +59,10 @@ class PredictorSettings:
     drop_weight: float = 1e-3
     trim_line_mass: float = 1e-7
     speed_quantum: float = 0.1
+    forecast_speed_margin: float = 1.1
+    heading_goal: bool = True
+    heading_tau_s: float = 0.7
+    heading_quanta: int = 32
 
     def __post_init__(self) -> None:
         b = self.beta_values
@@ -70,6 +82,8 @@ class PredictorSettings:
             raise ValueError("need 0 < speed_min_mps <= speed_prior_mps <= speed_max_mps")
         if self.n_headings < 4:
             raise ValueError(f"n_headings must be at least 4, got {self.n_headings}")
+        if not (math.isfinite(self.forecast_speed_margin) and self.forecast_speed_margin >= 1):
+            raise ValueError("forecast_speed_margin must be at least 1")
         if not 0 <= self.drop_weight < 0.5:
             raise ValueError(f"drop_weight must be in [0, 0.5), got {self.drop_weight}")
 

@@ -48,7 +48,9 @@ def _walk(n=12, dt=0.1, speed=0.45, heading=np.pi / 2, start=(0.2, -0.5)):
 
 
 def test_predictor_belief_matches_brute_force_bayes_over_steps():
-    s = PredictorSettings.paper().with_(beta_values=(0.05, 0.5, 2.0, 10.0), epsilon=0.03)
+    s = PredictorSettings.paper().with_(
+        beta_values=(0.05, 0.5, 2.0, 10.0), epsilon=0.03, heading_goal=False
+    )
     p = Predictor(s, ROOM, GOALS)
     t, xy = _walk()
     dirs = action_directions(s.n_headings)

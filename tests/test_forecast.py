@@ -93,8 +93,7 @@ def test_dropped_components_keep_the_bound():
 
 
 def test_confident_forecast_heads_for_the_goal():
-    p = _predictor(beta_values=(10.0,), drop_weight=0.0)
-    p.goals_m = GOALS[:1]
+    p = _predictor(beta_values=(10.0,), drop_weight=0.0, heading_goal=False)
     p = Predictor(p.settings, ROOM, GOALS[:1])
     occ = p.forecast(0.0, (-0.17, 0.0))  # goal due north, 2.6 m away
     k = occ.n_steps
@@ -107,3 +106,23 @@ def test_garbage_start_is_refused():
     p = _predictor()
     with pytest.raises(ValueError, match="finite"):
         p.forecast(0.0, (np.nan, 0.0))
+
+
+def test_heading_hypothesis_forecasts_her_straight_walk_to_an_unknown_goal():
+    # she walks due east; the only known goal is far north: the heading hypothesis explains her
+    s = PredictorSettings.paper().with_(horizon_s=2.0, cell_m=0.1)
+    p = Predictor(s, ROOM, GOALS[:1])
+    for i in range(25):
+        p.observe(0.1 * i, (-1.5 + 0.045 * i, -0.5))
+    goal_post = p.belief.goal_marginal()
+    assert goal_post[-1] > 0.9  # the heading hypothesis
+    assert p.belief.mean_log_beta() > 1.5
+    occ = p.forecast(2.4, (-1.5 + 0.045 * 24, -0.5))
+    k = occ.n_steps
+    east = occ.rect_mass(k, -0.4, 1.66, -1.04, 0.0) - occ.slack[k]
+    assert east > 0.8
+    off = _predictor(heading_goal=False)
+    off = Predictor(off.settings, ROOM, GOALS[:1])
+    for i in range(25):
+        off.observe(0.1 * i, (-1.5 + 0.045 * i, -0.5))
+    assert off.belief.mean_log_beta() < 0.0  # without it she looks irrational

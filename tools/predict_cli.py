@@ -85,6 +85,8 @@ def replay(
         "beta_posterior": [],
         "mean_log_beta": [],
         "goals": predictor.goals_m.tolist(),
+        "goal_labels": [f"goal{i}" for i in range(predictor.goals_m.shape[0])]
+        + (["heading"] if s.heading_goal else []),
         "goal_posterior": [],
         "loglik_1s": [],
         "speed_mps": [],
