@@ -4,6 +4,7 @@ Sections:
 - reference: the authors' problem size: 26 x 26 grid over the paper's room (0.146 m cells),
   10 steps of 0.21 s, 1 goal x 5 betas, uniform belief (nothing can be dropped).
 - fine: 5 cm cells over the paper's room, 4 s horizon, 3 goals x 10 betas, uniform belief.
+  (The problems are fixed: the heading hypothesis, which adds a goal, is off here.)
 - fine_replayed: the fine problem over the updates of a replayed recorded walk.
 - planner: a full replan at 5 cm (added by the planner when present).
 - sitl: lockstep simulation speed of dynamics + controller (when present).
@@ -94,14 +95,14 @@ def _uniform_case(p: Predictor, repeat: int) -> dict[str, Any]:
 
 def bench_reference(repeat: int) -> dict[str, Any]:
     sc = load_scenario("paper-room")
-    s = PredictorSettings.reference().with_(drop_weight=0.0)
+    s = PredictorSettings.reference().with_(drop_weight=0.0, heading_goal=False)
     grid = Grid(sc.room.x_min_m, sc.room.y_min_m, 0.146, 26, 26)
     return _uniform_case(Predictor(s, sc.room, sc.goals_m[:1], grid=grid), repeat)
 
 
 def bench_fine(repeat: int) -> dict[str, Any]:
     sc = load_scenario("paper-room")
-    s = PredictorSettings.fine().with_(drop_weight=0.0)
+    s = PredictorSettings.fine().with_(drop_weight=0.0, heading_goal=False)
     return _uniform_case(Predictor(s, sc.room, FINE_GOALS), max(5, repeat // 3))
 
 
@@ -110,7 +111,7 @@ def bench_fine_replayed() -> dict[str, Any]:
     from tools.replay import resample
 
     sc = load_scenario("pilot-room")
-    s = PredictorSettings.fine()
+    s = PredictorSettings.fine().with_(heading_goal=False)  # the fixed 3 goals x 10 betas
     shared = Path(__file__).resolve().parents[1].parent / "shared" / "data"
     bag = shared / "pilot_walks_same_room" / "sylvia_on_phone.bag"
     if bag.exists():
