@@ -135,3 +135,60 @@ def test_mavsdk_flies_wary_sitl():
     lines = stdout.splitlines()
     assert any("mode=OFFBOARD" in line and "armed=yes" in line for line in lines)
     assert "wary sitl: counters" in stdout and '"bound_violations": 0' in stdout
+
+
+async def _takeoff_with_params(port: int, ap) -> dict:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+    out: dict = {}
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as drone:
+        await drone.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await drone.first_autopilot(timeout_s=30.0)
+        assert system is not None
+        act, tel, par = ActionAsync(system), TelemetryAsync(system), ParamAsync(system)
+        out["alt_before"] = await act.get_takeoff_altitude()
+        await act.set_takeoff_altitude(0.7)  # PARAM_SET MIS_TAKEOFF_ALT
+        out["alt_after"] = await act.get_takeoff_altitude()
+        out["sys_id"] = await par.get_param_int("MAV_SYS_ID")  # PX4 bytewise int32
+        all_params = await par.get_all_params()
+        out["names"] = {p.name for p in all_params.float_params} | {
+            p.name for p in all_params.int_params
+        }
+        await act.arm()
+        await act.takeoff()  # NAV_TAKEOFF with NaN altitude: MIS_TAKEOFF_ALT
+
+        async def altitude_m() -> float:
+            return -float((await tel.position_velocity_ned()).position.down_m)
+
+        await _wait_for(
+            altitude_m,
+            lambda z: abs(z - 0.7) < 0.02,
+            30.0,
+            "takeoff altitude",
+        )
+        await _wait_for(tel.flight_mode, lambda m: m == FlightMode.HOLD, 10.0, "hold after takeoff")
+        await act.land()
+        await _wait_for(tel.armed, lambda a: not a, 30.0, "disarmed after landing")
+    return out
+
+
+def test_mavsdk_params_takeoff_and_land():
+    from sitl.mavlink_endpoint import MavlinkEndpoint
+    from sitl.runner import SitlThread
+
+    vehicle, cert = factory.load_vehicle_and_certificate()
+    ap = factory.make_autopilot(vehicle, cert)
+    port = free_udp_port()
+    with SitlThread(MavlinkEndpoint(ap, f"udpout:127.0.0.1:{port}"), speedup=4.0) as st:
+        out = asyncio.run(asyncio.wait_for(_takeoff_with_params(port, ap), timeout=120.0))
+        assert st.error is None
+    assert out["alt_before"] == pytest.approx(1.0)
+    assert out["alt_after"] == pytest.approx(0.7)
+    assert out["sys_id"] == 1
+    assert {"MIS_TAKEOFF_ALT", "COM_OF_LOSS_T", "MAV_SYS_ID"} <= out["names"]
+    assert not ap.armed and ap.position_enu_m[2] == 0.0
+    assert ap.sim.bound_violations == 0
