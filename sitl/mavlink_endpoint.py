@@ -371,6 +371,8 @@ class MavlinkEndpoint:
     def report(self) -> dict[str, Any]:
         out: dict[str, Any] = dict(self.counters)
         out["bound_violations"] = self.ap.sim.bound_violations
+        out["saturated_control_steps"] = self.ap.sim.saturated_steps
+        out["governor_limited_ticks"] = self.ap.governor_limited_ticks
         out["max_tracking_error_m"] = [float(x) for x in self.ap.sim.max_tracking_error_m]
         if self.signing_policy is not None:
             out["signing_refused_by_type"] = dict(self.signing_policy.refused)
