@@ -85,3 +85,13 @@ def test_overload_leaves_the_bound_and_is_counted(vc, factor):
     assert sim.bound_violations > 0
     assert np.any(sim.max_tracking_error_m > sim.bound_m)
     assert sim.within_bound() is False or sim.bound_violations > 0
+
+
+def test_worst_case_inside_bound_at_the_minimum_physics_rate(vc):
+    v, c = vc
+    sim = SimVehicle(v, c, make_disturbance("worst", v), seed=4, physics_hz=200.0, ground_z_m=None)
+    sim.reset((0.0, 0.0, 1.0))
+    _adversarial_reference_run(sim, 10.0, 4)
+    assert sim.bound_violations == 0
+    assert np.all(sim.max_tracking_error_m <= sim.bound_m)
+    assert np.min(sim.max_tracking_error_m / sim.bound_m) > 0.9
