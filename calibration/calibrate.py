@@ -13,7 +13,10 @@ share one):
 
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Callable
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +24,7 @@ from calibration.artifact import SYSTEM_OF_AXIS, TrackingCertificate
 from calibration.barrier import exact_bound
 from calibration.controller import AxisController, sampled_bound
 from calibration.errors import CalibrationError
+from calibration.hji import GridSolution, solve_axis
 from calibration.vehicle import AxisSystem, VehicleParams
 
 #: Relative margin added to the bisected sampled-data bound (the feasibility check is on samples).
@@ -37,8 +41,12 @@ def compute_certificate(
     resolution: int = DEFAULT_RESOLUTION,
     control_period_s: float = DEFAULT_CONTROL_PERIOD_S,
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> TrackingCertificate:
-    """The certificate for ``vehicle``; ``resolution`` 0 skips the grid solver."""
+    """The certificate for ``vehicle``; ``resolution`` 0 skips the grid solver.
+
+    ``workers`` > 1 solves the distinct axis systems' grids in parallel processes (same numbers).
+    """
     if not 0.0 < control_period_s <= 0.1:
         raise CalibrationError(f"control period {control_period_s} s: must be in (0, 0.1] s")
     if resolution != 0 and not 41 <= resolution <= 1601:
@@ -53,7 +61,7 @@ def compute_certificate(
     residual = 0.0
     tables: dict[str, np.ndarray] = {}
     info: dict[str, object] = {"barrier_iterations": {}, "grid": {}}
-    for index, (name, sys) in enumerate(distinct.items()):
+    for name, sys in distinct.items():
         res = exact_bound(sys)
         exact[name] = res.bound_m
         info["barrier_iterations"][name] = res.iterations  # type: ignore[index]
@@ -67,14 +75,8 @@ def compute_certificate(
         )
         sampled[name] = l_s * (1.0 + SAMPLED_MARGIN)
         grid[name] = float("nan")
-        if resolution:
-            from calibration.hji import solve_axis
-
-            def stage(frac: float, _n: str = name, _i: int = index) -> None:
-                if progress is not None:
-                    progress(f"grid HJI {_n}", (_i + frac) / len(distinct))
-
-            sol = solve_axis(sys, resolution, progress=stage)
+    if resolution:
+        for name, sol in _solve_grids(distinct, resolution, progress, workers).items():
             grid[name] = sol.bound_m
             residual = max(residual, sol.residual)
             tables.update(sol.tables(name))
@@ -102,3 +104,52 @@ def compute_certificate(
         tables=tables,
         info=info,
     )
+
+
+_SHARED_PROGRESS: Any = None
+
+
+def _init_worker(shared: Any) -> None:
+    global _SHARED_PROGRESS
+    _SHARED_PROGRESS = shared
+
+
+def _solve_in_worker(index: int, sys: AxisSystem, resolution: int) -> GridSolution:
+    def stage(frac: float) -> None:
+        if _SHARED_PROGRESS is not None:
+            _SHARED_PROGRESS[index] = frac
+
+    return solve_axis(sys, resolution, progress=stage)
+
+
+def _solve_grids(
+    distinct: dict[str, AxisSystem], resolution: int, progress: Progress | None, workers: int
+) -> dict[str, GridSolution]:
+    names = list(distinct)
+    if workers <= 1 or len(names) == 1:
+        out = {}
+        for i, name in enumerate(names):
+
+            def stage(frac: float, _n: str = name, _i: int = i) -> None:
+                if progress is not None:
+                    progress(f"grid HJI {_n}", (_i + frac) / len(names))
+
+            out[name] = solve_axis(distinct[name], resolution, progress=stage)
+        return out
+    ctx = multiprocessing.get_context("fork")
+    shared = ctx.Array("d", len(names), lock=False)
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(names)),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(shared,),
+    ) as pool:
+        futures = {
+            name: pool.submit(_solve_in_worker, i, distinct[name], resolution)
+            for i, name in enumerate(names)
+        }
+        while not all(f.done() for f in futures.values()):
+            wait(list(futures.values()), timeout=0.25, return_when=FIRST_EXCEPTION)
+            if progress is not None:
+                progress(f"grid HJI {'+'.join(names)}", sum(shared) / len(names))
+        return {name: f.result() for name, f in futures.items()}

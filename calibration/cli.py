@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -14,23 +15,36 @@ from calibration.errors import CalibrationError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--vehicle", metavar="NAME|FILE", help="built-in vehicle name or TOML file")
+    mode.add_argument(
+        "--vehicle",
+        metavar="NAME|FILE",
+        help="built-in vehicle name or TOML file (default: paper-crazyflie)",
+    )
     mode.add_argument("--check", metavar="FILE", help="print what an artifact holds")
     mode.add_argument(
         "--from-log", metavar="FILE", help="estimate the error box from a flight log (CSV or ULog)"
     )
     parser.add_argument("--out", metavar="FILE", help="artifact to write (.npz)")
     parser.add_argument(
-        "--resolution", type=int, default=None, metavar="N", help="grid solver N x N (0: skip)"
+        "--resolution",
+        type=int,
+        default=None,
+        metavar="N",
+        help="grid HJI solver on N x N cells (default 101; 0 skips the grid cross-check)",
     )
     parser.add_argument("--json", metavar="OUT", help="also write the summary as JSON")
     parser.add_argument(
-        "--control-rate-hz", type=float, default=100.0, help="rate the controller runs at"
+        "--control-rate-hz",
+        type=float,
+        default=100.0,
+        metavar="HZ",
+        help="rate the controller is sampled at, zero-order hold (default 100)",
     )
     parser.add_argument(
         "--margin",
         type=float,
         default=None,
+        metavar="M",
         help="with --from-log: relative margin on the largest observed error (default 0.25)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -74,6 +88,7 @@ def _calibrate(args: argparse.Namespace) -> int:
             resolution=resolution,
             control_period_s=1.0 / args.control_rate_hz,
             progress=progress,
+            workers=max(1, min(2, os.cpu_count() or 1)),
         )
     finally:
         if bar is not None:
@@ -112,6 +127,7 @@ def _summary(cert: Any, wall_s: float | None) -> dict[str, Any]:
         "residual": m["residual"],
         "control_period_s": m["control_period_s"],
         "wall_s": wall_s,
+        "grid_cpu_s": {k: v.get("cpu_s") for k, v in m["info"].get("grid", {}).items()},
     }
     return out
 
@@ -134,8 +150,19 @@ def _print_summary(s: dict[str, Any], out: str | None) -> None:
         f"box side 2E = {', '.join(f'{x:.4f}' for x in s['box_side_m'])} m"
     )
     print(f"grid residual max|dV/dt| = {res:.3g} m/s" if res is not None else "grid: skipped")
+    low = [
+        "xyz"[i]
+        for i, g in enumerate(s["grid_bound_m"])
+        if g is not None and g < s["continuous_bound_m"][i]
+    ]
+    if low:
+        print(
+            f"WARNING: grid bound below the exact bound on axis {','.join(low)}: the grid solve "
+            "stopped before its value settled (not used for the certificate)"
+        )
     if s.get("wall_s") is not None:
-        print(f"wall time {s['wall_s']:.2f} s")
+        cpu = ", ".join(f"{k} {v:.1f} s" for k, v in s["grid_cpu_s"].items() if v is not None)
+        print(f"wall time {s['wall_s']:.2f} s" + (f" (grid CPU time: {cpu})" if cpu else ""))
     if out:
         print(f"wrote {out}")
 

@@ -16,11 +16,12 @@ p component, so the Godunov flux is exact per dimension and has the least dissip
 monotone fluxes), third-order TVD Runge-Kutta (Shu & Osher) in pseudo-time with the obstacle
 ``V = max(V, l)`` after each stage, CFL 0.8.
 
-Stopping rule: every ``check_s`` of pseudo-time the solver measures the residual
-max |V(T + check) - V(T)| / check over the cells with V <= ``roi`` * min V (the set whose level
-defines the bound and its neighbourhood; far cells whose trajectories leave the domain keep
-creeping upward through the boundary and do not bear on the bound), and stops when it is below
-``tol_mps`` or at ``max_time_s``.  The bound is min V over the grid.  V(x, T) is non-decreasing
+Stopping rule: every ``check_tau`` half-periods (tau = 2 W / alpha_min) of pseudo-time the solver
+measures the residual max |V(T + dT) - V(T)| / dT over the cells with V <= ``roi`` * min V (the
+set whose level defines the bound and its neighbourhood; far cells whose trajectories leave the
+domain keep creeping upward through the boundary and do not bear on the bound), and stops when it
+is below ``tol_rel`` * E / tau after at least ``min_time_tau`` half-periods, or at
+``max_time_tau``.  The bound is min V over the grid.  V(x, T) is non-decreasing
 in T, so stopping early errs *low* (unsafe) and numerical dissipation errs high: the report gives
 both the residual and the history of min V so the reader can judge; the certified bound comes from
 the exact construction (``barrier.py``) and this is its cross-check.
@@ -28,6 +29,7 @@ the exact construction (``barrier.py``) and this is its cross-check.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -51,6 +53,7 @@ class GridSettings:
     check_tau: float = 0.05  # residual check interval, in half-periods tau = 2 W / alpha_min
     tol_rel: float = 0.02  # stop when the residual < tol_rel * E / tau  (E: domain scale)
     roi: float = 1.5
+    min_time_tau: float = 4.0  # never stop before this (V_T rises towards V with T: early errs low)
     max_time_tau: float = 12.0
 
 
@@ -66,6 +69,7 @@ class GridSolution:
     steps: int
     converged: bool
     history: list[tuple[float, float, float]] = field(default_factory=list)  # (T, min V, residual)
+    cpu_s: float = 0.0  # process CPU time the solve took (less load-sensitive than wall time)
 
     def gradients(self) -> tuple[Array, Array]:
         g_r, g_v = np.gradient(self.value_m, self.r_m, self.v_mps, edge_order=2)
@@ -91,6 +95,7 @@ class GridSolution:
             "converged": self.converged,
             "bound_m": self.bound_m,
             "residual_mps": self.residual,
+            "cpu_s": self.cpu_s,
         }
 
 
@@ -175,6 +180,7 @@ def solve_axis(
     if settings is not None and resolution != s.resolution:
         s = GridSettings(**{**s.__dict__, "resolution": resolution})
     n = s.resolution
+    cpu0 = time.process_time()
     scale_r = exact_bound(sys).bound_m  # domain scale only; the grid's answer is its own
     w = sys.w_max_mps
     r = np.linspace(-s.r_extent * scale_r, s.r_extent * scale_r, n)
@@ -226,7 +232,7 @@ def solve_axis(
                 first_residual / tol_mps
             )
             progress(float(min(1.0, max(by_res, (check + 1) / max_checks))))
-        if residual < tol_mps:
+        if residual < tol_mps and t >= s.min_time_tau * tau * (1.0 - 1e-9):
             converged = True
             break
     if progress is not None:
@@ -242,4 +248,5 @@ def solve_axis(
         steps=steps,
         converged=converged,
         history=history,
+        cpu_s=time.process_time() - cpu0,
     )
