@@ -210,9 +210,19 @@ class Pipeline:
         self.last_occupancy = occ
         return True
 
+    def forecast_clock(self) -> tuple[float, int]:
+        """One forecast clock for everyone: the shortest step among the people (in the
+        predictor's "cell" mode that is the fastest walker's), so their forecasts add up."""
+        s = self._pred_settings
+        clocks = [p.predictor.forecast_clock() for p in self.persons.values()]
+        if not clocks:
+            return s.dt_s, s.n_steps
+        dt = min(c[0] for c in clocks)
+        return dt, max(1, math.ceil(s.horizon_s / dt - 1e-9))
+
     def forecast(self, now_s: float) -> Occupancy:
         """The summed forecast of everyone in the room (union bound), from now_s."""
-        s = self._pred_settings
+        dt, n = self.forecast_clock()
         occs = []
         for p in self.persons.values():
             if p.tracker.kf is None:
@@ -226,28 +236,28 @@ class Pipeline:
                         xy,
                         now_s - p.tracker.last_accept_s,
                         now_s,
-                        s.dt_s,
-                        s.n_steps,
+                        dt,
+                        n,
                         self.settings.lost_speed_mps,
                     )  # fmt: skip
                 )
             else:
                 xy, cov = p.tracker.estimate(now_s)
-                occs.append(p.predictor.forecast(now_s, xy, cov_m2=cov))
+                occs.append(p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n)))
         if not occs:
             return Occupancy(
                 self.grid,
                 now_s,
-                s.dt_s,
-                np.zeros((s.n_steps + 1, self.grid.ny + 1, self.grid.nx + 1)),
-                np.zeros(s.n_steps + 1),
+                dt,
+                np.zeros((n + 1, self.grid.ny + 1, self.grid.nx + 1)),
+                np.zeros(n + 1),
             )
         if len(occs) == 1:
             return occs[0]
         return Occupancy(
             self.grid,
             now_s,
-            s.dt_s,
+            dt,
             np.sum([o.sat for o in occs], axis=0),
             np.sum([o.slack for o in occs], axis=0),
         )

@@ -182,17 +182,27 @@ class Predictor:
         self.belief.time_update(self.settings.epsilon)
 
     # -- forecast -----------------------------------------------------------------------------
-    def _quantised_step_m(self) -> tuple[int, float]:
-        """The forecast's step length: the estimated speed times ``forecast_speed_margin``,
-        rounded *up* to the speed quantum, so that the forecast never reaches less far than the
-        estimate says she walks."""
-        q = self.settings.speed_quantum
-        raw = self.speed.used_mps * self.settings.forecast_speed_margin * self.settings.dt_s
-        key = math.ceil(math.log(raw / self.grid.cell_m) / math.log1p(q) - 1e-9)
-        return key, self.grid.cell_m * (1.0 + q) ** key
+    def forecast_clock(self) -> tuple[float, int, int, float]:
+        """(forecast dt_s, number of steps, speed key, step length m) for the current speed.
+
+        The forecast walks at ``forecast_speed_margin`` times the estimated speed (the estimate
+        lags a person who speeds up; a forecast whose support ends short of her protects nothing
+        there).  In ``forecast_step = "cell"`` mode (default) one forecast step is one cell:
+        dt = cell / (margin * speed), so the stencils never depend on the speed and are built
+        once; the horizon is covered by ceil(horizon / dt) steps.  In ``"dt"`` mode the step is
+        ``dt_s`` and the step length margin * speed * dt_s is rounded up to ``speed_quantum``.
+        """
+        s = self.settings
+        v = self.speed.used_mps * s.forecast_speed_margin
+        if s.forecast_step == "cell":
+            dt = self.grid.cell_m / v
+            return dt, max(1, math.ceil(s.horizon_s / dt - 1e-9)), 0, self.grid.cell_m
+        q = s.speed_quantum
+        key = math.ceil(math.log(v * s.dt_s / self.grid.cell_m) / math.log1p(q) - 1e-9)
+        return s.dt_s, s.n_steps, key, self.grid.cell_m * (1.0 + q) ** key
 
     def stencils(self) -> Stencils:
-        """The known goals' stencils for the current speed estimate (cached per quantised speed)."""
+        """The known goals' stencils (per quantised speed in "dt" mode; one set in "cell" mode)."""
         return self._stencils_for(self.goals_m)
 
     def heading_stencils(self) -> Stencils:
@@ -213,7 +223,7 @@ class Predictor:
         return self._stencils_for(np.round(g[None, :], 6))
 
     def _stencils_for(self, goals_m: NDArray[np.float64]) -> Stencils:
-        q, step_m = self._quantised_step_m()
+        _, _, q, step_m = self.forecast_clock()
         key = (
             self.grid,
             self.room,
@@ -241,10 +251,18 @@ class Predictor:
         xy_m: ArrayLike,
         use_kernel: bool = True,
         cov_m2: ArrayLike | None = None,
+        clock: tuple[float, int] | None = None,
     ) -> Occupancy:
-        """Occupancy for steps k = 0..n_steps at t_s + k*dt_s, starting from xy_m (optionally a
-        Gaussian of covariance cov_m2 round it)."""
+        """Occupancy for steps k = 0..n at t_s + k*dt (``forecast_clock``), starting from xy_m
+        (optionally a Gaussian of covariance cov_m2 round it)."""
         s = self.settings
+        dt_f, n_f, _, _ = self.forecast_clock()
+        if clock is not None:
+            # a shared clock (several people): in "cell" mode a shorter step than her own only
+            # makes her faster in the forecast, which is conservative; a longer one is refused
+            if s.forecast_step == "cell" and clock[0] > dt_f * (1 + 1e-9):
+                raise ValueError(f"shared forecast step {clock[0]:.4f} s exceeds hers {dt_f:.4f} s")
+            dt_f, n_f = clock
         groups = [self.stencils()]
         if s.heading_goal:
             groups.append(self.heading_stencils())
@@ -254,8 +272,8 @@ class Predictor:
             self.belief.probs,
             np.asarray(xy_m, dtype=np.float64).reshape(2),
             t_s,
-            s.dt_s,
-            s.n_steps,
+            dt_f,
+            n_f,
             s.drop_weight,
             s.trim_line_mass,
             use_kernel=use_kernel,

@@ -30,6 +30,8 @@ class PredictorSettings:
         (exponential average with time constant speed_tau_s over steps faster than
         speed_walking_min_mps); the estimate is held within [speed_min_mps, speed_max_mps]
         and the raw value is reported beside it.
+    forecast_step: "cell" (one forecast step = one cell at the forecast speed, so stencils never
+        depend on the speed) or "dt" (steps of dt_s; the bench's reference problem).
     forecast_speed_margin: the forecast walks at this multiple of the estimated speed (rounded up
         to ``speed_quantum``), because the estimate lags a person who speeds up.
     heading_goal: add one goal hypothesis "she keeps walking the way she is heading" (a goal
@@ -59,6 +61,7 @@ class PredictorSettings:
     drop_weight: float = 1e-3
     trim_line_mass: float = 1e-7
     speed_quantum: float = 0.1
+    forecast_step: str = "cell"
     forecast_speed_margin: float = 1.1
     heading_goal: bool = True
     heading_tau_s: float = 0.7
@@ -82,6 +85,8 @@ class PredictorSettings:
             raise ValueError("need 0 < speed_min_mps <= speed_prior_mps <= speed_max_mps")
         if self.n_headings < 4:
             raise ValueError(f"n_headings must be at least 4, got {self.n_headings}")
+        if self.forecast_step not in ("cell", "dt"):
+            raise ValueError(f"forecast_step must be 'cell' or 'dt', got {self.forecast_step!r}")
         if not (math.isfinite(self.forecast_speed_margin) and self.forecast_speed_margin >= 1):
             raise ValueError("forecast_speed_margin must be at least 1")
         if not 0 <= self.drop_weight < 0.5:
@@ -103,7 +108,12 @@ class PredictorSettings:
     def reference() -> PredictorSettings:
         """Bench problem (a): the authors' implementation's size: 10 steps of 0.21 s, 5 betas."""
         return PredictorSettings(
-            beta_values=log_spaced(0.05, 10.0, 5), dt_s=0.21, horizon_s=2.1, cell_m=0.146
+            beta_values=log_spaced(0.05, 10.0, 5),
+            dt_s=0.21,
+            horizon_s=2.1,
+            cell_m=0.146,
+            forecast_step="dt",
+            forecast_speed_margin=1.0,
         )
 
     @staticmethod

@@ -16,7 +16,7 @@ import pytest
 
 from companion.pipeline import Pipeline, PipelineSettings, lost_person_occupancy, parse_method
 from companion.planner import PAPER_ROBOT_GOAL_ENU_M, PAPER_ROBOT_START_ENU_M, PAPER_ROOM
-from companion.settings import log_spaced
+from companion.settings import PredictorSettings, log_spaced
 
 GOALS_M = [(-0.17, 2.60)]  # the paper room's known goal
 BOUND_M = np.array([0.1, 0.1, 0.05])  # tracking-error half-widths
@@ -262,8 +262,10 @@ def test_lost_person_occupancy_radii() -> None:
 def test_methods_fixed_and_infer_belief_shapes() -> None:
     goals = [(-0.17, 2.60), (-2.0, 0.78)]
     cores = {}
+    paper_model = PredictorSettings.paper().with_(heading_goal=False)  # the paper's goal set
     for m in ("infer", "fixed:10", "fixed:0.05"):
-        core = Pipeline(PipelineSettings(method=m), PAPER_ROOM, goals, BOUND_M, START, GOAL)
+        ps = PipelineSettings(method=m, predictor=paper_model)
+        core = Pipeline(ps, PAPER_ROOM, goals, BOUND_M, START, GOAL)
         fly(core, 3.0, diagonal)
         cores[m] = core.persons["h0"].predictor
     inf, f10, f005 = cores["infer"], cores["fixed:10"], cores["fixed:0.05"]
