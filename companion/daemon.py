@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import DaemonConfig
-from companion.daemon_core import CoreProcess, PoseItem, TickResult
+from companion.daemon_core import GRID_DT_S, CoreProcess, PoseItem, TickResult
 from companion.flightlog import FlightLog
 from companion.intake import GoalIntake, PoseIntake
 from companion.mavlink.action import Action, CommandError
@@ -57,6 +57,7 @@ from companion.zenoh_io import Publisher, open_session
 ARRIVE_TOL_M = 0.1  # the vehicle within this of the goal (and the reference on it): arrived
 TAKEOFF_TOL_M = 0.05
 CORE_PERIOD_S = 0.01
+SETTLE_S = 0.05  # the core runs this far behind now, so that late poses are not reordered
 STATE_PERIOD_S = 0.2
 
 
@@ -192,8 +193,12 @@ class Daemon:
         self._goal_sent = False
         self.last_status: dict[str, Any] = {}
         self.verdicts: dict[str, int] = {}
-        self.poses_after_ready = 0
         self.ready_mono_s: float | None = None
+        self.anchor_mono_s: float | None = None  # core time 0: the first pose (or mission start)
+        self._first_pose_after_ready_mono_s: float | None = None
+        self._start_on_pose = False  # main -> core loop: start the mission at the next pose
+        self._start_request = False  # main -> core loop: start the mission now
+        self._goal_at_mono_s = 0.0
         self.newest_pose: tuple[float, float] | None = None  # (t_wall, rx_wall)
         self._current_rx_s = 0.0  # arrival (wall) of the pose being handed to the pipeline
         self.intake = PoseIntake(self.session, sc.room, self._on_pose, log=self.log)
@@ -256,8 +261,8 @@ class Daemon:
         self._pending.append(
             (person_id, t_s, float(xy_m[0]), float(xy_m[1]), t_wall_s, self._current_rx_s)
         )
-        if self.ready_mono_s is not None:
-            self.poses_after_ready += 1
+        if self._start_on_pose and self._first_pose_after_ready_mono_s is None:
+            self._first_pose_after_ready_mono_s = t_s
 
     def _on_local_position(self, msg: Message) -> None:
         self._tel_log.append((time.time_ns(), msg))
@@ -309,7 +314,6 @@ class Daemon:
             sc.goals_m,
             cert.bound_m,
             start_enu_m,
-            self.mono(),
             warm_goal_enu_m=self.goal_enu_m,
         )
         self._core_thread = threading.Thread(target=self._core_loop, name="core", daemon=True)
@@ -361,13 +365,43 @@ class Daemon:
             return
         if core.in_flight:
             return
-        send_goal = None
+        now = self.mono()
+        if self.anchor_mono_s is None:
+            if self._pending:
+                anchor = self._pending[0][1]  # the first pose: core time 0, as in lockstep
+            elif self._start_request:
+                anchor = now
+            else:
+                return
+            core.reset(self.start_enu_m, anchor)
+            self.anchor_mono_s = anchor
+        anchor = self.anchor_mono_s
+        # grid points SETTLE_S in the past: every pose stamped before them has arrived (transit
+        # is a few ms), so the core sees the same sequence as in lockstep
+        k_to = math.floor((now - SETTLE_S - anchor) / GRID_DT_S + 1e-9)
+        if k_to < 0:  # not yet (or a pose stamped ahead of this clock): wait until it is due
+            return
+        delay_s = float(getattr(self.cfg.scenario, "robot_start_delay_s", 0.0))
+        start_at = None
+        if self._start_on_pose and self._first_pose_after_ready_mono_s is not None:
+            start_at = self._first_pose_after_ready_mono_s + delay_s
+        elif self._start_request:
+            start_at = now
+        if start_at is not None and not self.mission_active:
+            with self._mission_lock:
+                self._start_on_pose = self._start_request = False
+                self._goal_at_mono_s = start_at
+                self.mission_start_mono_s = start_at
+                self.mission_active = True
+        send_goal, goal_at = None, now
         if self.mission_active and (self.goal_changed or not self._goal_sent):
             send_goal = self.goal_enu_m.copy()
+            goal_at = now if self._goal_sent else self._goal_at_mono_s
             self.goal_changed = False
             self._goal_sent = True
-        poses, self._pending = self._pending, []
-        core.tick(self.mono(), poses, send_goal)
+        poses = [(pid, t - anchor, x, y, tw, rx) for pid, t, x, y, tw, rx in self._pending]
+        self._pending = []
+        core.tick(k_to, poses, send_goal, goal_at - anchor)
 
     def _on_result(self, res: TickResult) -> None:
         for k, v in res.verdicts.items():
@@ -519,6 +553,7 @@ class Daemon:
     def _put_plan(self, plan: Plan, mission_active: bool = False) -> None:
         """Main thread: stop the mission's plans reaching the cell, then put this one."""
         with self._mission_lock:
+            self._start_on_pose = self._start_request = False
             self.mission_active = mission_active
             self.cell.put(plan, _PlanMeta(next(self._plan_ids), None, None, time.time()))
 
@@ -667,20 +702,19 @@ class Daemon:
             self._wait(at_start, climb_s, "takeoff did not reach its altitude")
         self.ready_mono_s = self.mono()
         self._set_phase("ready")
+        # the core loop starts the mission (so that the goal lands on the right grid point): at
+        # the first pose from now on, or when asked to
         if f.start_on == "first_pose":
-            deadline = self.mono() + f.wait_for_person_s
             self._set_phase("waiting_person")
-            while self.poses_after_ready == 0 and self.mono() < deadline:
+            self._start_on_pose = True
+            deadline = self.mono() + f.wait_for_person_s
+            while not self.mission_active and self.mono() < deadline:
                 self._check()
                 time.sleep(0.005)
-        delay_s = float(getattr(cfg.scenario, "robot_start_delay_s", 0.0))
-        if delay_s > 0:  # the scenario's start delay after the person appears (as run_one)
-            self._set_phase("start_delay")
-            end = self.mono() + delay_s
-            self._wait(lambda: self.mono() >= end, delay_s + 1.0, "start delay")
-        self.mission_start_mono_s = self.mono()
-        with self._mission_lock:
-            self.mission_active = True  # the core loop sets the goal and replans now
+        if not self.mission_active:
+            self._start_on_pose = False
+            self._start_request = True
+        self._wait(lambda: self.mission_active, 10.0, "the mission did not start")
         self._set_phase("mission")
         self._wait(lambda: self.reached_goal, 600.0, "goal not reached")
         self.say(f"goal reached after {self.travel_time_s:.2f} s")

@@ -5,13 +5,19 @@ Measured on this project's 2-core machine: a forecast or plan call holds Python'
 then misses ten ticks in a row.  So the daemon runs :class:`companion.pipeline.Pipeline` in a
 child process (``spawn``) and talks to it over a pipe:
 
-- the daemon sends ``("tick", now_s, poses, goal_enu_m | None)`` when the previous tick was
-  answered (ticks coalesce while the core is busy: poses accumulate, none is lost);
-  ``poses`` is a list of ``(person_id, t_s, x_m, y_m, t_wall_s, rx_wall_s)``, ``t_s`` already on
-  the daemon's monotonic time base;
-- the core applies the poses in order (``on_pose``), sets the goal if one came, calls
-  ``step(now_s)`` and answers :class:`TickResult` (with the new plan, the belief summary, the
-  compact forecast and its peak grid when it replanned).
+- time in the core is ``tau = t_mono - anchor``, the anchor being the first accepted pose (or
+  the mission start if nobody came): the core is created then (``("reset", start_enu_m)``), so
+  that its belief ticks fall where the lockstep evaluation's do;
+- the daemon sends ``("tick", k_to, poses, goal_enu_m | None, goal_at_tau_s)`` when the previous
+  tick was answered; poses are ``(person_id, tau_s, x_m, y_m, t_wall_s, rx_wall_s)``;
+- the core keeps the poses not yet due and runs the **lockstep grid**: for each
+  ``tau = k * GRID_DT_S`` up to ``k_to`` it feeds the poses with stamps <= tau, sets the goal when
+  ``tau >= goal_at``, then calls ``step(tau)`` -- exactly the sequence of calls
+  ``tools.evaluate.run_one`` makes, so the same walk gives the same plans.  After a stall it
+  catches up at most ``MAX_CATCH_UP`` grid points (the skipped ones only delay replans);
+- it answers :class:`TickResult`, with the new plan (times shifted back to the daemon's
+  monotonic clock), the belief summary, the compact forecast and its peak grid when it
+  replanned.
 
 The core is pure: time comes in the message.  The daemon's threads then hold the GIL only for
 short Python work.
@@ -19,9 +25,10 @@ short Python work.
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -33,6 +40,9 @@ from companion.pipeline import Pipeline, PipelineSettings
 from companion.planner import Plan
 
 PoseItem = tuple[str, float, float, float, float, float]
+GRID_DT_S = 0.02  # tools.evaluate.EvalSettings.control_dt_s
+MAX_CATCH_UP = 25  # grid points (0.5 s)
+STAMP_TOL_S = 1e-6  # wall-clock stamps carry ~2e-7 s of rounding
 
 
 @dataclass
@@ -83,16 +93,21 @@ def compact_forecast(pipeline: Pipeline, min_mass: float = 1e-3) -> tuple[dict[s
 
 def _worker(conn: Connection, init: dict[str, Any]) -> None:
     try:
-        p = _make(init)
         # warm up the numba kernels (loading them from cache takes ~1 s the first time)
-        warm = _make(init)
+        warm = _make(init, init["start_enu_m"])
         warm.set_goal(init["warm_goal_enu_m"])
-        warm.on_pose("warm", init["t0_s"], init["warm_person_xy_m"])
-        warm.step(init["t0_s"])
+        warm.on_pose("warm", 0.0, init["warm_person_xy_m"])
+        warm.step(0.0)
         conn.send(("ready", None))
     except Exception:  # noqa: BLE001 - reported to the daemon, which stops cleanly
         conn.send(("error", traceback.format_exc()))
         return
+    p: Pipeline | None = None
+    anchor_s = 0.0
+    k_next = 0
+    queue: list[PoseItem] = []
+    goal: Any = None
+    goal_at_s = math.inf
     newest: tuple[float, float] | None = None
     while True:
         try:
@@ -103,42 +118,63 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
         if kind == "exit":
             return
         if kind == "summary":
-            conn.send(("summary", {"plans": p.plans, "fallbacks": p.fallbacks,
-                                   "last_fallback": p.last_fallback,
-                                   "tracker": dict(p.pose_results),
-                                   "timings": p.timings.summary()}))  # fmt: skip
+            conn.send(("summary", {} if p is None else {
+                "plans": p.plans, "fallbacks": p.fallbacks, "last_fallback": p.last_fallback,
+                "tracker": dict(p.pose_results), "timings": p.timings.summary()}))  # fmt: skip
             continue
         try:
-            _, now_s, poses, goal = msg
+            if kind == "reset":
+                _, start_enu_m, anchor_s = msg
+                p = _make(init, start_enu_m)
+                k_next, queue, goal, goal_at_s, newest = 0, [], None, math.inf, None
+                continue
+            assert p is not None, "tick before reset"
+            _, k_to, poses, new_goal, new_goal_at_s = msg
+            queue.extend(poses)
+            if new_goal is not None:
+                goal, goal_at_s = new_goal, new_goal_at_s
             verdicts: dict[str, int] = {}
-            for pid, t_s, x_m, y_m, t_wall_s, rx_wall_s in poses:
-                v = p.on_pose(pid, t_s, np.array([x_m, y_m]))
-                verdicts[v] = verdicts.get(v, 0) + 1
-                newest = (t_wall_s, rx_wall_s)
-            if goal is not None:
-                p.set_goal(goal)
-            replanned = p.step(now_s)
-            res = TickResult(now_s, replanned, p.reached_goal(now_s), verdicts)
+            replanned = False
+            k_from = max(k_next, k_to - MAX_CATCH_UP)
+            tau = k_to * GRID_DT_S
+            for k in range(k_from, k_to + 1):
+                tau = k * GRID_DT_S
+                n_due = 0
+                while n_due < len(queue) and queue[n_due][1] <= tau + STAMP_TOL_S:
+                    n_due += 1
+                for pid, t_s, x_m, y_m, t_wall_s, rx_wall_s in queue[:n_due]:
+                    v = p.on_pose(pid, t_s, np.array([x_m, y_m]))
+                    verdicts[v] = verdicts.get(v, 0) + 1
+                    newest = (t_wall_s, rx_wall_s)
+                del queue[:n_due]
+                if goal is not None and tau >= goal_at_s - STAMP_TOL_S:
+                    p.set_goal(goal)
+                    goal = None
+                replanned = p.step(tau) or replanned
+            k_next = max(k_next, k_to + 1)
+            res = TickResult(tau + anchor_s, replanned, p.reached_goal(tau), verdicts)
             if replanned:
-                res.plan = p.plan
+                res.plan = replace(p.plan, times_s=p.plan.times_s + anchor_s)
                 if newest is not None:
                     res.newest_pose_t_wall_s, res.newest_pose_rx_wall_s = newest
-                res.status = p.status(now_s)
+                res.status = p.status(tau)
                 res.forecast, res.peak_grid = compact_forecast(p)
+                if res.forecast:
+                    res.forecast["t0"] = res.forecast["t0"] + anchor_s
             conn.send(("tick", res))
         except Exception:  # noqa: BLE001 - one bad tick is reported, the core carries on
             conn.send(("error", traceback.format_exc()))
 
 
-def _make(init: dict[str, Any]) -> Pipeline:
+def _make(init: dict[str, Any], start_enu_m: Any) -> Pipeline:
     return Pipeline(
         init["settings"],
         init["room"],
         init["goals_m"],
         init["bound_m"],
-        init["start_enu_m"],
+        np.asarray(start_enu_m, dtype=np.float64),
         None,
-        t0_s=init["t0_s"],
+        t0_s=0.0,
     )
 
 
@@ -152,7 +188,6 @@ class CoreProcess:
         goals_m: Any,
         bound_m: Any,
         start_enu_m: NDArray[np.float64],
-        t0_s: float,
         warm_goal_enu_m: NDArray[np.float64],
         ready_timeout_s: float = 60.0,
     ) -> None:
@@ -165,7 +200,6 @@ class CoreProcess:
             "goals_m": np.asarray(goals_m, dtype=np.float64),
             "bound_m": np.asarray(bound_m, dtype=np.float64),
             "start_enu_m": np.asarray(start_enu_m, dtype=np.float64),
-            "t0_s": float(t0_s),
             "warm_goal_enu_m": np.asarray(warm_goal_enu_m, dtype=np.float64),
             "warm_person_xy_m": np.array([cx, cy]),
         }
@@ -186,11 +220,19 @@ class CoreProcess:
     def alive(self) -> bool:
         return self.proc.is_alive()
 
-    def tick(self, now_s: float, poses: list[PoseItem], goal_enu_m: Any | None) -> None:
-        """Send one tick (call only when not :attr:`in_flight`)."""
+    def reset(self, start_enu_m: Any, anchor_mono_s: float) -> None:
+        """A fresh pipeline at ``start_enu_m``; core time 0 is ``anchor_mono_s``."""
+        assert not self.in_flight
+        start = np.asarray(start_enu_m, dtype=np.float64).reshape(3)
+        self._conn.send(("reset", start, float(anchor_mono_s)))
+
+    def tick(
+        self, k_to: int, poses: list[PoseItem], goal_enu_m: Any | None, goal_at_s: float
+    ) -> None:
+        """Run the grid up to ``k_to`` (call only when not :attr:`in_flight`)."""
         assert not self.in_flight
         g = None if goal_enu_m is None else np.asarray(goal_enu_m, dtype=np.float64)
-        self._conn.send(("tick", float(now_s), poses, g))
+        self._conn.send(("tick", int(k_to), poses, g, float(goal_at_s)))
         self.in_flight = True
 
     def poll(self, timeout_s: float) -> TickResult | None:

@@ -59,6 +59,42 @@ def test_drone_reaches_goal_round_the_crossing_person(flight):
     assert math.isfinite(flight["max_setpoint_gap_ms"])
 
 
+def test_real_time_core_makes_the_lockstep_plans(flight):
+    """The daemon runs the core on the lockstep grid (docs/daemon.md): replaying the pipeline on
+    the same walk, as tools.evaluate.run_one does, gives the plans the daemon logged."""
+    from calibration.artifact import load_certificate
+    from companion.config import load_config
+    from companion.daemon import _pipeline_settings
+    from companion.flightlog import read_log
+    from companion.pipeline import Pipeline
+
+    recs = list(read_log(flight["_rig"].log_path))
+    t0 = next(r.data["t"] for r in recs if r.topic == "/poses")
+    real = [(round(r.data["t"][0] - t0, 2), np.asarray(r.data["p"])) for r in recs
+            if r.topic == "/plan"]  # fmt: skip
+    cfg = load_config("demo")
+    sc, w = cfg.scenario, flight["_walk"]
+    core = Pipeline(_pipeline_settings(cfg), sc.room, sc.goals_m, load_certificate().bound_m,
+                    sc.robot_start_m, sc.robot_goal_m, t0_s=0.0)  # fmt: skip
+    ts = w.t_s - w.t_s[0]
+    lock, i = {}, 0
+    for n in range(int(round(real[-1][0] / 0.02)) + 1):
+        t = n * 0.02
+        while i < len(ts) and ts[i] <= t + 1e-9:
+            core.on_pose(w.person_id, float(ts[i]), w.xy_m[i])
+            i += 1
+        if core.step(t):
+            step = max(1, len(core.plan.times_s) // 40)
+            lock[round(t, 2)] = core.plan.positions_enu_m[::step]
+    same = 0
+    for t, p in real:
+        q = lock.get(t)
+        if q is not None and q.shape == p.shape and np.abs(q - p).max() < 0.01:
+            same += 1
+    print(f"plans identical to lockstep: {same} of {len(real)}")
+    assert same >= 0.9 * len(real)
+
+
 def test_real_time_flight_agrees_with_lockstep_eval(flight):
     ls = compare_with_lockstep(flight)
     print("lockstep:", ls, "real time:", flight["min_distance_m"], flight["travel_time_s"])
