@@ -184,6 +184,7 @@ class Daemon:
             from companion.foxglove_view import FoxgloveView
 
             self.fox = FoxgloveView(cfg.foxglove_port)
+            self.say(f"foxglove live view ws://127.0.0.1:{self.fox.port}")
         self.session = open_session(cfg.zenoh)
         self.publisher = Publisher(self.session)
         self._pose_lock = threading.Lock()

@@ -155,8 +155,9 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
             res = TickResult(tau + anchor_s, replanned, p.reached_goal(tau), verdicts)
             if replanned:
                 res.plan = replace(p.plan, times_s=p.plan.times_s + anchor_s)
-                if newest is not None:
+                if newest is not None:  # latency is reported for plans that used a new pose
                     res.newest_pose_t_wall_s, res.newest_pose_rx_wall_s = newest
+                    newest = None
                 res.status = p.status(tau)
                 res.forecast, res.peak_grid = compact_forecast(p)
                 if res.forecast:

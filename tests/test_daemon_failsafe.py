@@ -3,6 +3,8 @@ SITL killed and restarted, garbage and a 2 kHz flood on the pose keys."""
 
 from __future__ import annotations
 
+import asyncio
+import json
 import signal
 import time
 
@@ -23,11 +25,40 @@ def _events(log_path):
             if r.topic == "/events"]  # fmt: skip
 
 
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # as tests/test_foxglove_view.py
+
+
+async def _first_message(port: int, topic: str) -> tuple[dict, bytes]:
+    """Subscribe to ``topic`` of the daemon's Foxglove server; the channel and one message."""
+    import websockets
+
+    url = f"ws://127.0.0.1:{port}"
+    async with websockets.connect(url, subprotocols=SUBPROTOCOLS) as ws:  # type: ignore[arg-type]
+        channels: dict[str, dict] = {}
+        while topic not in channels:
+            msg = await asyncio.wait_for(ws.recv(), 5.0)
+            if isinstance(msg, str) and json.loads(msg)["op"] == "advertise":
+                channels.update({c["topic"]: c for c in json.loads(msg)["channels"]})
+        ch = channels[topic]
+        sub = {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": ch["id"]}]}
+        await ws.send(json.dumps(sub))
+        while True:
+            msg = await asyncio.wait_for(ws.recv(), 5.0)
+            if isinstance(msg, bytes) and msg[0] == 0x01:  # MessageData
+                return ch, msg[13:]
+
+
 def test_bridge_killed_mid_flight_drone_holds_then_lands_on_sigterm(tmp_path):
     seen: dict[str, float] = {}
+    live: dict[str, object] = {}
 
     def during(rig: Rig) -> None:
-        time.sleep(3.0)  # she is walking towards the drone's line
+        # the live view: a WebSocket client subscribes and receives a forecast grid
+        line = rig.companion.wait_line(lambda s: "foxglove live view" in s, 1.0)
+        assert line is not None, rig.companion.lines
+        port = int(line.rsplit(":", 1)[1])
+        live["channel"], live["data"] = asyncio.run(_first_message(port, "/forecast"))
+        time.sleep(1.0)  # she is walking towards the drone's line
         rig.bridge.kill()
         seen["kill_wall_s"] = time.time()
         time.sleep(5.0)  # the person is lost: she may be anywhere she could have walked
@@ -35,8 +66,9 @@ def test_bridge_killed_mid_flight_drone_holds_then_lands_on_sigterm(tmp_path):
         seen["stop_wall_s"] = time.time()
         rig.companion.signal(signal.SIGTERM)
 
-    s = fly_demo(tmp_path, tail_s=8.0, during=during)
+    s = fly_demo(tmp_path, tail_s=8.0, during=during, companion_args=("--foxglove", "0"))
     print("\nbridge killed:", public(s))
+    assert live["channel"]["schemaName"] == "foxglove.Grid" and len(live["data"]) > 100
     assert seen["companion_alive"] == 1.0
     assert s["companion_exit"] == 0
     f = s["_flight"]

@@ -380,6 +380,7 @@ def fly_demo(
     timeout_s: float = 150.0,
     out: IO[str] | None = None,
     during: Callable[[Rig], None] | None = None,
+    companion_args: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """One demo flight over real processes; returns the summary (and the traces for plotting).
 
@@ -399,7 +400,7 @@ def fly_demo(
         say(f"wary demo: SITL (MAVLink udp 127.0.0.1:{rig.mav_port}), companion (Zenoh "
             f"{rig.zenoh_endpoint}), work dir {work_dir}")  # fmt: skip
         rig.start_sitl()
-        rig.start_companion()
+        rig.start_companion(*companion_args)
         if not rig.wait_phase("waiting_person", 90.0):
             raise RuntimeError(
                 "the companion did not get ready (see "
