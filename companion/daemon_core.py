@@ -190,7 +190,7 @@ class CoreProcess:
         bound_m: Any,
         start_enu_m: NDArray[np.float64],
         warm_goal_enu_m: NDArray[np.float64],
-        ready_timeout_s: float = 60.0,
+        ready_timeout_s: float = 180.0,  # a fresh machine compiles the numba kernels first
     ) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()

@@ -401,7 +401,7 @@ def fly_demo(
             f"{rig.zenoh_endpoint}), work dir {work_dir}")  # fmt: skip
         rig.start_sitl()
         rig.start_companion(*companion_args)
-        if not rig.wait_phase("waiting_person", 90.0):
+        if not rig.wait_phase("waiting_person", 240.0):  # (first run: numba compiles)
             raise RuntimeError(
                 "the companion did not get ready (see "
                 f"{work_dir / 'companion.stderr'}):\n" + "\n".join(_lines(rig.companion))
@@ -550,13 +550,13 @@ def run(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
-def _fmt(v: Any) -> str:
-    return "n/a" if v is None else f"{v:.2f}"
+def _fmt(v: Any, digits: int = 2) -> str:
+    return "n/a" if v is None else f"{v:.{digits}f}"
 
 
 def _print_summary(s: dict[str, Any], out: IO[str]) -> None:
     lines = [
-        f"  min distance       {_fmt(s['min_distance_m'])} m",
+        f"  min distance       {_fmt(s['min_distance_m'], 3)} m",
         f"  travel time        {_fmt(s['travel_time_s'])} s (reached goal: {s['reached_goal']})",
         f"  violations         {s['violations']} (keep-out entries); SITL bound violations "
         f"{s['sitl_bound_violations']}",
@@ -570,7 +570,7 @@ def _print_summary(s: dict[str, Any], out: IO[str]) -> None:
     if "lockstep" in s:
         ls = s["lockstep"]
         lines.append(
-            f"  lockstep (eval)    min distance {_fmt(ls['min_distance_m'])} m, travel "
+            f"  lockstep (eval)    min distance {_fmt(ls['min_distance_m'], 3)} m, travel "
             f"{_fmt(ls['travel_time_s'])} s, {ls['violations']} violations"
         )
     print("wary demo: summary\n" + "\n".join(lines), file=out, flush=True)
