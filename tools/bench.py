@@ -55,12 +55,13 @@ def _median_ms(fn: Callable[[], object], repeat: int, warmup: int = 3) -> float:
 
 
 def _problem(p: Predictor) -> dict[str, Any]:
+    dt_s, steps, _, _ = p.forecast_clock()
     return {
         "cells": p.grid.cells,
         "grid": [p.grid.nx, p.grid.ny],
         "cell_m": p.grid.cell_m,
-        "steps": p.settings.n_steps,
-        "dt_s": p.settings.dt_s,
+        "steps": steps,
+        "dt_s": dt_s,
         "components": int(p.belief.probs.size),
         "goals": int(p.goals_m.shape[0]),
         "betas": len(p.settings.beta_values),
