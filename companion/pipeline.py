@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -80,11 +81,17 @@ class _Person:
         self.fresh = False  # an accepted sample since the last belief tick
 
 
+def _recent() -> deque[float]:
+    return deque(maxlen=20_000)  # a daemon runs for hours: keep the latest samples only
+
+
 @dataclass
 class Timings:
-    forecast_ms: list[float] = field(default_factory=list)
-    plan_ms: list[float] = field(default_factory=list)
-    belief_ms: list[float] = field(default_factory=list)
+    """Wall-clock cost of the core's work (the latest 20 000 samples of each)."""
+
+    forecast_ms: deque[float] = field(default_factory=_recent)
+    plan_ms: deque[float] = field(default_factory=_recent)
+    belief_ms: deque[float] = field(default_factory=_recent)
 
     def summary(self) -> dict[str, float]:
         out: dict[str, float] = {}
