@@ -18,6 +18,7 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
 SENT: dict[str, int] = {}
+SEEN: dict[str, bytes] = {}  # what the companion published on wary/drones/d0/* (last of each)
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +58,27 @@ def test_drone_reaches_goal_round_the_crossing_person(flight):
     # reported: pose -> setpoint latency and the largest setpoint gap (no timing assertion)
     assert flight["latency_p50_ms"] is not None and flight["latency_p99_ms"] is not None
     assert math.isfinite(flight["max_setpoint_gap_ms"])
+
+
+def test_companion_publishes_state_plan_belief_forecast_and_logs_every_channel(flight):
+    from companion.flightlog import read_log
+
+    keys = {k.rsplit("/", 1)[1] for k in SEEN}
+    assert {"state", "plan", "belief", "forecast"} <= keys
+    fc = json.loads(SEEN["wary/drones/d0/forecast"])
+    assert fc["total_mass"][0] == pytest.approx(1.0, abs=0.01) and fc["peak"]
+    plan = json.loads(SEEN["wary/drones/d0/plan"])
+    assert len(plan["t"]) == len(plan["p"]) >= 1 and plan["kind"]
+    belief = json.loads(SEEN["wary/drones/d0/belief"])
+    post = belief["people"]["h0"]["beta_posterior"]
+    assert sum(post) == pytest.approx(1.0, abs=1e-6)
+    topics: dict[str, int] = {}
+    for r in read_log(flight["_rig"].log_path):
+        topics[r.topic] = topics.get(r.topic, 0) + 1
+    for t in ("/poses", "/poses_dropped", "/belief", "/plan", "/forecast", "/setpoint",
+              "/telemetry", "/events", "/summary"):  # fmt: skip
+        assert topics.get(t, 0) > 0, t
+    assert topics["/poses_dropped"] >= 1000 and topics["/setpoint"] > 1000
 
 
 def test_real_time_core_makes_the_lockstep_plans(flight):
@@ -139,6 +161,10 @@ def _garbage_sender(endpoint: str, sent: dict[str, int]) -> None:
             latest["h0"] = people["h0"]
 
     sub = session.declare_subscriber("wary/drones/d0/state", on_state)
+    sub_all = session.declare_subscriber(
+        "wary/drones/d0/*",
+        lambda smp: SEEN.__setitem__(str(smp.key_expr), smp.payload.to_bytes()),
+    )
     rng = np.random.default_rng(7)
     try:
         deadline = time.monotonic() + 10.0
@@ -185,6 +211,8 @@ def _garbage_sender(endpoint: str, sent: dict[str, int]) -> None:
             delay = next_s - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+        time.sleep(1.0)  # a few more replans published
     finally:
         sub.undeclare()
+        sub_all.undeclare()
         session.close()
