@@ -574,8 +574,11 @@ class Daemon:
             self._fly()
         except Stop:
             self.say("stop requested")
-        except (TimeoutError, CommandError) as exc:
+        except (TimeoutError, CommandError, RuntimeError) as exc:
             self.say(f"error: {exc}")
+            code = 1
+        except LinkLost:  # only while starting: _fly recovers from it later
+            self.say("error: autopilot heartbeat lost while starting")
             code = 1
         finally:
             self._shutdown()
