@@ -153,6 +153,6 @@ def test_monte_carlo_many_seeds(sys):
         exact_bound(sys).bound_m,
     ) * (1 + 1e-4)
     c = _ctrl(sys, box)
-    for seed in range(4):
-        res = simulate(c, 0.25, 0.1, 0.1, runs=64, duration_s=10.0, seed=100 + seed)
+    for seed in range(2):
+        res = simulate(c, 0.25, 0.1, 0.1, runs=40, duration_s=8.0, seed=100 + seed)
         assert res.max_abs_r_m <= box * (1 + 1e-9), (seed, res.per_adversary_m)

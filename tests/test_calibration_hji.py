@@ -78,7 +78,7 @@ def test_regenerating_the_shipped_artifact_gives_the_same_bounds():
 
     shipped = load_certificate()
     res = shipped.info["grid"]["xy"]["resolution"]
-    again = compute_certificate(shipped.vehicle, resolution=res)
+    again = compute_certificate(shipped.vehicle, resolution=res, workers=2)
     np.testing.assert_allclose(again.bound_m, shipped.bound_m, rtol=1e-9)
     np.testing.assert_allclose(again.grid_bound_m, shipped.grid_bound_m, rtol=1e-6)
     np.testing.assert_allclose(
