@@ -400,7 +400,12 @@ class Daemon:
             goal_at = now if self._goal_sent else self._goal_at_mono_s
             self.goal_changed = False
             self._goal_sent = True
-        poses = [(pid, t - anchor, x, y, tw, rx) for pid, t, x, y, tw, rx in self._pending]
+        # core time to the microsecond: a wall-clock stamp near 1.8e9 s carries ~0.2 us of
+        # rounding, which would otherwise decide whether a belief tick at the same instant runs
+        # before or after the sample (the evaluation's walk times are exact)
+        poses = [
+            (pid, round(t - anchor, 6), x, y, tw, rx) for pid, t, x, y, tw, rx in self._pending
+        ]
         self._pending = []
         core.tick(k_to, poses, send_goal, goal_at - anchor)
 
