@@ -8,6 +8,8 @@ Sections:
 - fine_replayed: the fine problem over the updates of a replayed recorded walk.
 - planner: a full replan at 5 cm (added by the planner when present).
 - sitl: lockstep simulation speed of dynamics + controller (when present).
+- latency (only with --only latency): a real demo flight over loopback; pose published ->
+  setpoint that used it (median, p99) and the largest setpoint gap.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--only",
         default="",
-        help="comma-separated sections to run (reference,fine,fine_replayed,planner,sitl)",
+        help="comma-separated sections (reference,fine,fine_replayed,planner,sitl; and latency, "
+        "a real demo flight, only when named)",
     )
 
 
@@ -167,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     if args.repeat < 1:
         raise ValueError(f"--repeat must be at least 1, got {args.repeat}")
     wanted = {w for w in args.only.split(",") if w}
-    known = {"reference", "fine", "fine_replayed", "planner", "sitl"}
+    known = {"reference", "fine", "fine_replayed", "planner", "sitl", "latency"}
     if wanted - known:
         raise ValueError(f"unknown section(s) {sorted(wanted - known)}; known: {sorted(known)}")
     sections: dict[str, Callable[[], dict[str, Any] | None]] = {
@@ -181,6 +184,10 @@ def run(args: argparse.Namespace) -> int:
     sitl = _optional("sitl.bench", "lockstep_speed")
     if sitl is not None:
         sections["sitl"] = sitl
+    if "latency" in wanted:  # a real demo flight (a minute, three processes): only on request
+        latency = _optional("tools.demo", "bench_latency")
+        if latency is not None:
+            sections["latency"] = latency
     results: dict[str, Any] = {}
     for name, fn in sections.items():
         if wanted and name not in wanted:
