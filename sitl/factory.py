@@ -23,7 +23,6 @@ def load_vehicle_and_certificate(
     A certificate made for other limits than the vehicle's is refused by the calibration loader.
     """
     from calibration.artifact import load_certificate
-
     from calibration.vehicle import load_vehicle
 
     params = load_vehicle(vehicle or DEFAULT_VEHICLE)

@@ -20,7 +20,6 @@ from tools.cli import main as wary_main
 from tools.evaluate import EvalSettings, run_one
 from tools.walkio import Walk, save_walk_csv
 
-
 RUN_FIELDS = (
     "walk", "method", "min_distance_m", "travel_time_s", "reached_goal", "violations",
     "max_tracking_error_m", "plans", "fallbacks",
