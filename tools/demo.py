@@ -503,7 +503,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default=DEMO_SCENARIO, help="scenario (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the generated walk")
     parser.add_argument("--json", metavar="OUT", help="write the summary as JSON")
-    parser.add_argument("--plot", metavar="OUT.png", help="the flight's picture (default: none)")
+    parser.add_argument(
+        "--plot",
+        metavar="OUT.png",
+        default="wary-demo.png",
+        help="the flight's picture [wary-demo.png]; --plot '' for none",
+    )
     parser.add_argument("--work-dir", metavar="DIR", help="keep logs here (default: a temp dir)")
     parser.add_argument(
         "--compare", action="store_true", help="also run the lockstep evaluation on the same walk"
