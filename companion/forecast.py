@@ -183,18 +183,10 @@ def start_splat(
     fx, fy = grid.to_cell_float(float(xy_m[0]), float(xy_m[1]))
     x0, y0 = math.floor(fx), math.floor(fy)
     ax, ay = fx - x0, fy - y0
-    idx = np.empty((4, 2), dtype=np.int64)
-    w = np.empty(4)
-    for n, (cx, cy, wt) in enumerate(
-        (
-            (x0, y0, (1 - ax) * (1 - ay)),
-            (x0 + 1, y0, ax * (1 - ay)),
-            (x0, y0 + 1, (1 - ax) * ay),
-            (x0 + 1, y0 + 1, ax * ay),
-        )
-    ):
-        idx[n] = (min(max(cy, 0), grid.ny - 1), min(max(cx, 0), grid.nx - 1))
-        w[n] = wt
+    xa, xb = min(max(x0, 0), grid.nx - 1), min(max(x0 + 1, 0), grid.nx - 1)
+    ya, yb = min(max(y0, 0), grid.ny - 1), min(max(y0 + 1, 0), grid.ny - 1)
+    idx = np.array([[ya, xa], [ya, xb], [yb, xa], [yb, xb]], dtype=np.int64)
+    w = np.array([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay])
     return idx, w
 
 
@@ -496,6 +488,8 @@ def choose_components(
     forecast mass they would have added anywhere at any step.
     """
     flat = probs.ravel()
+    if flat.min() > drop_weight:  # nothing light enough to drop (the usual case): all of them
+        return np.arange(flat.size, dtype=np.int64), flat.astype(np.float64), 0.0
     order = np.argsort(flat, kind="stable")
     cum = np.cumsum(flat[order])
     n_drop = int(np.searchsorted(cum, drop_weight, side="right"))

@@ -90,6 +90,7 @@ class Predictor:
         self.belief = Belief(settings.beta_values, n_goals, settings.beta_prior)
         # the heading hypothesis: an exponential average of her unit steps (None: not walked yet)
         self._heading_vec: NDArray[np.float64] | None = None
+        self._memo: dict[tuple[bytes, int], Stencils] = {}  # this predictor's stencil lookups
         self.speed = SpeedEstimator(settings)
         self._dirs = action_directions(settings.n_headings)
         self._last_t_s: float | None = None
@@ -224,6 +225,10 @@ class Predictor:
 
     def _stencils_for(self, goals_m: NDArray[np.float64]) -> Stencils:
         _, _, q, step_m = self.forecast_clock()
+        memo_key = (goals_m.tobytes(), q)
+        memo = self._memo.get(memo_key)
+        if memo is not None:
+            return memo
         key = (
             self.grid,
             self.room,
@@ -243,6 +248,9 @@ class Predictor:
                 _SHARED_STENCILS.popitem(last=False)
         else:
             _SHARED_STENCILS.move_to_end(key)
+        if len(self._memo) > 64:
+            self._memo.clear()
+        self._memo[memo_key] = st
         return st
 
     def forecast(
