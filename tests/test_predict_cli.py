@@ -103,3 +103,29 @@ def test_help_lists_subcommands(capsys):
         with pytest.raises(SystemExit) as e:  # each has its own --help
             main([name, "--help"])
         assert e.value.code == 0
+
+
+@pytest.mark.parametrize(
+    "rel, scenario",
+    [
+        ("eth_ucy/seq_eth/obsmat.txt", "eth"),
+        ("eth_ucy/seq_hotel/obsmat.txt", "hotel"),
+        ("eth_ucy/ucy_and_hotel_2p5hz/crowds_zara01.txt", "zara"),
+        ("eth_ucy/ucy_and_hotel_2p5hz/students003.txt", "univ"),
+        ("thor/exp-1-run-2.csv", "thor"),
+    ],
+)
+@pytest.mark.slow
+def test_predict_reads_every_published_format(shared_data, tmp_path, rel, scenario):
+    out = tmp_path / "r.json"
+    rc = main(["predict", "--walk", str(shared_data / rel), "--scenario", scenario,
+               "--horizon", "1.5", "--json", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    n = len(rep["t"])
+    assert n > 20 and len(rep["beta_posterior"]) == n
+    assert np.allclose(np.sum(rep["goal_posterior"], axis=1), 1.0)
+    assert len(rep["goal_labels"]) == len(rep["goals"]) + 1  # known goals + heading
+    # the forecast explains these real walkers at least somewhat: finite 1 s log-likelihoods
+    ll = [v for v in rep["loglik_1s"] if v is not None]
+    assert ll and all(np.isfinite(ll))

@@ -48,9 +48,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar or table")
 
 
-def settings_from_args(args: argparse.Namespace) -> PredictorSettings:
+def settings_from_args(
+    args: argparse.Namespace, scenario_defaults: dict[str, Any] | None = None
+) -> PredictorSettings:
+    """Paper settings, then the scenario's [predictor] table (cell_m, horizon_s, dt_s, epsilon),
+    then the flags."""
     s = PredictorSettings.paper()
     kw: dict[str, Any] = {}
+    allowed = {"cell_m", "horizon_s", "dt_s", "epsilon", "heading_goal"}
+    for key, value in (scenario_defaults or {}).items():
+        if key not in allowed:
+            raise ValueError(f"scenario [predictor]: unknown key {key!r}; known: {sorted(allowed)}")
+        kw[key] = value
     for flag, field in (("dt", "dt_s"), ("horizon", "horizon_s"), ("cell", "cell_m")):
         v = getattr(args, flag)
         if v is not None:
@@ -59,7 +68,10 @@ def settings_from_args(args: argparse.Namespace) -> PredictorSettings:
             kw[field] = v
     if args.epsilon is not None:
         kw["epsilon"] = args.epsilon
-    return s.with_(**kw) if kw else s
+    try:
+        return s.with_(**kw) if kw else s
+    except TypeError as exc:
+        raise ValueError(f"predictor settings: {exc}") from None
 
 
 def replay(
@@ -77,7 +89,6 @@ def replay(
     before then.  ``keep_every`` > 0 also keeps every n-th forecast for plotting.
     """
     s = predictor.settings
-    k_ahead = min(s.n_steps, max(1, round(lookahead_s / s.dt_s)))
     area = predictor.grid.cell_m**2
     rep: dict[str, Any] = {
         "t": [],
@@ -101,10 +112,12 @@ def replay(
     for i in it:
         t, xy = float(t_s[i]), xy_m[i]
         predictor.observe(t, xy)
-        j = i + round(k_ahead * s.dt_s / (t_s[1] - t_s[0])) if len(t_s) > 1 else i
+        j = i + round(lookahead_s / s.dt_s)
         ll: float | None = None
         if j < len(t_s):
             occ = predictor.forecast(t, xy)
+            # the forecast step nearest lookahead_s (its clock follows her speed)
+            k_ahead = min(occ.n_steps, max(1, round(lookahead_s / occ.dt_s)))
             ix0, ix1, iy0, iy1 = occ.cell_range(
                 float(xy_m[j, 0]), float(xy_m[j, 0]), float(xy_m[j, 1]), float(xy_m[j, 1])
             )
@@ -197,7 +210,7 @@ def plot_report(rep: dict[str, Any], xy_m: np.ndarray, scenario: Any, out: Path)
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
-    settings = settings_from_args(args)
+    settings = settings_from_args(args, scenario.extra.get("predictor"))
     walk = load_walk_spec(args.walk, scenario, topic=args.topic, person=args.person, seed=args.seed)
     check_in_room(walk, scenario.room)
     t_s, xy_m = resample(walk, settings.dt_s)
