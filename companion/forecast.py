@@ -337,11 +337,14 @@ def _propagate_kernel_r1(
     n_steps: int,
     trim_line_mass: float,
     occ: np.ndarray,  # (n_steps+1, ny, nx) float64, zero on entry
-    pruned: np.ndarray,  # (n_steps+1,) float64: weighted mass pruned after step k
+    pruned: np.ndarray,  # (n_steps+1,) float64: weighted mass missing from step k on
 ) -> None:
     """The radius-1 case of _propagate_kernel (a step of at most one cell), written as a pure
     gather: every target cell is one fused sum of nine products, stored once, and added to the
-    forecast in the same pass.  Buffers carry a one-cell zero border so no bounds are tested."""
+    forecast in the same pass.  Buffers carry a one-cell zero border so no bounds are tested.
+
+    Mass pruned after step k is shown at step k and missing from k + 1 on, so it is added to
+    ``pruned[k + 1]``; after the last step nothing is pruned (nothing follows)."""
     _, _, ny, nx = gather.shape
     cur = np.zeros((ny + 2, nx + 2), dtype=np.float32)
     nxt = np.zeros((ny + 2, nx + 2), dtype=np.float32)
@@ -387,6 +390,10 @@ def _propagate_kernel_r1(
             for iy in range(y0, y1 + 1):
                 for ix in range(x0, x1 + 1):
                     cur[iy + 1, ix + 1] = 0.0
+            cur, nxt = nxt, cur
+            y0, y1, x0, x1 = ny0, ny1, nx0, nx1
+            if k == n_steps:
+                break
             # prune edge lines of negligible mass: counted in this step's forecast, missing
             # from the later ones (carried as slack from step k + 1 on)
             lost = 0.0
@@ -395,42 +402,41 @@ def _propagate_kernel_r1(
                 changed = False
                 s = 0.0
                 for ix in range(nx0, nx1 + 1):
-                    s += nxt[ny0 + 1, ix + 1]
+                    s += cur[ny0 + 1, ix + 1]
                 if s < trim and ny0 < ny1:
                     for ix in range(nx0, nx1 + 1):
-                        nxt[ny0 + 1, ix + 1] = 0.0
+                        cur[ny0 + 1, ix + 1] = 0.0
                     lost += s
                     ny0 += 1
                     changed = True
                 s = 0.0
                 for ix in range(nx0, nx1 + 1):
-                    s += nxt[ny1 + 1, ix + 1]
+                    s += cur[ny1 + 1, ix + 1]
                 if s < trim and ny1 > ny0:
                     for ix in range(nx0, nx1 + 1):
-                        nxt[ny1 + 1, ix + 1] = 0.0
+                        cur[ny1 + 1, ix + 1] = 0.0
                     lost += s
                     ny1 -= 1
                     changed = True
                 s = 0.0
                 for iy in range(ny0, ny1 + 1):
-                    s += nxt[iy + 1, nx0 + 1]
+                    s += cur[iy + 1, nx0 + 1]
                 if s < trim and nx0 < nx1:
                     for iy in range(ny0, ny1 + 1):
-                        nxt[iy + 1, nx0 + 1] = 0.0
+                        cur[iy + 1, nx0 + 1] = 0.0
                     lost += s
                     nx0 += 1
                     changed = True
                 s = 0.0
                 for iy in range(ny0, ny1 + 1):
-                    s += nxt[iy + 1, nx1 + 1]
+                    s += cur[iy + 1, nx1 + 1]
                 if s < trim and nx1 > nx0:
                     for iy in range(ny0, ny1 + 1):
-                        nxt[iy + 1, nx1 + 1] = 0.0
+                        cur[iy + 1, nx1 + 1] = 0.0
                     lost += s
                     nx1 -= 1
                     changed = True
-            pruned[k] += wc * lost
-            cur, nxt = nxt, cur
+            pruned[k + 1] += wc * lost
             y0, y1, x0, x1 = ny0, ny1, nx0, nx1
         for iy in range(y0, y1 + 1):
             for ix in range(x0, x1 + 1):
@@ -438,9 +444,18 @@ def _propagate_kernel_r1(
 
 
 @numba.njit(cache=True)
-def _summed_area_kernel(occ: np.ndarray, sat: np.ndarray) -> None:
+def _summed_area_kernel(
+    occ: np.ndarray,  # (n, ny, nx)
+    sat: np.ndarray,  # (n, ny + 1, nx + 1), zero on entry
+    pruned: np.ndarray,  # (n,) mass missing from step k on, per step
+    dropped: float,  # mass missing at every step
+    slack: np.ndarray,  # (n,) out: dropped + cumulative pruned mass
+) -> None:
     n, ny, nx = occ.shape
+    lost = dropped
     for k in range(n):
+        lost += pruned[k]
+        slack[k] = lost
         for iy in range(ny):
             row = 0.0
             for ix in range(nx):
@@ -518,7 +533,8 @@ def forecast_occupancy(
     the start is that Gaussian round xy_now_m (a filter's uncertainty, which grows during a
     tracking dropout), otherwise a point.
     """
-    if not np.all(np.isfinite(xy_now_m)):
+    x_m, y_m = float(xy_now_m[0]), float(xy_now_m[1])
+    if not (math.isfinite(x_m) and math.isfinite(y_m)):
         raise ValueError("forecast start must be finite")
     groups = [st] if isinstance(st, Stencils) else list(st)
     sizes = [g.gather.shape[0] for g in groups]
@@ -527,34 +543,33 @@ def forecast_occupancy(
     comp_idx, comp_w, dropped = choose_components(probs, drop_weight)
     if cov_now_m2 is None:
         start_idx, start_w = start_splat(grid, xy_now_m)
-        tail = 0.0
     else:
         start_idx, start_w, tail = start_gaussian(grid, xy_now_m, cov_now_m2)
-    dropped += tail
+        dropped += tail
     occ = np.zeros((n_steps + 1, grid.ny, grid.nx))
-    pruned = np.zeros(n_steps + 1)
+    pruned = np.zeros(n_steps + 1)  # mass missing from step k on, per step
     offset = 0
     for g, size in zip(groups, sizes, strict=True):
-        sel = (comp_idx >= offset) & (comp_idx < offset + size)
-        idx, w = comp_idx[sel] - offset, comp_w[sel]
+        if len(groups) == 1:
+            idx, w = comp_idx, comp_w
+        else:
+            sel = (comp_idx >= offset) & (comp_idx < offset + size)
+            idx, w = comp_idx[sel] - offset, comp_w[sel]
         offset += size
         if idx.size == 0:
             continue
         if not use_kernel:
             occ += propagate_reference(g, idx, w, start_idx, start_w, n_steps)
         elif g.radius == 1:
-            pr = np.zeros(n_steps + 1)
             _propagate_kernel_r1(
-                g.gather, idx, w, start_idx, start_w, n_steps, trim_line_mass, occ, pr
+                g.gather, idx, w, start_idx, start_w, n_steps, trim_line_mass, occ, pruned
             )
-            # mass pruned after step k is shown at k and missing from k + 1 on
-            pruned[1:] += pr[:-1]
         else:
             _propagate_kernel(
                 g.gather, g.dy, g.dx, g.radius, idx, w,
                 start_idx, start_w, n_steps, trim_line_mass, occ, pruned,
             )  # fmt: skip
     sat = np.zeros((n_steps + 1, grid.ny + 1, grid.nx + 1))
-    _summed_area_kernel(occ, sat)
-    slack = dropped + np.cumsum(pruned)
+    slack = np.empty(n_steps + 1)
+    _summed_area_kernel(occ, sat, pruned, dropped, slack)
     return Occupancy(grid, float(t0_s), float(dt_s), sat, slack)
