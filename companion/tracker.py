@@ -1,8 +1,10 @@
 """A constant-velocity Kalman filter for one person on the ground plane (filterpy).
 
-State s = [x, vx, y, vy] (room frame ENU, metres and m/s); the continuous model is
-    x' = vx, vx' = w_x, y' = vy, vy' = w_y,  with w white acceleration noise of variance
-    ``accel_var_m2ps4`` (filterpy's discretised Q_discrete_white_noise);
+State s = [x, vx, y, vy] (room frame ENU, metres and m/s), constant velocity between samples:
+    x_{k+1} = x_k + dt vx_k, vx_{k+1} = vx_k + w (and likewise y), with filterpy's
+    Q_discrete_white_noise(var = ``accel_var_m2ps4``): the *discrete* white-noise acceleration
+    model (piecewise constant over each interval), so the process noise per second depends
+    somewhat on the sample interval;
 measurement z = [x, y] + v, v ~ N(0, meas_std_m^2 I).
 
 Handling of what real mocap streams do:

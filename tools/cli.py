@@ -71,6 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"wary {name}", description=available[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(rest)
+    args.command_line = "wary " + " ".join([name, *rest])  # for reports that quote the command
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:

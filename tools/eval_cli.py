@@ -71,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
     from sitl.factory import load_vehicle_and_certificate
 
     make_disturbance(args.disturbance, load_vehicle_and_certificate()[0])  # validate early
-    command = "wary eval " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    command = getattr(args, "command_line", None) or "wary eval " + " ".join(
+        shlex.quote(a) for a in sys.argv[2:]
+    )
     if args.reproduce_paper or args.walks:
         if args.out is None:
             raise InputError("a study needs --out DIR")

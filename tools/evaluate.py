@@ -10,7 +10,9 @@ simulated time.
 
 Metrics (ground-plane distance between the person's true position and the robot's true one):
 min_distance_m, travel_time_s (from the robot setting off, after the scenario's start delay, to
-the first time it is within ``arrive_tol_m`` of its goal),
+the first time it is within ``arrive_tol_m`` of its goal; with a disturbance, which may keep it
+from ever settling that close, also when the reference is at the goal and the robot inside its
+tracking-error box round it),
 reached_goal, violations (control steps with the robot inside the keep-out square of side l round
 the person), max_tracking_error_m (per axis), plans, fallbacks, timing percentiles.
 """
@@ -95,6 +97,8 @@ def run_one(
     i_sample = 0
     t_end = min(es.max_time_s, max(walk_end_s, scenario.robot_start_delay_s) + es.extra_time_s)
     half_l = 0.5 * scenario.keep_out_side_m
+    bound_box_m = np.asarray(cert.bound_m, dtype=np.float64) + 1e-3
+    disturbed = es.disturbance.strip().lower() != "none"
     n_steps = int(math.ceil(t_end / es.control_dt_s))
     min_d = math.inf
     violations = 0
@@ -124,7 +128,12 @@ def run_one(
             trace["robot"].append(robot.tolist())
             trace["ref"].append(np.asarray(ref_pos).tolist())
             trace["human"].append(human.tolist())
-        if travel is None and np.linalg.norm(robot - goal) <= es.arrive_tol_m:
+        arrived = np.linalg.norm(robot - goal) <= es.arrive_tol_m or (
+            # pushed by a disturbance the robot may never come within arrive_tol_m: then it has
+            # arrived when the reference is at the goal and the robot inside its tracking box
+            disturbed and core.reached_goal(t) and np.all(np.abs(robot - goal) <= bound_box_m)
+        )
+        if travel is None and arrived:
             travel = t - delay_s
             if t >= walk_end_s:
                 break

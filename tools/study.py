@@ -148,8 +148,8 @@ def write_report(results: list[dict[str, Any]], out: Path, command: str) -> list
     sims = [r["sim_s"] for r in clean]
     lines += [
         "",
-        f"{len(clean)} flights, {sum(sims):.0f} simulated seconds in {sum(walls):.0f} s of "
-        f"process time (sum over workers).",
+        f"{len(clean)} flights, {sum(sims):.0f} simulated seconds; the flights' own wall times "
+        f"add up to {sum(walls):.0f} s (over all workers).",
     ]
     for key in ("forecast_p50_ms", "plan_p50_ms", "plan_max_ms", "forecast_max_ms"):
         v = [r[key] for r in clean if key in r]
