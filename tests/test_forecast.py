@@ -126,3 +126,27 @@ def test_heading_hypothesis_forecasts_her_straight_walk_to_an_unknown_goal():
     for i in range(25):
         off.observe(0.1 * i, (-1.5 + 0.045 * i, -0.5))
     assert off.belief.mean_log_beta() < 0.0  # without it she looks irrational
+
+
+def test_wide_and_narrow_kernels_agree_with_the_reference():
+    from companion import forecast as fc
+
+    s = PredictorSettings.paper().with_(horizon_s=3.0, cell_m=0.05, drop_weight=0.0)
+    p = Predictor(s, ROOM, GOALS)
+    assert p.grid.nx >= fc.WIDE_GRID_CELLS  # this grid takes the wide kernel
+    st = p.stencils()
+    idx, w, _ = fc.choose_components(p.belief.probs[:3], 0.0)
+    w = w / w.sum()
+    si, sw = fc.start_splat(p.grid, np.array([0.2, 0.6]))
+    n = 20
+    outs = []
+    for kernel in (fc._propagate_kernel_r1, fc._propagate_kernel_r1_wide):
+        occ = np.zeros((n + 1, p.grid.ny, p.grid.nx))
+        pruned = np.zeros(n + 1)
+        kernel(st.gather, idx, w, si, sw, n, 1e-7, occ, pruned)
+        outs.append((occ, pruned))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+    ref = fc.propagate_reference(st, idx, w, si, sw, n)
+    for k in range(n + 1):
+        assert np.abs(outs[1][0][k] - ref[k]).sum() <= outs[1][1][: k + 1].sum() + 1e-5
