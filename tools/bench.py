@@ -72,22 +72,24 @@ def _problem(p: Predictor) -> dict[str, Any]:
 
 
 def _uniform_case(p: Predictor, repeat: int) -> dict[str, Any]:
+    """Belief update and forecast medians.  The forecast is timed on a fresh predictor (uniform
+    belief, the prior walking speed), so the problem is the same in every run."""
+    fresh = Predictor(p.settings, p.room, p.goals_m, grid=p.grid)
     p.observe(0.0, (0.5, 0.3))
-    state = {"t": 0.0, "x": 0.5}
+    state = {"t": 0.0, "x": 0.5, "dx": -0.045}
 
-    def belief_update() -> None:
+    def belief_update() -> None:  # she walks to and fro at 0.45 m/s
         state["t"] += p.settings.dt_s
-        state["x"] -= 0.045
-        if state["x"] < -1.5:
-            state["x"] = 0.5
+        if not -1.5 < state["x"] + state["dx"] < 1.5:
+            state["dx"] = -state["dx"]
+        state["x"] += state["dx"]
         p.observe(state["t"], (state["x"], 0.3))
 
     bu = _median_ms(belief_update, repeat)
-    p.belief.probs = np.full(p.belief.probs.shape, 1.0 / p.belief.probs.size)
-    p.stencils()
-    fc = _median_ms(lambda: p.forecast(0.0, (0.5, 0.3)), repeat)
-    occ = p.forecast(0.0, (0.5, 0.3))
-    out = _problem(p)
+    fresh.stencils()
+    fc = _median_ms(lambda: fresh.forecast(0.0, (0.5, 0.3)), repeat)
+    occ = fresh.forecast(0.0, (0.5, 0.3))
+    out = _problem(fresh)
     out.update(
         belief_update_ms=bu,
         forecast_ms=fc,
