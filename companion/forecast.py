@@ -225,6 +225,56 @@ def start_gaussian(
     return np.stack([iy, ix], axis=1).astype(np.int64), w, tail
 
 
+@numba.njit(cache=True, inline="always")
+def _trim_window(
+    buf: np.ndarray, off: int, ny0: int, ny1: int, nx0: int, nx1: int, trim: float
+) -> tuple[int, int, int, int, float]:
+    """Prune the edge rows and columns of the window [ny0, ny1] x [nx0, nx1] (at buffer index
+    + ``off``) whose mass is below ``trim``, zeroing them; returns the shrunk window and the mass
+    removed, which callers carry as slack.  The window never shrinks below one cell."""
+    lost = 0.0
+    changed = True
+    while changed:
+        changed = False
+        s = 0.0
+        for ix in range(nx0, nx1 + 1):
+            s += buf[ny0 + off, ix + off]
+        if s < trim and ny0 < ny1:
+            for ix in range(nx0, nx1 + 1):
+                buf[ny0 + off, ix + off] = 0.0
+            lost += s
+            ny0 += 1
+            changed = True
+        s = 0.0
+        for ix in range(nx0, nx1 + 1):
+            s += buf[ny1 + off, ix + off]
+        if s < trim and ny1 > ny0:
+            for ix in range(nx0, nx1 + 1):
+                buf[ny1 + off, ix + off] = 0.0
+            lost += s
+            ny1 -= 1
+            changed = True
+        s = 0.0
+        for iy in range(ny0, ny1 + 1):
+            s += buf[iy + off, nx0 + off]
+        if s < trim and nx0 < nx1:
+            for iy in range(ny0, ny1 + 1):
+                buf[iy + off, nx0 + off] = 0.0
+            lost += s
+            nx0 += 1
+            changed = True
+        s = 0.0
+        for iy in range(ny0, ny1 + 1):
+            s += buf[iy + off, nx1 + off]
+        if s < trim and nx1 > nx0:
+            for iy in range(ny0, ny1 + 1):
+                buf[iy + off, nx1 + off] = 0.0
+            lost += s
+            nx1 -= 1
+            changed = True
+    return ny0, ny1, nx0, nx1, lost
+
+
 @numba.njit(cache=True, fastmath=True)
 def _propagate_kernel(
     gather: np.ndarray,  # (C, S, ny, nx) float32: incoming weights, see gather_weights()
@@ -279,46 +329,7 @@ def _propagate_kernel(
                 for ix in range(x0, x1 + 1):
                     cur[iy, ix] = 0.0
             # prune edge lines of negligible mass (carried as slack)
-            lost = 0.0
-            changed = True
-            while changed:
-                changed = False
-                s = 0.0
-                for ix in range(nx0, nx1 + 1):
-                    s += nxt[ny0, ix]
-                if s < trim and ny0 < ny1:
-                    for ix in range(nx0, nx1 + 1):
-                        nxt[ny0, ix] = 0.0
-                    lost += s
-                    ny0 += 1
-                    changed = True
-                s = 0.0
-                for ix in range(nx0, nx1 + 1):
-                    s += nxt[ny1, ix]
-                if s < trim and ny1 > ny0:
-                    for ix in range(nx0, nx1 + 1):
-                        nxt[ny1, ix] = 0.0
-                    lost += s
-                    ny1 -= 1
-                    changed = True
-                s = 0.0
-                for iy in range(ny0, ny1 + 1):
-                    s += nxt[iy, nx0]
-                if s < trim and nx0 < nx1:
-                    for iy in range(ny0, ny1 + 1):
-                        nxt[iy, nx0] = 0.0
-                    lost += s
-                    nx0 += 1
-                    changed = True
-                s = 0.0
-                for iy in range(ny0, ny1 + 1):
-                    s += nxt[iy, nx1]
-                if s < trim and nx1 > nx0:
-                    for iy in range(ny0, ny1 + 1):
-                        nxt[iy, nx1] = 0.0
-                    lost += s
-                    nx1 -= 1
-                    changed = True
+            ny0, ny1, nx0, nx1, lost = _trim_window(nxt, 0, ny0, ny1, nx0, nx1, trim)
             pruned[k] += wc * lost
             for iy in range(ny0, ny1 + 1):
                 for ix in range(nx0, nx1 + 1):
@@ -399,46 +410,7 @@ def _propagate_kernel_r1(
                 break
             # prune edge lines of negligible mass: counted in this step's forecast, missing
             # from the later ones (carried as slack from step k + 1 on)
-            lost = 0.0
-            changed = True
-            while changed:
-                changed = False
-                s = 0.0
-                for ix in range(nx0, nx1 + 1):
-                    s += cur[ny0 + 1, ix + 1]
-                if s < trim and ny0 < ny1:
-                    for ix in range(nx0, nx1 + 1):
-                        cur[ny0 + 1, ix + 1] = 0.0
-                    lost += s
-                    ny0 += 1
-                    changed = True
-                s = 0.0
-                for ix in range(nx0, nx1 + 1):
-                    s += cur[ny1 + 1, ix + 1]
-                if s < trim and ny1 > ny0:
-                    for ix in range(nx0, nx1 + 1):
-                        cur[ny1 + 1, ix + 1] = 0.0
-                    lost += s
-                    ny1 -= 1
-                    changed = True
-                s = 0.0
-                for iy in range(ny0, ny1 + 1):
-                    s += cur[iy + 1, nx0 + 1]
-                if s < trim and nx0 < nx1:
-                    for iy in range(ny0, ny1 + 1):
-                        cur[iy + 1, nx0 + 1] = 0.0
-                    lost += s
-                    nx0 += 1
-                    changed = True
-                s = 0.0
-                for iy in range(ny0, ny1 + 1):
-                    s += cur[iy + 1, nx1 + 1]
-                if s < trim and nx1 > nx0:
-                    for iy in range(ny0, ny1 + 1):
-                        cur[iy + 1, nx1 + 1] = 0.0
-                    lost += s
-                    nx1 -= 1
-                    changed = True
+            ny0, ny1, nx0, nx1, lost = _trim_window(cur, 1, ny0, ny1, nx0, nx1, trim)
             pruned[k + 1] += wc * lost
             y0, y1, x0, x1 = ny0, ny1, nx0, nx1
         for iy in range(y0, y1 + 1):
@@ -531,46 +503,7 @@ def _propagate_kernel_r1_wide(
                 break
             # prune edge lines of negligible mass: counted in this step's forecast, missing
             # from the later ones (carried as slack from step k + 1 on)
-            lost = 0.0
-            changed = True
-            while changed:
-                changed = False
-                s = 0.0
-                for ix in range(nx0, nx1 + 1):
-                    s += cur[ny0 + 1, ix + 1]
-                if s < trim and ny0 < ny1:
-                    for ix in range(nx0, nx1 + 1):
-                        cur[ny0 + 1, ix + 1] = 0.0
-                    lost += s
-                    ny0 += 1
-                    changed = True
-                s = 0.0
-                for ix in range(nx0, nx1 + 1):
-                    s += cur[ny1 + 1, ix + 1]
-                if s < trim and ny1 > ny0:
-                    for ix in range(nx0, nx1 + 1):
-                        cur[ny1 + 1, ix + 1] = 0.0
-                    lost += s
-                    ny1 -= 1
-                    changed = True
-                s = 0.0
-                for iy in range(ny0, ny1 + 1):
-                    s += cur[iy + 1, nx0 + 1]
-                if s < trim and nx0 < nx1:
-                    for iy in range(ny0, ny1 + 1):
-                        cur[iy + 1, nx0 + 1] = 0.0
-                    lost += s
-                    nx0 += 1
-                    changed = True
-                s = 0.0
-                for iy in range(ny0, ny1 + 1):
-                    s += cur[iy + 1, nx1 + 1]
-                if s < trim and nx1 > nx0:
-                    for iy in range(ny0, ny1 + 1):
-                        cur[iy + 1, nx1 + 1] = 0.0
-                    lost += s
-                    nx1 -= 1
-                    changed = True
+            ny0, ny1, nx0, nx1, lost = _trim_window(cur, 1, ny0, ny1, nx0, nx1, trim)
             pruned[k + 1] += wc * lost
             y0, y1, x0, x1 = ny0, ny1, nx0, nx1
         for iy in range(y0, y1 + 1):
