@@ -226,6 +226,38 @@ def start_gaussian(
 
 
 @numba.njit(cache=True, inline="always")
+def _place_start(
+    cur: np.ndarray,
+    off: int,
+    start_idx: np.ndarray,
+    start_w: np.ndarray,
+    occ0: np.ndarray,
+    wc: float,
+) -> tuple[int, int, int, int]:
+    """Put the start distribution in ``cur`` (at cell index + ``off``) and its weighted mass in
+    the forecast's step 0; returns the window [y0, y1] x [x0, x1] that holds it."""
+    ny, nx = occ0.shape
+    y0, y1, x0, x1 = ny, -1, nx, -1
+    for n in range(start_w.shape[0]):
+        iy, ix = start_idx[n, 0], start_idx[n, 1]
+        cur[iy + off, ix + off] += start_w[n]
+        y0, y1 = min(y0, iy), max(y1, iy)
+        x0, x1 = min(x0, ix), max(x1, ix)
+    for iy in range(y0, y1 + 1):
+        for ix in range(x0, x1 + 1):
+            occ0[iy, ix] += wc * cur[iy + off, ix + off]
+    return y0, y1, x0, x1
+
+
+@numba.njit(cache=True, inline="always")
+def _clear_window(buf: np.ndarray, off: int, y0: int, y1: int, x0: int, x1: int) -> None:
+    """Zero a window, so the buffer is all zero outside the next one."""
+    for iy in range(y0, y1 + 1):
+        for ix in range(x0, x1 + 1):
+            buf[iy + off, ix + off] = 0.0
+
+
+@numba.njit(cache=True, inline="always")
 def _trim_window(
     buf: np.ndarray, off: int, ny0: int, ny1: int, nx0: int, nx1: int, trim: float
 ) -> tuple[int, int, int, int, float]:
@@ -366,15 +398,7 @@ def _propagate_kernel_r1(
         c = comp_idx[m]
         wc = comp_w[m]
         trim = trim_line_mass / wc if wc > 0.0 else 1.0
-        y0, y1, x0, x1 = ny, -1, nx, -1
-        for n in range(start_w.shape[0]):
-            iy, ix = start_idx[n, 0], start_idx[n, 1]
-            cur[iy + 1, ix + 1] += start_w[n]
-            y0, y1 = min(y0, iy), max(y1, iy)
-            x0, x1 = min(x0, ix), max(x1, ix)
-        for iy in range(y0, y1 + 1):
-            for ix in range(x0, x1 + 1):
-                occ[0, iy, ix] += wc * cur[iy + 1, ix + 1]
+        y0, y1, x0, x1 = _place_start(cur, 1, start_idx, start_w, occ[0], wc)
         g = gather[c]
         for k in range(1, n_steps + 1):
             ny0, ny1 = max(0, y0 - 1), min(ny - 1, y1 + 1)
@@ -401,9 +425,7 @@ def _propagate_kernel_r1(
                     )
                     out[j] = acc
                     occ_k[iy, ix] += wc * acc
-            for iy in range(y0, y1 + 1):
-                for ix in range(x0, x1 + 1):
-                    cur[iy + 1, ix + 1] = 0.0
+            _clear_window(cur, 1, y0, y1, x0, x1)
             cur, nxt = nxt, cur
             y0, y1, x0, x1 = ny0, ny1, nx0, nx1
             if k == n_steps:
@@ -413,9 +435,7 @@ def _propagate_kernel_r1(
             ny0, ny1, nx0, nx1, lost = _trim_window(cur, 1, ny0, ny1, nx0, nx1, trim)
             pruned[k + 1] += wc * lost
             y0, y1, x0, x1 = ny0, ny1, nx0, nx1
-        for iy in range(y0, y1 + 1):
-            for ix in range(x0, x1 + 1):
-                cur[iy + 1, ix + 1] = 0.0
+        _clear_window(cur, 1, y0, y1, x0, x1)
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
@@ -460,15 +480,7 @@ def _propagate_kernel_r1_wide(
         c = comp_idx[m]
         wc = comp_w[m]
         trim = trim_line_mass / wc if wc > 0.0 else 1.0
-        y0, y1, x0, x1 = ny, -1, nx, -1
-        for n in range(start_w.shape[0]):
-            iy, ix = start_idx[n, 0], start_idx[n, 1]
-            cur[iy + 1, ix + 1] += start_w[n]
-            y0, y1 = min(y0, iy), max(y1, iy)
-            x0, x1 = min(x0, ix), max(x1, ix)
-        for iy in range(y0, y1 + 1):
-            for ix in range(x0, x1 + 1):
-                occ[0, iy, ix] += wc * cur[iy + 1, ix + 1]
+        y0, y1, x0, x1 = _place_start(cur, 1, start_idx, start_w, occ[0], wc)
         g = gather[c]
         for k in range(1, n_steps + 1):
             ny0, ny1 = max(0, y0 - 1), min(ny - 1, y1 + 1)
@@ -494,9 +506,7 @@ def _propagate_kernel_r1_wide(
                 ok = occ_k[iy]
                 for ix in range(nx0, nx1 + 1):
                     ok[ix] += wc * out[ix + 1]
-            for iy in range(y0, y1 + 1):
-                for ix in range(x0, x1 + 1):
-                    cur[iy + 1, ix + 1] = 0.0
+            _clear_window(cur, 1, y0, y1, x0, x1)
             cur, nxt = nxt, cur
             y0, y1, x0, x1 = ny0, ny1, nx0, nx1
             if k == n_steps:
@@ -506,9 +516,7 @@ def _propagate_kernel_r1_wide(
             ny0, ny1, nx0, nx1, lost = _trim_window(cur, 1, ny0, ny1, nx0, nx1, trim)
             pruned[k + 1] += wc * lost
             y0, y1, x0, x1 = ny0, ny1, nx0, nx1
-        for iy in range(y0, y1 + 1):
-            for ix in range(x0, x1 + 1):
-                cur[iy + 1, ix + 1] = 0.0
+        _clear_window(cur, 1, y0, y1, x0, x1)
 
 
 @numba.njit(cache=True)
