@@ -74,9 +74,9 @@ def build_config(args: argparse.Namespace) -> Any:
             raise InputError(f"--foxglove port must be 0-65535, got {args.foxglove}")
         over["foxglove_port"] = args.foxglove
     if args.drone_id is not None:
-        from companion.messages import _check_id
+        from companion.messages import check_id
 
-        _check_id(args.drone_id, "--drone-id")
+        check_id(args.drone_id, "--drone-id")
         over["drone_id"] = args.drone_id
     if args.wait_for_person is not None:
         if not args.wait_for_person >= 0:

@@ -55,7 +55,7 @@ from typing import Any
 
 from companion.errors import InputError
 from companion.mavlink.link import LinkSettings
-from companion.messages import _check_id
+from companion.messages import check_id
 from companion.scenario import Scenario, load_scenario, parse_scenario
 from companion.zenoh_io import DEFAULT_ENDPOINT, ZenohSettings
 
@@ -177,7 +177,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         raise InputError(f"{source}: needs scenario = NAME (e.g. paper-room) or inline [room] "
                          "[human] [robot] tables")  # fmt: skip
     drone_id = data.get("drone_id", "d0")
-    _check_id(drone_id, f"{source} drone_id")
+    check_id(drone_id, f"{source} drone_id")
 
     zt = _table(data, "zenoh", source)
     zenoh = (

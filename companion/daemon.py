@@ -49,7 +49,7 @@ from companion.mavlink.heartbeat import AutopilotInfo, AutopilotKind, Heartbeat,
 from companion.mavlink.link import Link, LinkSettings, Message, mavlink2
 from companion.mavlink.offboard import SetpointStreamer
 from companion.mavlink.telemetry import LandedState, Telemetry, local_position_enu
-from companion.pipeline import PipelineSettings, _hold_plan
+from companion.pipeline import PipelineSettings, hold_plan
 from companion.planner import Plan
 from companion.tracker import TrackerSettings
 from companion.zenoh_io import Publisher, open_session
@@ -76,7 +76,7 @@ def state_key(drone_id: str, what: str) -> str:
 
 def static_plan(pos_enu_m: NDArray[np.float64], t_s: float, kind: str = "hold") -> Plan:
     """A plan that stays at one point from t_s on (the pipeline's own hold plan, renamed)."""
-    plan = _hold_plan(np.asarray(pos_enu_m, dtype=np.float64).reshape(3), t_s)
+    plan = hold_plan(np.asarray(pos_enu_m, dtype=np.float64).reshape(3), t_s)
     return plan if kind == "hold" else replace(plan, kind=kind)
 
 

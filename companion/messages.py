@@ -46,13 +46,13 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 def pose_key(person_id: str) -> str:
     """The Zenoh key a person's poses are published on."""
-    _check_id(person_id, "person id")
+    check_id(person_id, "person id")
     return f"wary/humans/{person_id}/pose"
 
 
 def goal_key(drone_id: str) -> str:
     """The Zenoh key a drone's goal is published on."""
-    _check_id(drone_id, "drone id")
+    check_id(drone_id, "drone id")
     return f"wary/drones/{drone_id}/goal"
 
 
@@ -68,7 +68,8 @@ def id_from_key(key: str) -> str | None:
     return None
 
 
-def _check_id(value: str, what: str) -> None:
+def check_id(value: str, what: str) -> None:
+    """Refuse an id that is not 1-64 characters of [A-Za-z0-9_.-] (ids go into Zenoh keys)."""
     if not isinstance(value, str) or not _ID_RE.match(value):
         raise InputError(f"{what} must be 1-64 characters of [A-Za-z0-9_.-], got {value!r}")
 
@@ -119,7 +120,7 @@ class PoseMessage:
     q_wxyz: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        _check_id(self.person_id, "person id")
+        check_id(self.person_id, "person id")
         if not math.isfinite(self.t_s):
             raise MessageError(DropReason.NON_FINITE, f"t = {self.t_s}")
         if len(self.p_room_m) != 3 or not all(math.isfinite(v) for v in self.p_room_m):

@@ -129,7 +129,7 @@ class Pipeline:
         if robot_goal_enu_m is not None:
             self.set_goal(robot_goal_enu_m)
         self.persons: dict[str, _Person] = {}
-        self.plan: Plan = _hold_plan(start, t0_s)
+        self.plan: Plan = hold_plan(start, t0_s)
         self.next_replan_s = t0_s
         self.plans = 0
         self.fallbacks = 0
@@ -297,7 +297,9 @@ class Pipeline:
         }
 
 
-def _hold_plan(pos: NDArray[np.float64], t_s: float) -> Plan:
+def hold_plan(pos: NDArray[np.float64], t_s: float) -> Plan:
+    """A plan that holds at ``pos`` (room frame ENU) from ``t_s`` on: the reference before the
+    first replan, and the daemon's on a resumed link."""
     return Plan(
         times_s=np.array([t_s]),
         positions_enu_m=pos[None, :].copy(),
