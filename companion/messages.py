@@ -187,7 +187,12 @@ def _parse_object(data: bytes) -> dict[str, Any]:
 def _number(value: Any, what: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise MessageError(DropReason.BAD_SCHEMA, f"{what} must be a number, got {value!r}")
-    f = float(value)
+    try:
+        f = float(value)
+    except OverflowError:  # a JSON integer beyond the float range
+        raise MessageError(
+            DropReason.NON_FINITE, f"{what} is an integer beyond float range"
+        ) from None
     if not math.isfinite(f):
         raise MessageError(DropReason.NON_FINITE, f"{what} = {value!r}")
     return f
