@@ -31,7 +31,9 @@
     [failsafe]
     person_lost_after_s = 1.0       # no accepted pose this long -> the person may be anywhere
     lost_speed_mps = 1.5            # ... within this speed times the time unseen
-    resume_offboard_after_regain = false  # heartbeat regained: hold (default) or carry on
+    resume_offboard_after_regain = true  # heartbeat regained, still in the air: carry on with
+                                         # the mission from where it is (false: hold there);
+                                         # on the ground it never takes off by itself
 
     [pipeline]
     method = "infer"                # or fixed:BETA
@@ -93,7 +95,7 @@ class FlightConfig:
 class FailsafeConfig:
     person_lost_after_s: float = 1.0
     lost_speed_mps: float = 1.5
-    resume_offboard_after_regain: bool = False
+    resume_offboard_after_regain: bool = True  # docs/crash-restart.md
 
 
 @dataclass(frozen=True)
@@ -249,7 +251,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     fs = FailsafeConfig(
         person_lost_after_s=_pos(st, "person_lost_after_s", 1.0, w, 0.0, 60.0),
         lost_speed_mps=_pos(st, "lost_speed_mps", 1.5, w, 0.0, 20.0),
-        resume_offboard_after_regain=_bool(st, "resume_offboard_after_regain", False, w),
+        resume_offboard_after_regain=_bool(st, "resume_offboard_after_regain", True, w),
     )
 
     pt = _table(data, "pipeline", source)

@@ -624,6 +624,10 @@ class Daemon:
         start = np.array([here[0], here[1], self.cfg.takeoff_alt_m])
         if not self.cfg.flight.takeoff:
             start = here.copy()
+        if self._airborne():  # a restarted daemon: take over in hold from where it flies
+            start = here.copy()
+            self.say(f"vehicle already flying at {np.round(here, 2).tolist()} (armed, in the "
+                     "air): taking over in hold; no arming, no takeoff")  # fmt: skip
         sc_start = np.asarray(self.cfg.scenario.robot_start_m)
         if np.linalg.norm(start[:2] - sc_start[:2]) > 0.3:
             self.say(f"note: vehicle at {np.round(here, 2).tolist()}, scenario start "
@@ -633,6 +637,13 @@ class Daemon:
         self._hold_here()
         self._streaming_enabled = True
 
+    def _airborne(self) -> bool:
+        """Armed and in the air (EXTENDED_SYS_STATE, or above 0.2 m when it is not sent)."""
+        st = self.telemetry.state()
+        return st.armed and (
+            st.landed is LandedState.IN_AIR or (st.pos_enu_m is not None and st.pos_enu_m[2] > 0.2)
+        )
+
     def _fly(self) -> None:
         while True:
             try:
@@ -640,11 +651,28 @@ class Daemon:
                 return
             except LinkLost:
                 self._recover()
-                if not self.cfg.failsafe.resume_offboard_after_regain:
-                    self._set_phase("hold")
-                    self.say("holding after link loss; Ctrl-C/SIGTERM lands and exits")
-                    self.stop_event.wait()
-                    raise Stop() from None
+                if self.cfg.failsafe.resume_offboard_after_regain and self._airborne():
+                    # docs/crash-restart.md: the same vehicle, still in the air (its failsafe
+                    # holds): a fresh core from where it is, the same goal, the mission again
+                    self._set_phase("resuming")
+                    self._restart_core_here()
+                    continue
+                self._set_phase("hold")
+                self.say("holding after link loss; Ctrl-C/SIGTERM lands and exits")
+                self.stop_event.wait()
+                raise Stop() from None
+
+    def _restart_core_here(self) -> None:
+        """Main thread, in hold: the core loop makes a fresh pipeline at the held position when
+        the mission starts again (its old one followed its own plans while the vehicle held)."""
+        here = self.telemetry.state().pos_enu_m
+        assert here is not None
+        with self._mission_lock:
+            self.start_enu_m = here.copy()
+            self._goal_sent = False
+            self._first_pose_after_ready_mono_s = None
+            self.reached_goal = False
+            self.anchor_mono_s = None  # last: the core loop resets at the next pose or start
 
     def _recover(self) -> None:
         """Heartbeat lost: streaming is paused (by the callback).  Keep reconnecting (the link
@@ -712,8 +740,9 @@ class Daemon:
         self.ready_mono_s = self.mono()
         self._set_phase("ready")
         # the core loop starts the mission (so that the goal lands on the right grid point): at
-        # the first pose from now on, or when asked to
-        if f.start_on == "first_pose":
+        # the first pose from now on, or when asked to; a mission taken over in the air (restart,
+        # link regained) starts at once: nobody's first step to wait for
+        if f.start_on == "first_pose" and not (st.armed and airborne):
             self._set_phase("waiting_person")
             self._start_on_pose = True
             deadline = self.mono() + f.wait_for_person_s
