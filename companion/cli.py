@@ -18,7 +18,7 @@ import signal
 import sys
 from typing import Any
 
-from companion.config import CONFIG_DIR, load_config
+from companion.config import CONFIG_DIR, load_config, with_signing_key
 from companion.errors import InputError
 from companion.zenoh_io import ZenohSettings
 
@@ -26,9 +26,22 @@ from companion.zenoh_io import ZenohSettings
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     shipped = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
     parser.add_argument(
-        "--config", required=True, metavar="FILE", help=f"daemon TOML (or a shipped one: {shipped})"
+        "--config", metavar="FILE", help=f"daemon TOML (or a shipped one: {shipped}); required"
     )
     parser.add_argument("--mavlink", metavar="URL", help="override [mavlink] url")
+    parser.add_argument(
+        "--sign-key",
+        "--signing-key",
+        dest="sign_key",
+        metavar="FILE",
+        help="MAVLink 2 signing key file, 64 hex characters (override [mavlink] signing_key_file;"
+        " the file wary sitl --sign-key reads; docs/signing.md)",
+    )
+    parser.add_argument(
+        "--make-key",
+        metavar="FILE",
+        help="write a new random signing key to FILE (mode 0600, never overwrites) and exit",
+    )
     parser.add_argument(
         "--listen", action="append", default=[], metavar="EP", help="override [zenoh] listen"
     )
@@ -51,6 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> Any:
+    if not args.config:
+        raise InputError("--config FILE is required (or --make-key FILE)")
     cfg = load_config(args.config)
     over: dict[str, Any] = {}
     if args.mavlink:
@@ -58,6 +73,8 @@ def build_config(args: argparse.Namespace) -> Any:
 
         LinkSettings(url=args.mavlink)
         over["mavlink"] = dataclasses.replace(cfg.mavlink, url=args.mavlink)
+    if getattr(args, "sign_key", None):
+        over["mavlink"] = with_signing_key(over.get("mavlink", cfg.mavlink), args.sign_key)
     if args.listen or args.connect:
         over["zenoh"] = ZenohSettings(
             mode=cfg.zenoh.mode,
@@ -86,9 +103,21 @@ def build_config(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from companion.mavlink.signing import make_key_file, permission_warning
+
+    if getattr(args, "make_key", None):
+        make_key_file(args.make_key)
+        print(f"wary companion: wrote a new MAVLink 2 signing key to {args.make_key} (mode 0600); "
+              "give the same file to wary sitl --sign-key, or provision it on the autopilot "
+              "(docs/signing.md)")  # fmt: skip
+        return 0
     from companion.daemon import Daemon
 
     cfg = build_config(args)
+    if cfg.mavlink.signing_key_file:
+        warning = permission_warning(cfg.mavlink.signing_key_file)
+        if warning:
+            print(f"wary companion: {warning}", file=sys.stderr, flush=True)
     # a thread that wakes for its setpoint tick should get the GIL within ~1 ms, not 5 ms
     sys.setswitchinterval(0.001)
     daemon = Daemon(cfg)

@@ -16,6 +16,7 @@
     heartbeat_timeout_s = 1.5
     autopilot_timeout_s = 60.0      # wait this long for the first autopilot heartbeat
     telemetry_rate_hz = 50.0        # LOCAL_POSITION_NED rate asked of the autopilot
+    signing_key_file = "wary.key"   # MAVLink 2 signing (docs/signing.md); relative to this file
 
     [flight]
     arm = true                      # arm (after >= 1 s of setpoints and offboard/GUIDED)
@@ -76,6 +77,8 @@ class MavlinkConfig:
     autopilot_timeout_s: float = 60.0
     telemetry_rate_hz: float = 50.0
     system_id: int = 1
+    signing_key_file: str | None = None  # MAVLink 2 signing key (64 hex characters), or none
+    sign_key: bytes | None = field(default=None, repr=False)  # its secret, read at load time
 
 
 @dataclass(frozen=True)
@@ -191,7 +194,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     mt = _table(data, "mavlink", source)
     w = f"{source} [mavlink]"
     _only(mt, {"url", "setpoint_rate_hz", "heartbeat_timeout_s", "autopilot_timeout_s",
-               "telemetry_rate_hz", "system_id"}, w)  # fmt: skip
+               "telemetry_rate_hz", "system_id", "signing_key_file"}, w)  # fmt: skip
     url = mt.get("url", MavlinkConfig.url)
     if not isinstance(url, str):
         raise InputError(f"{w} url: expected a string like udpin:127.0.0.1:14540, got {url!r}")
@@ -207,6 +210,14 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         telemetry_rate_hz=_pos(mt, "telemetry_rate_hz", 50.0, w, 0.0, 1000.0),
         system_id=sysid,
     )
+    if "signing_key_file" in mt:
+        kf = mt["signing_key_file"]
+        if not isinstance(kf, str) or not kf.strip():
+            raise InputError(f"{w} signing_key_file: expected a path string, got {kf!r}")
+        kp = Path(kf).expanduser()
+        if not kp.is_absolute() and source not in ("<config>", ""):
+            kp = Path(source).parent / kp
+        mav = with_signing_key(mav, str(kp))
 
     ft = _table(data, "flight", source)
     w = f"{source} [flight]"
@@ -295,6 +306,14 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         foxglove_port=port,
         source=source,
     )
+
+
+def with_signing_key(mav: MavlinkConfig, key_file: str) -> MavlinkConfig:
+    """``mav`` with MAVLink 2 signing by the key in ``key_file`` (read now: a bad file is an
+    InputError before anything starts)."""
+    from companion.mavlink.signing import load_key_file
+
+    return replace(mav, signing_key_file=key_file, sign_key=load_key_file(key_file))
 
 
 def load_config(path_or_name: str | Path) -> DaemonConfig:

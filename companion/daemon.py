@@ -215,7 +215,8 @@ class Daemon:
         self._sp_log: deque[tuple[int, list[float], list[float], int]] = deque(maxlen=10_000)
         self._tel_log: deque[tuple[int, Any]] = deque(maxlen=10_000)
         # MAVLink
-        self.link = Link(LinkSettings(url=cfg.mavlink.url, source_system=cfg.mavlink.system_id))
+        self.link = Link(LinkSettings(url=cfg.mavlink.url, source_system=cfg.mavlink.system_id,
+                                      sign_key=cfg.mavlink.sign_key))  # fmt: skip
         self.link.subscribe("LOCAL_POSITION_NED", self._on_local_position)
         self.link.subscribe("STATUSTEXT", self._on_statustext)
         self.telemetry = Telemetry(self.link)
@@ -592,6 +593,8 @@ class Daemon:
     def _connect(self) -> None:
         cfg = self.cfg
         self._set_phase("waiting_autopilot")
+        if cfg.mavlink.sign_key is not None:
+            self.say(f"MAVLink 2 signing on (key {cfg.mavlink.signing_key_file})")
         deadline = self.mono() + cfg.mavlink.autopilot_timeout_s
         while True:
             try:
@@ -603,7 +606,7 @@ class Daemon:
                 if self.mono() > deadline:
                     raise TimeoutError(
                         f"no autopilot heartbeat on {cfg.mavlink.url} within "
-                        f"{cfg.mavlink.autopilot_timeout_s:g} s"
+                        f"{cfg.mavlink.autopilot_timeout_s:g} s{self._signing_hint()}"
                     ) from None
         self.kind = info.kind if info.kind is not AutopilotKind.OTHER else AutopilotKind.PX4
         self.action = Action(self.link, self.kind)
@@ -643,6 +646,17 @@ class Daemon:
         return st.armed and (
             st.landed is LandedState.IN_AIR or (st.pos_enu_m is not None and st.pos_enu_m[2] > 0.2)
         )
+
+    def _signing_hint(self) -> str:
+        """Why no autopilot was heard, if signing explains it (docs/signing.md)."""
+        n = self.link.bad_signature
+        if not n:
+            return ""
+        if self.cfg.mavlink.sign_key is None:  # pragma: no cover - only signed links refuse
+            return ""
+        return (f": {n} frames were dropped for a missing or wrong signature (signing key "
+                f"{self.cfg.mavlink.signing_key_file}: is it the vehicle's key, and does the "
+                "vehicle sign?)")  # fmt: skip
 
     def _fly(self) -> None:
         while True:
@@ -854,6 +868,9 @@ class Daemon:
             "wall_minus_mono_s": self.wall_minus_mono_s,
             "core_process_errors": [] if self.core is None else self.core.errors[-3:],
         }
+        if self.cfg.mavlink.sign_key is not None:
+            out["signing"] = {"bad_signature": self.link.bad_signature,
+                              **self.link.signing_refused}  # fmt: skip
         return out
 
 

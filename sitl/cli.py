@@ -56,10 +56,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--sign-key",
+        "--signing-key",
+        dest="sign_key",
         default=None,
         metavar="FILE",
         help="MAVLink 2 signing: file with the 32-byte secret as 64 hex characters "
-        "(unsigned commands and setpoints are then refused)",
+        "(unsigned commands and setpoints are then refused; wary companion --make-key FILE "
+        "writes one; docs/signing.md)",
     )
     parser.add_argument(
         "--speedup",

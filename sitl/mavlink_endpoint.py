@@ -376,4 +376,5 @@ class MavlinkEndpoint:
         out["max_tracking_error_m"] = [float(x) for x in self.ap.sim.max_tracking_error_m]
         if self.signing_policy is not None:
             out["signing_refused_by_type"] = dict(self.signing_policy.refused)
+            out["signing_refused_by_reason"] = dict(self.signing_policy.signature_refused)
         return out

@@ -7,13 +7,23 @@ setpoints, mode changes, parameter writes.  Refused messages are dropped without
 does: an unauthenticated sender learns nothing) and counted per message type.  Read-only traffic
 (heartbeats, parameter reads, pings) is accepted unsigned so a ground station can still watch.
 
-Signature checking itself is pymavlink's (``MAVLink.signing`` with ``allow_unsigned_callback``):
-the callback is asked about every message whose signature is missing *or wrong*.
+Signing state is pymavlink's (``MAVLink.signing`` with ``allow_unsigned_callback``): the callback
+is asked about every message whose signature is missing *or wrong*.  The signature check itself is
+:meth:`SigningPolicy.check_signature`, in the order of the MAVLink 2 specification and its C
+reference: the 48-bit signature first, then the timestamp of the logical stream (link id, system,
+component).  pymavlink 2.4.50 records the stream's timestamp before it compares the signature, so
+one forged frame with a genuine stream's ids and a far-future timestamp would make the genuine
+sender's frames look like replays (a denial of service); here only a correctly signed frame moves
+a stream's timestamp.  Why signed frames were refused is counted (bad_signature, replayed,
+stale_stream), next to the refusals per message type.
 """
 
 from __future__ import annotations
 
 import collections
+import functools
+import hashlib
+import hmac
 import string
 from pathlib import Path
 from typing import Any
@@ -55,11 +65,41 @@ def load_key(path: str | Path) -> bytes:
     return key
 
 
+#: A new stream is accepted if its timestamp is at most one minute (10 us units) behind ours.
+NEW_STREAM_WINDOW_10US = 60 * 100_000
+
+
 class SigningPolicy:
     """Decides which unsigned (or wrongly signed) messages to accept, and counts the refusals."""
 
     def __init__(self) -> None:
         self.refused: collections.Counter[str] = collections.Counter()
+        self.signature_refused: collections.Counter[str] = collections.Counter()
+
+    def check_signature(self, mav: Any, msgbuf: bytearray, src_system: int, src_comp: int) -> bool:
+        """Stands in for pymavlink's ``MAVLink.check_signature`` (module docstring): signature
+        SHA-256(secret || frame up to the signature)[:6], then a strictly increasing timestamp per
+        stream, a new stream at most a minute behind ours; only accepted frames update state."""
+        sg = mav.signing
+        if len(msgbuf) < 19:
+            self.signature_refused["bad_signature"] += 1
+            return False
+        want = hashlib.sha256(bytes(sg.secret_key) + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(want, bytes(msgbuf[-6:])):
+            self.signature_refused["bad_signature"] += 1
+            return False
+        ts = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+        stream = (int(msgbuf[-13]), int(src_system), int(src_comp))
+        last = sg.stream_timestamps.get(stream)
+        if last is not None and ts <= last:
+            self.signature_refused["replayed"] += 1
+            return False
+        if last is None and ts + NEW_STREAM_WINDOW_10US < sg.timestamp:
+            self.signature_refused["stale_stream"] += 1
+            return False
+        sg.stream_timestamps[stream] = ts
+        sg.timestamp = max(sg.timestamp, ts)
+        return True
 
     @property
     def refused_total(self) -> int:
@@ -79,3 +119,4 @@ def enable(conn: Any, key: bytes, policy: SigningPolicy) -> None:
     if len(key) != 32:
         raise SitlError("signing key must be 32 bytes")
     conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=policy.allow_unsigned)
+    conn.mav.check_signature = functools.partial(policy.check_signature, conn.mav)

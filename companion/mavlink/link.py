@@ -10,7 +10,10 @@ A socket error on receive closes and reopens the connection (after ``reopen_dela
 link is retried for ever rather than ending the daemon.
 
 Signing (MAVLink 2): with ``sign_key`` every message we send is signed, and only messages carrying a
-valid signature with that key are accepted (pymavlink's signing; the rest count as ``bad_data``).
+valid signature with that key are accepted (pymavlink's signing, with the signature checked before
+the stream's timestamp as the specification says: ``companion.mavlink.signing``).  Refused frames
+count as ``bad_data`` and, among them, ``bad_signature`` (unsigned or wrongly signed); why a signed
+frame was refused is in ``signing_refused`` (bad_signature, replayed, stale_stream).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from companion.errors import InputError  # noqa: E402
+from companion.mavlink import signing  # noqa: E402
 
 Message = Any  # a pymavlink MAVLink_message; pymavlink ships no type stubs
 Callback = Callable[[Message], None]
@@ -65,15 +69,9 @@ class LinkSettings:
 
 
 def load_sign_key(path: str | Path) -> bytes:
-    """A MAVLink 2 signing secret from a file of 64 hex characters (whitespace around allowed)."""
-    p = Path(path)
-    try:
-        text = p.read_text().strip()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"signing key {p}: cannot read it ({exc})") from None
-    if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
-        raise InputError(f"signing key {p}: expected 64 hex characters (a 32-byte secret)")
-    return bytes.fromhex(text)
+    """A MAVLink 2 signing secret from a file of 64 hex characters (whitespace around allowed);
+    see :func:`companion.mavlink.signing.load_key_file`."""
+    return signing.load_key_file(path)
 
 
 class Link:
@@ -91,6 +89,7 @@ class Link:
         self._subs_lock = threading.Lock()
         self._subs: dict[str, list[Callback]] = {}
         self._stop = threading.Event()
+        self.signing_refused: dict[str, int] = {}  # why signed frames were refused
         self._conn: Any = self._open()
         self.target_system = 1
         self.target_component = 1
@@ -99,6 +98,7 @@ class Link:
         self.callback_errors = 0
         self.parse_errors = 0
         self.bad_data = 0
+        self.bad_signature = 0  # frames refused for a missing or wrong signature (signing on)
         self.last_error: BaseException | None = None
         self.t0_monotonic_s = time.monotonic()
         self._thread = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
@@ -114,7 +114,7 @@ class Link:
             raise InputError(f"cannot open MAVLink {s.url}: {exc}") from None
         if s.sign_key is not None:
             # sign all we send; accept only correctly signed messages (no unsigned callback)
-            conn.setup_signing(s.sign_key, sign_outgoing=True, allow_unsigned_callback=None)
+            signing.install(conn, s.sign_key, self.signing_refused)
         return conn
 
     # -- subscriptions ------------------------------------------------------------------------
@@ -180,6 +180,8 @@ class Link:
             msg_type = msg.get_type()
             if msg_type == "BAD_DATA":  # garbage, or unsigned/badly signed when signing is on
                 self.bad_data += 1
+                if "signature" in str(getattr(msg, "reason", "")).lower():
+                    self.bad_signature += 1
                 continue
             self.received += 1
             with self._subs_lock:
