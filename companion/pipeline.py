@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -50,6 +50,13 @@ def parse_method(method: str) -> float | None:
     raise ValueError(f"unknown method {method!r}: use infer or fixed:BETA (e.g. fixed:0.05)")
 
 
+ESCAPE_REACTIONS = ("widen", "land", "none")
+REACTION_KEYS = (
+    "lost_person_forecasts", "lost_episodes", "overruns", "replans_skipped",
+    "late_plans_adopted", "late_plans_discarded", "tracking_escapes", "widenings", "landings",
+)  # fmt: skip
+
+
 @dataclass(frozen=True)
 class PipelineSettings:
     predictor: PredictorSettings = field(default_factory=PredictorSettings.paper)
@@ -59,11 +66,31 @@ class PipelineSettings:
     replan_period_s: float = 0.2
     lost_speed_mps: float = 1.5
     goal_tolerance_m: float = 0.051
+    # faults (docs/faults.md): the tracking error observed from telemetry leaving the calibrated
+    # box E, and late plans
+    escape_reaction: str = "widen"  # widen | land | none (see Pipeline.observe_tracking)
+    escape_tol_m: float = 0.002  # measured error beyond bound_m + this is an escape
+    escape_widen_factor: float = 1.25  # widen the box to this times the largest observed error
+    escape_land_factor: float = 3.0  # land once the observed error exceeds this times bound_m
+    splice_tol_m: float = 1e-3  # a late plan is adopted only this close to the reference
 
     def __post_init__(self) -> None:
         parse_method(self.method)
         if not (math.isfinite(self.replan_period_s) and self.replan_period_s > 0):
             raise ValueError(f"replan_period_s must be positive, got {self.replan_period_s}")
+        if self.escape_reaction not in ESCAPE_REACTIONS:
+            raise ValueError(
+                f"escape_reaction must be one of {', '.join(ESCAPE_REACTIONS)}, "
+                f"got {self.escape_reaction!r}"
+            )
+        for name in ("escape_tol_m", "splice_tol_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.escape_widen_factor) and self.escape_widen_factor >= 1):
+            raise ValueError(f"escape_widen_factor must be >= 1, got {self.escape_widen_factor}")
+        if not (math.isfinite(self.escape_land_factor) and self.escape_land_factor >= 1):
+            raise ValueError(f"escape_land_factor must be >= 1, got {self.escape_land_factor}")
 
     def predictor_for_method(self) -> PredictorSettings:
         beta = parse_method(self.method)
@@ -79,6 +106,7 @@ class _Person:
         dt = predictor.settings.dt_s
         self.next_tick_s = math.floor(t_s / dt) * dt + dt
         self.fresh = False  # an accepted sample since the last belief tick
+        self.was_lost = False  # lost at the last replan (to count lost episodes)
 
 
 def _recent() -> deque[float]:
@@ -137,6 +165,15 @@ class Pipeline:
         self.timings = Timings()
         self.last_occupancy: Occupancy | None = None
         self.pose_results: dict[str, int] = {}
+        # reactions to faults (docs/faults.md), counted for the metrics
+        self.reactions: dict[str, int] = dict.fromkeys(REACTION_KEYS, 0)
+        self.pending: tuple[Plan, float, Occupancy] | None = None  # a late plan, when it is due
+        self._overdue = False  # a replan fell due while the planner was busy
+        self.effective_bound_m = self.bound_m.copy()  # the planner's box (widened on escapes)
+        self.max_observed_error_m = np.zeros(3)
+        self.guarantee_holds = True  # False once the observed tracking error has left E
+        self._outside = False
+        self.landing_since_s: float | None = None
 
     # -- inputs ---------------------------------------------------------------------------------
     def set_goal(self, goal_enu_m: ArrayLike) -> None:
@@ -191,16 +228,55 @@ class Pipeline:
             p.next_tick_s = t + dt
 
     # -- the loop body --------------------------------------------------------------------------
-    def step(self, now_s: float) -> bool:
-        """Belief ticks due by now_s; then forecast and replan if due.  True if it replanned."""
+    def step(self, now_s: float, plan_latency_s: float = 0.0) -> bool:
+        """Belief ticks due by now_s; then forecast and replan if due.  True if a new plan was
+        adopted.
+
+        ``plan_latency_s`` models a slow planner where computation does not advance time (the
+        lockstep evaluation's overrun fault, docs/faults.md): the plan started now becomes
+        available only at now + plan_latency_s.  Meanwhile the current plan is kept and no other
+        replan starts (one planner); each replan that falls due then is skipped (counted), and
+        the next starts as soon as the late one is in.  A late plan is adopted only if it agrees
+        with the reference where the reference is then (within ``splice_tol_m``; both started
+        from the same reference state, so they agree when the new plan continues the old one);
+        one that would make the reference jump is discarded - a jump is outside the planner's
+        kinematic model p_ref' = v_ref, |v_ref| <= speed, so outside the tracking certificate -
+        and a replan starts at once.  A plan later than ``replan_period_s`` is an overrun.
+        """
         if not math.isfinite(now_s):
             raise ValueError("time must be finite")
+        if not (math.isfinite(plan_latency_s) and plan_latency_s >= 0):
+            raise ValueError(f"plan_latency_s must be finite and >= 0, got {plan_latency_s}")
         for p in self.persons.values():
             self._ticks(p, now_s)
+        adopted = False
+        period = self.settings.replan_period_s
+        if self.pending is not None:
+            if now_s < self.pending[1] - 1e-9:
+                while now_s >= self.next_replan_s - 1e-9:  # the planner is still busy
+                    self.reactions["replans_skipped"] += 1
+                    self.next_replan_s += period
+                    self._overdue = True
+                return False
+            adopted = self._adopt_late(now_s)
+            if self._overdue:
+                self.next_replan_s = min(self.next_replan_s, now_s)
+                self._overdue = False
         # 1 ns tolerance, as the belief ticks: k * dt_control + period must not miss a step
-        if now_s < self.next_replan_s - 1e-9 or self.goal_enu_m is None:
-            return False
-        self.next_replan_s = now_s + self.settings.replan_period_s
+        if (
+            now_s < self.next_replan_s - 1e-9
+            or self.goal_enu_m is None
+            or self.landing_since_s is not None
+        ):
+            return adopted
+        self.next_replan_s = now_s + period
+        for p in self.persons.values():  # lost-person widening (counted; forecast() applies it)
+            lost = p.tracker.kf is not None and p.tracker.lost(now_s)
+            if lost:
+                self.reactions["lost_person_forecasts"] += 1
+                if not p.was_lost:
+                    self.reactions["lost_episodes"] += 1
+            p.was_lost = lost
         t0 = time.perf_counter()
         occ = self.forecast(now_s)
         t1 = time.perf_counter()
@@ -209,13 +285,97 @@ class Pipeline:
         t2 = time.perf_counter()
         self.timings.forecast_ms.append(1e3 * (t1 - t0))
         self.timings.plan_ms.append(1e3 * (t2 - t1))
+        if plan_latency_s > 0:
+            self.pending = (plan, now_s + plan_latency_s, occ)
+            if plan_latency_s > period + 1e-9:
+                self.reactions["overruns"] += 1
+            return adopted
+        self._adopt(plan, occ)
+        return True
+
+    def _adopt(self, plan: Plan, occ: Occupancy) -> None:
         self.plan = plan
         self.plans += 1
         if plan.fallback is not None:
             self.fallbacks += 1
             self.last_fallback = plan.fallback
         self.last_occupancy = occ
-        return True
+
+    def _adopt_late(self, now_s: float) -> bool:
+        assert self.pending is not None
+        plan, _, occ = self.pending
+        self.pending = None
+        new_pos, _ = plan.sample(max(now_s, float(plan.times_s[0])))
+        cur_pos, _ = self.setpoint(now_s)
+        if float(np.max(np.abs(new_pos - cur_pos))) <= self.settings.splice_tol_m:
+            self._adopt(plan, occ)
+            self.reactions["late_plans_adopted"] += 1
+            return True
+        self.reactions["late_plans_discarded"] += 1
+        self.next_replan_s = min(self.next_replan_s, now_s)  # replan at once from here
+        return False
+
+    def observe_tracking(
+        self, t_s: float, robot_enu_m: ArrayLike, reference_enu_m: ArrayLike
+    ) -> str | None:
+        """The vehicle's measured position (telemetry) and the reference it was tracking then.
+
+        FaSTrack's certificate (docs/calibration.md) says |p - p_ref| <= bound_m per axis as long
+        as the disturbance stays within the calibrated bound.  An error beyond bound_m +
+        ``escape_tol_m`` proves the disturbance exceeds it: the guarantee no longer holds
+        (``guarantee_holds`` turns False for the rest of the flight; each exit from the box is a
+        counted escape).  The reaction (``escape_reaction``):
+
+        - ``widen`` (default): the planner's box becomes ``escape_widen_factor`` times the largest
+          error observed (per axis, never shrinking), and it replans at once from the reference,
+          so that Prop. 1's rectangle (l + E) covers the error the vehicle really has; each
+          growth is a counted widening.  Once the error exceeds ``escape_land_factor`` times
+          bound_m the wind is too strong to plan round: land;
+        - ``land``: land at the first escape;
+        - ``none``: count only.
+
+        Landing: the reference descends at the planner's speed straight down to the floor from
+        where it is; no more replans.  Returns "escape", "widen", "land" or None (what was done).
+        """
+        pos = np.asarray(robot_enu_m, dtype=np.float64).reshape(3)
+        ref = np.asarray(reference_enu_m, dtype=np.float64).reshape(3)
+        if not (math.isfinite(t_s) and np.all(np.isfinite(pos)) and np.all(np.isfinite(ref))):
+            raise ValueError("observe_tracking: time and positions must be finite")
+        err = np.abs(pos - ref)
+        np.maximum(self.max_observed_error_m, err, out=self.max_observed_error_m)
+        if self.landing_since_s is not None:
+            return None
+        s = self.settings
+        outside = bool(np.any(err > self.bound_m + s.escape_tol_m))
+        out: str | None = None
+        if outside and not self._outside:
+            self.reactions["tracking_escapes"] += 1
+            self.guarantee_holds = False
+            out = "escape"
+        self._outside = outside
+        if not outside or s.escape_reaction == "none":
+            return out
+        if s.escape_reaction == "land" or np.any(err > s.escape_land_factor * self.bound_m):
+            self.land(t_s)
+            return "land"
+        if np.any(err > self.effective_bound_m + s.escape_tol_m):
+            self.effective_bound_m = np.maximum(self.effective_bound_m, s.escape_widen_factor * err)
+            self.planner = Planner(s.planner, self.room, self.effective_bound_m)
+            self.reactions["widenings"] += 1
+            self.next_replan_s = -math.inf
+            return "widen"
+        return out
+
+    def land(self, t_s: float) -> None:
+        """Descend from the reference's position now, straight down at the planner's speed to the
+        floor (room z_min_m); no more replans."""
+        if self.landing_since_s is not None:
+            return
+        pos, _ = self.setpoint(t_s)
+        self.plan = land_plan(pos, t_s, self.settings.planner.speed_mps, self.room.z_min_m)
+        self.pending = None
+        self.landing_since_s = t_s
+        self.reactions["landings"] += 1
 
     def forecast_clock(self) -> tuple[float, int]:
         """One forecast clock for everyone: the shortest step among the people (in the
@@ -294,6 +454,9 @@ class Pipeline:
             "max_marginal": self.plan.max_marginal,
             "sum_marginal": self.plan.sum_marginal,
             "people": people,
+            "guarantee_holds": self.guarantee_holds,
+            "effective_bound_m": self.effective_bound_m.tolist(),
+            "reactions": dict(self.reactions),
         }
 
 
@@ -310,6 +473,32 @@ def hold_plan(pos: NDArray[np.float64], t_s: float) -> Plan:
         expansions=0,
         reached_goal=False,
         kind="hold",
+    )
+
+
+def land_plan(
+    pos_enu_m: NDArray[np.float64], t_s: float, speed_mps: float, floor_z_m: float
+) -> Plan:
+    """Straight down from ``pos_enu_m`` at ``speed_mps`` to ``floor_z_m``, then stay there."""
+    pos = np.asarray(pos_enu_m, dtype=np.float64).reshape(3)
+    if not (math.isfinite(speed_mps) and speed_mps > 0):
+        raise ValueError(f"landing speed must be positive, got {speed_mps}")
+    drop_m = max(0.0, float(pos[2]) - floor_z_m)
+    end = pos.copy()
+    end[2] = min(float(pos[2]), floor_z_m)
+    dur_s = drop_m / speed_mps
+    if dur_s <= 0:
+        return replace(hold_plan(end, t_s), kind="land")
+    return Plan(
+        times_s=np.array([t_s, t_s + dur_s]),
+        positions_enu_m=np.stack([pos, end]),
+        velocities_enu_mps=np.array([[0.0, 0.0, -speed_mps], [0.0, 0.0, 0.0]]),
+        max_marginal=0.0,
+        sum_marginal=0.0,
+        fallback=None,
+        expansions=0,
+        reached_goal=False,
+        kind="land",
     )
 
 

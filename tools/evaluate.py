@@ -28,6 +28,7 @@ import numpy as np
 
 from companion.pipeline import Pipeline, PipelineSettings, parse_method
 from companion.scenario import Scenario
+from tools.faults import FaultSettings, deliver_poses, plan_latency_s
 from tools.walkio import Walk, drop_repeats
 
 
@@ -40,6 +41,7 @@ class EvalSettings:
     disturbance: str = "none"
     seed: int = 0
     pipeline: PipelineSettings = field(default_factory=PipelineSettings)
+    faults: FaultSettings = field(default_factory=FaultSettings)  # docs/faults.md
 
 
 def _truth(walk: Walk):  # type: ignore[no-untyped-def]
@@ -94,6 +96,12 @@ def run_one(
     jitter = np.random.default_rng(es.seed).normal(0.0, 3e-4, (t_after.size, 2))
     t_samples = np.concatenate([t_samples, t_after])
     xy_samples = np.concatenate([xy_samples, xy_samples[-1] + jitter])
+    # faults in the loop (tools/faults.py): the stream as delivered, in arrival order
+    fs = es.faults
+    fault_rng = np.random.default_rng([es.seed, 7])
+    delivered = deliver_poses(fs, t_samples, xy_samples, fault_rng)
+    arrival_s, stamp_s, xy_samples = delivered.arrival_s, delivered.stamp_s, delivered.xy_m
+    touchdown: float | None = None
     i_sample = 0
     t_end = min(es.max_time_s, max(walk_end_s, scenario.robot_start_delay_s) + es.extra_time_s)
     half_l = 0.5 * scenario.keep_out_side_m
@@ -107,17 +115,19 @@ def run_one(
     wall0 = time.perf_counter()
     for n in range(n_steps + 1):
         t = n * es.control_dt_s
-        while i_sample < len(t_samples) and t_samples[i_sample] <= t + 1e-9:
-            core.on_pose(walk.person_id, float(t_samples[i_sample]), xy_samples[i_sample])
+        while i_sample < len(arrival_s) and arrival_s[i_sample] <= t + 1e-9:
+            core.on_pose(walk.person_id, float(stamp_s[i_sample]), xy_samples[i_sample])
             i_sample += 1
         if core.goal_enu_m is None and t >= delay_s - 1e-9:
             core.set_goal(goal)  # the robot sets off (after the scenario's start delay)
-        core.step(t)
+        core.step(t, plan_latency_s(fs, fault_rng))
         ref_pos, ref_vel = core.setpoint(t)
         sim.set_reference(ref_pos, ref_vel)
         if n > 0:
             sim.advance_to(t)
         robot = np.asarray(sim.position_enu_m)
+        # telemetry: the measured position against the reference the vehicle was tracking
+        core.observe_tracking(t, robot, sim.reference_enu_m)
         human = truth(t)
         d = robot[:2] - human
         min_d = min(min_d, float(np.hypot(d[0], d[1])))
@@ -139,6 +149,9 @@ def run_one(
                 break
         if travel is not None and t >= walk_end_s:
             break
+        if core.landing_since_s is not None and sim.on_ground:
+            touchdown = t  # landed: the flight is over (the autopilot disarms)
+            break
     wall = time.perf_counter() - wall0
     out: dict[str, Any] = {
         "method": method,
@@ -154,6 +167,18 @@ def run_one(
         "wall_s": wall,
         "realtime_factor": t / wall if wall > 0 else math.inf,
         "poses": dict(core.pose_results),
+        # faults in the loop and the companion's reactions (docs/faults.md)
+        "faults": fs.describe(),
+        "poses_delivered": int(delivered.arrival_s.size),
+        "poses_dropped": delivered.dropped,
+        "poses_swapped": delivered.swapped,
+        "reactions": dict(core.reactions),
+        "guarantee_holds": core.guarantee_holds,
+        "max_observed_error_m": core.max_observed_error_m.tolist(),
+        "effective_bound_m": core.effective_bound_m.tolist(),
+        "true_bound_violation_steps": int(sim.bound_violations),
+        "landing_at_s": core.landing_since_s,
+        "touchdown_s": touchdown,
     }
     out.update(core.timings.summary())
     if record:
