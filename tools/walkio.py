@@ -294,7 +294,10 @@ def _group(
 def _read_csv(p: Path, offset: np.ndarray) -> list[Walk]:
     text = _read_text(p)
     reader = csv.reader(io.StringIO(text))
-    rows = [(i, r) for i, r in enumerate(reader, start=1) if any(c.strip() for c in r)]
+    try:
+        rows = [(i, r) for i, r in enumerate(reader, start=1) if any(c.strip() for c in r)]
+    except csv.Error as exc:  # e.g. a field beyond csv's field size limit
+        raise _fail(p, f"line {reader.line_num}: not readable as CSV ({exc})") from None
     if not rows:
         raise _fail(p, "empty file")
     header = [c.strip().lower() for c in rows[0][1]]
