@@ -350,7 +350,7 @@ def _frame_step(frames: np.ndarray, ids: np.ndarray) -> int:
     g = 0
     for pid in np.unique(ids):
         d = np.diff(frames[ids == pid])
-        for v in np.unique(d[d > 0]):
+        for v in np.unique(d[(d > 0) & np.isfinite(d)]):  # inf: frames overflow, refused later
             g = math.gcd(g, int(round(v)))
     return g if g > 0 else ETH_UCY_DEFAULT_FRAME_STEP
 
