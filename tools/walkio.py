@@ -160,6 +160,11 @@ def _fail(path: Path, what: str) -> WalkFormatError:
     return WalkFormatError(f"{path}: {what}")
 
 
+def _one_line(exc: BaseException) -> str:
+    """A library's exception text on one line (rosbags' YAML errors span several)."""
+    return " ".join(str(exc).split())
+
+
 def detect_format(path: str | Path) -> str:
     """The format name (one of :data:`FORMATS`) of a walk file, judged from its name and content."""
     p = Path(path)
@@ -412,7 +417,7 @@ def _read_bag(p: Path, topic: str | None, offset: np.ndarray) -> list[Walk]:
         reader = AnyReader([bag_path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as exc:  # rosbags raises its own types for every kind of damage
-        raise _fail(p, f"cannot read as a ROS bag: {exc}") from None
+        raise _fail(p, f"cannot read as a ROS bag: {_one_line(exc)}") from None
     try:
         topics: dict[str, str] = {}
         for c in reader.connections:
@@ -455,7 +460,7 @@ def _read_bag(p: Path, topic: str | None, offset: np.ndarray) -> list[Walk]:
         except WalkFormatError:
             raise
         except Exception as exc:
-            raise _fail(p, f"damaged message on {topic!r}: {exc}") from None
+            raise _fail(p, f"damaged message on {topic!r}: {_one_line(exc)}") from None
     finally:
         reader.close()
     if not t_list:
