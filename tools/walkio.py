@@ -284,16 +284,29 @@ def _group(
                 f"({t[idx[bad[0]]]:.6g} s then {t[k]:.6g} s); the file must be sorted by time",
             )
         walks.append(
-            Walk(
-                person_id=pid,
-                t_s=tt - t0,
-                xy_m=xy[idx] + offset,
-                z_m=None if z is None else z[idx],
-                source=f"{fmt}:{p}",
-                t_origin_s=t0,
+            _walk(
+                p, pid, tt - t0, xy[idx] + offset, None if z is None else z[idx], f"{fmt}:{p}", t0
             )
         )
     return walks
+
+
+def _walk(
+    p: Path,
+    pid: str,
+    t: np.ndarray,
+    xy: np.ndarray,
+    z: np.ndarray | None,
+    source: str,
+    t_origin_s: float,
+) -> Walk:
+    """A Walk, or the file's error: finite cells can still overflow once rebased or offset."""
+    try:
+        return Walk(pid, t, xy, z, source, t_origin_s)
+    except ValueError as exc:
+        raise _fail(
+            p, f"{exc} (beyond float range after rebasing time or adding the offset)"
+        ) from None
 
 
 def _read_csv(p: Path, offset: np.ndarray) -> list[Walk]:
@@ -478,16 +491,7 @@ def _read_bag(p: Path, topic: str | None, offset: np.ndarray) -> list[Walk]:
     if bad.size:
         raise _fail(p, f"message {int(bad[0]) + 1} on {topic!r}: header time goes backwards")
     pid = topic.strip("/").split("/")[-1] or topic
-    return [
-        Walk(
-            person_id=pid,
-            t_s=t - t[0],
-            xy_m=xy + offset,
-            z_m=z,
-            source=f"bag:{p}:{topic}",
-            t_origin_s=float(t[0]),
-        )
-    ]
+    return [_walk(p, pid, t - t[0], xy + offset, z, f"bag:{p}:{topic}", float(t[0]))]
 
 
 # ------------------------------------------------------------------------------------ public API
