@@ -69,6 +69,8 @@ def builtin_names() -> list[str]:
 
 
 def _req(table: dict[str, Any], key: str, where: str) -> Any:
+    if not isinstance(table, dict):
+        raise InputError(f"{where}: expected a table, got {type(table).__name__}")
     if key not in table:
         raise InputError(f"{where}: missing key '{key}'")
     return table[key]
@@ -123,12 +125,17 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     delay_raw = robot.get("start_delay_s", 0.0)
     delay = 0.0 if delay_raw == 0 else _number(delay_raw, f"{source} [robot] start_delay_s", 0, 1e4)
     safety = data.get("safety", {})
+    if not isinstance(safety, dict):
+        raise InputError(f"{source} [safety]: expected a table, got {type(safety).__name__}")
     side = _number(safety.get("keep_out_side_m", 0.3), f"{source} [safety] keep_out_side_m", 0, 10)
     p_th = _number(safety.get("p_th", 0.01), f"{source} [safety] p_th", 0.0, 1.0)
     hstart = human.get("start")
     human_start = None if hstart is None else _floats(hstart, 2, f"{source} [human] start")
     obstacles = []
-    for i, ob in enumerate(data.get("obstacles", [])):
+    obstacles_raw = data.get("obstacles", [])
+    if not isinstance(obstacles_raw, list):
+        raise InputError(f"{source} obstacles: expected an array of tables [[obstacles]]")
+    for i, ob in enumerate(obstacles_raw):
         ox = _floats(_req(ob, "x_m", f"{source} [[obstacles]][{i}]"), 2, f"obstacle {i} x_m")
         oy = _floats(_req(ob, "y_m", f"{source} [[obstacles]][{i}]"), 2, f"obstacle {i} y_m")
         if ox[1] <= ox[0] or oy[1] <= oy[0]:
