@@ -136,8 +136,9 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     if not isinstance(obstacles_raw, list):
         raise InputError(f"{source} obstacles: expected an array of tables [[obstacles]]")
     for i, ob in enumerate(obstacles_raw):
-        ox = _floats(_req(ob, "x_m", f"{source} [[obstacles]][{i}]"), 2, f"obstacle {i} x_m")
-        oy = _floats(_req(ob, "y_m", f"{source} [[obstacles]][{i}]"), 2, f"obstacle {i} y_m")
+        where = f"{source} [[obstacles]][{i}]"
+        ox = _floats(_req(ob, "x_m", where), 2, f"{where} x_m")
+        oy = _floats(_req(ob, "y_m", where), 2, f"{where} y_m")
         if ox[1] <= ox[0] or oy[1] <= oy[0]:
             raise InputError(f"{source} obstacle {i}: bounds must have min < max")
         obstacles.append(Obstacle((ox[0], ox[1]), (oy[0], oy[1]), bool(ob.get("known", False))))
