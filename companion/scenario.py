@@ -141,7 +141,10 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         oy = _floats(_req(ob, "y_m", where), 2, f"{where} y_m")
         if ox[1] <= ox[0] or oy[1] <= oy[0]:
             raise InputError(f"{source} obstacle {i}: bounds must have min < max")
-        obstacles.append(Obstacle((ox[0], ox[1]), (oy[0], oy[1]), bool(ob.get("known", False))))
+        known = ob.get("known", False)
+        if not isinstance(known, bool):  # bool("no") would be True
+            raise InputError(f"{where} known: expected true or false, got {known!r}")
+        obstacles.append(Obstacle((ox[0], ox[1]), (oy[0], oy[1]), known))
     for i, ob in enumerate(obstacles):
         if ob.x_m[0] <= goal[0] <= ob.x_m[1] and ob.y_m[0] <= goal[1] <= ob.y_m[1]:
             raise InputError(f"{source}: the robot goal {list(goal)} is inside obstacle {i}")
