@@ -76,19 +76,29 @@ def _req(table: dict[str, Any], key: str, where: str) -> Any:
     return table[key]
 
 
+def _is_finite_number(v: Any) -> bool:
+    """A TOML int or float (not a bool) that is finite as a float (ints can exceed the range)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _floats(value: Any, n: int, what: str) -> tuple[float, ...]:
     if not isinstance(value, list | tuple) or len(value) != n:
         raise InputError(f"{what}: expected a list of {n} numbers, got {value!r}")
     out = []
     for v in value:
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        if not _is_finite_number(v):
             raise InputError(f"{what}: expected finite numbers, got {value!r}")
         out.append(float(v))
     return tuple(out)
 
 
 def _number(value: Any, what: str, lo: float, hi: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    if not _is_finite_number(value):
         raise InputError(f"{what}: expected a number, got {value!r}")
     if not lo < float(value) <= hi:
         raise InputError(f"{what}: {value} is outside ({lo}, {hi}]")
