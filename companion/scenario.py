@@ -184,14 +184,20 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a built-in scenario by name (``paper-room``) or a TOML file by path."""
     text = str(name_or_path)
     path = Path(text)
-    if not path.suffix and (BUILTIN_DIR / f"{text}.toml").exists():
-        path = BUILTIN_DIR / f"{text}.toml"
-    if not path.exists():
+    try:
+        if not path.suffix and (BUILTIN_DIR / f"{text}.toml").exists():
+            path = BUILTIN_DIR / f"{text}.toml"
+        found = path.is_file()
+    except OSError:  # e.g. a name longer than the file system allows
+        found = False
+    if not found:
         raise InputError(
-            f"scenario '{text}' is neither a file nor a built-in ({', '.join(builtin_names())})"
+            f"scenario {text!r} is neither a file nor a built-in ({', '.join(builtin_names())})"
         )
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not valid TOML: {exc}") from None
     return parse_scenario(data, source=str(path))
