@@ -17,8 +17,9 @@ import json
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -26,6 +27,7 @@ import zenoh
 from companion.errors import InputError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_TLS_ENDPOINT = "tls/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
 
 # Friendly names for the config sections a site passes through; any other zenoh config path
@@ -33,6 +35,15 @@ MODES = ("peer", "client", "router")
 PASSTHROUGH_SECTIONS = {"tls": "transport/link/tls", "access_control": "access_control"}
 
 Handler = Callable[[str, bytes, float], None]
+
+# zenoh 1.10's transport/link/tls file keys -> the PEM block each must hold (docs/zenoh-security.md)
+TLS_FILE_KEYS = {
+    "root_ca_certificate": "CERTIFICATE",
+    "listen_certificate": "CERTIFICATE",
+    "listen_private_key": "PRIVATE KEY",
+    "connect_certificate": "CERTIFICATE",
+    "connect_private_key": "PRIVATE KEY",
+}
 
 
 @dataclass(frozen=True)
@@ -137,9 +148,66 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     return config
 
 
+def _endpoints(config: zenoh.Config, path: str) -> Iterator[str]:
+    """The endpoint strings at ``listen/endpoints`` or ``connect/endpoints`` (a list, or a table
+    of lists per mode)."""
+    value = json.loads(config.get_json(path))
+    lists = value.values() if isinstance(value, dict) else [value]
+    for eps in lists:
+        yield from (e for e in (eps or []) if isinstance(e, str))
+
+
+def _check_pem(key: str, file: Any, block: str) -> None:
+    if not isinstance(file, str) or not file:
+        raise InputError(f"zenoh tls {key}: expected a file path, got {file!r}")
+    try:
+        text = Path(file).read_text(encoding="ascii", errors="replace")
+    except OSError as exc:
+        raise InputError(f"zenoh tls {key}: cannot read {file}: {exc.strerror or exc}") from None
+    # "-----BEGIN PRIVATE KEY-----", "-----BEGIN EC PRIVATE KEY-----", "-----BEGIN CERTIFICATE-----"
+    if not any(
+        line.startswith("-----BEGIN ") and line.rstrip().endswith(f"{block}-----")
+        for line in text.splitlines()
+    ):
+        raise InputError(f"zenoh tls {key}: {file} holds no PEM {block} block")
+
+
+def check_tls(config: zenoh.Config) -> None:
+    """Refuse, as one InputError naming the key and file, a TLS setup zenoh would fail on late.
+
+    Every file key set in ``transport/link/tls`` must be a readable PEM file of the right kind.
+    With a ``tls/`` endpoint: ``root_ca_certificate`` is required (a lab CA, never the public web
+    roots); listening needs ``listen_certificate`` and ``listen_private_key``; connecting with
+    ``enable_mtls`` needs ``connect_certificate`` and ``connect_private_key`` (without them a
+    peer would retry for ever, silently, against a listener that refuses it).
+    """
+    tls = json.loads(config.get_json("transport/link/tls"))
+    for key, block in TLS_FILE_KEYS.items():
+        if tls.get(key) is not None:
+            _check_pem(key, tls[key], block)
+    listen = any(e.startswith("tls/") for e in _endpoints(config, "listen/endpoints"))
+    connect = any(e.startswith("tls/") for e in _endpoints(config, "connect/endpoints"))
+    need: list[str] = []
+    if listen or connect:
+        need.append("root_ca_certificate")
+    if listen:
+        need += ["listen_certificate", "listen_private_key"]
+    if connect and tls.get("enable_mtls"):
+        need += ["connect_certificate", "connect_private_key"]
+    missing = [k for k in need if tls.get(k) is None]
+    if missing:
+        raise InputError(
+            f"zenoh tls: {', '.join(missing)} required for the tls/ endpoints "
+            "(transport/link/tls; see docs/zenoh-security.md)"
+        )
+
+
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a zenoh session; failing to bind or parse is an InputError naming the endpoint."""
+    """Open a zenoh session; failing to bind or parse is an InputError naming the endpoint.
+
+    TLS file settings are checked first (:func:`check_tls`)."""
     config = build_config(settings)
+    check_tls(config)
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:

@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
@@ -34,7 +35,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.errors import InputError
 from companion.messages import PoseMessage, encode_pose, pose_key
-from companion.zenoh_io import DEFAULT_ENDPOINT, Publisher, ZenohSettings, open_session
+from companion.zenoh_io import (
+    DEFAULT_ENDPOINT,
+    DEFAULT_TLS_ENDPOINT,
+    Publisher,
+    ZenohSettings,
+    open_session,
+)
 
 DEFAULT_Z_M = 1.7  # a walker's head, for walks recorded without height (pilot hats: 1.67 m)
 
@@ -50,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs=2,
         metavar=("TYPE", "HOST"),
         help="libmotioncapture: vicon, qualisys, vrpn, optitrack, ... (extra: motioncapture)",
+    )
+    one.add_argument(
+        "--make-certs",
+        metavar="DIR",
+        help="write a throwaway lab CA and companion/bridge/viewer certificates to DIR and exit "
+        "(docs/zenoh-security.md)",
     )
     src.add_argument("--fmt", help="walk file format (default: detected)")
     src.add_argument("--topic", help="bag topic of the person (default: the bag's only one)")
@@ -100,6 +113,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     z.add_argument("--mode", default="peer", choices=("peer", "client", "router"))
     z.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast")
     z.add_argument("--zenoh-config", metavar="JSON5", help="a zenoh config file to start from")
+    t = parser.add_argument_group("zenoh TLS with mutual authentication (docs/zenoh-security.md)")
+    t.add_argument(
+        "--tls-dir",
+        metavar="DIR",
+        help="certificates from --make-certs: DIR/ca.pem, DIR/bridge.pem, DIR/bridge.key "
+        f"(the default endpoint becomes {DEFAULT_TLS_ENDPOINT})",
+    )
+    t.add_argument("--tls-ca", metavar="PEM", help="the lab CA certificate (overrides --tls-dir)")
+    t.add_argument("--tls-cert", metavar="PEM", help="this bridge's certificate")
+    t.add_argument("--tls-key", metavar="PEM", help="this bridge's private key")
+    t.add_argument(
+        "--cert-host",
+        action="append",
+        default=[],
+        metavar="HOST",
+        help="with --make-certs: another IP or DNS name of the companion (repeat)",
+    )
     z.add_argument(
         "--wait-subscriber",
         type=float,
@@ -186,15 +216,59 @@ def progress_line(
 # -- shell -----------------------------------------------------------------------------------
 
 
+def tls_section(args: argparse.Namespace) -> dict[str, Any] | None:
+    """``transport/link/tls`` for the --tls-* flags (mTLS, names verified); None without them.
+
+    The bridge's certificate is presented when connecting and, with a tls/ --listen, when
+    listening; file problems are reported by zenoh_io.check_tls when the session opens.
+    """
+    d = Path(args.tls_dir) if args.tls_dir else None
+    ca = args.tls_ca or (str(d / "ca.pem") if d else None)
+    cert = args.tls_cert or (str(d / "bridge.pem") if d else None)
+    key = args.tls_key or (str(d / "bridge.key") if d else None)
+    if ca is None and cert is None and key is None:
+        return None
+    if ca is None or cert is None or key is None:
+        raise InputError("TLS needs --tls-dir, or all of --tls-ca, --tls-cert and --tls-key")
+    tls: dict[str, Any] = {
+        "root_ca_certificate": ca,
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+        "connect_certificate": cert,
+        "connect_private_key": key,
+    }
+    if any(ep.startswith("tls/") for ep in args.listen):
+        tls |= {"listen_certificate": cert, "listen_private_key": key}
+    return tls
+
+
 def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
-    connect = tuple(args.connect) or ((DEFAULT_ENDPOINT,) if not args.listen else ())
+    tls = tls_section(args)
+    default = DEFAULT_ENDPOINT if tls is None else DEFAULT_TLS_ENDPOINT
+    connect = tuple(args.connect) or ((default,) if not args.listen else ())
     return ZenohSettings(
         mode=args.mode,
         listen=tuple(args.listen),
         connect=connect,
         multicast_scouting=args.multicast_scouting,
+        json5={} if tls is None else {"transport/link/tls": tls},
         config_file=args.zenoh_config,
     )
+
+
+def make_certs(args: argparse.Namespace, out: TextIO) -> int:
+    """``--make-certs DIR``: tools.certs.make_lab_certs with the wall clock as issue time."""
+    import datetime
+
+    from tools.certs import DEFAULT_HOSTS, describe, make_lab_certs
+
+    made = make_lab_certs(
+        args.make_certs,
+        datetime.datetime.now(datetime.UTC),
+        hosts=tuple(dict.fromkeys((*DEFAULT_HOSTS, *args.cert_host))),
+    )
+    print(describe(made), file=out)
+    return 0
 
 
 def load_source_walks(args: argparse.Namespace) -> list[Any]:
@@ -380,6 +454,10 @@ def run_live(args: argparse.Namespace, pubs: _Publishers, err: TextIO) -> int:
 
 def run(args: argparse.Namespace) -> int:
     err: TextIO = sys.stderr
+    if args.make_certs:
+        return make_certs(args, sys.stdout)
+    if args.cert_host:
+        raise InputError("--cert-host goes with --make-certs")
     if not (math.isfinite(args.rate) and args.rate > 0):
         raise InputError(f"--rate must be a positive multiple, got {args.rate}")
     if args.duration is not None and not args.duration > 0:
