@@ -117,7 +117,12 @@ _FIELD_NAMES = tuple(f.name for f in fields(VehicleParams))
 def _num(value: Any, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise CalibrationError(f"{key}: expected a number, got {value!r}")
-    out = float(value)
+    try:
+        out = float(value)
+    except OverflowError:  # a TOML integer beyond the float range
+        raise CalibrationError(
+            f"{key}: expected a finite number, got an integer beyond float range"
+        ) from None
     if not math.isfinite(out):
         raise CalibrationError(f"{key}: expected a finite number, got {value!r}")
     return out
