@@ -31,8 +31,9 @@ from sitl.px4_modes import MAIN_AUTO, SUB_AUTO_LAND, SUB_AUTO_LOITER, FlightMode
 from tools.cli import main
 from tools.demo import Rig
 
-SCENARIO = "demo-crossing"  # start (-1.5, 0.8, 1.5), 0.25 m/s
-GOAL_ENU_M = (0.3, 0.8, 1.5)  # 1.8 m east of the start: ~7 s of mission to forge in
+SCENARIO = "demo-crossing"  # start (-1.5, 0.8), 0.25 m/s
+ALT_M = 0.8  # a low flight: shorter takeoff and landing
+GOAL_ENU_M = (-0.3, 0.8, ALT_M)  # 1.2 m east of the start: ~5 s of mission to forge in
 FORGED_TARGET_ENU_M = (1.5, -0.9, 0.3)  # where the forged setpoints try to send the vehicle
 COMPANION_IDS = (1, 191)  # the companion's system / component (MAV_COMP_ID_ONBOARD_COMPUTER)
 REPEATS = 3
@@ -48,7 +49,8 @@ def _config(tmp_path: Path, key_name: str, autopilot_timeout_s: float = 60.0) ->
     cfg.write_text(
         f'drone_id = "d0"\nscenario = "{SCENARIO}"\n'
         f'[mavlink]\nautopilot_timeout_s = {autopilot_timeout_s}\nsigning_key_file = "{key_name}"\n'
-        f"[flight]\ngoal = {list(GOAL_ENU_M)}\nwait_for_person_s = 0.0\nhold_at_goal_s = 0.5\n"
+        f"[flight]\ngoal = {list(GOAL_ENU_M)}\ntakeoff_alt_m = {ALT_M}\nwait_for_person_s = 0.0\n"
+        "hold_at_goal_s = 0.5\n"
     )
     return cfg
 
@@ -254,32 +256,45 @@ def test_signed_flight_refuses_forged_unsigned_wrong_key_and_replayed_messages(t
 
 @pytest.mark.network
 @pytest.mark.slow
-@pytest.mark.parametrize("vehicle", ["other_key", "unsigned"])
-def test_companion_without_the_vehicles_key_cannot_fly_it(tmp_path, vehicle):
-    ours, theirs = tmp_path / "ours.key", tmp_path / "theirs.key"
-    csigning.make_key_file(ours)
-    csigning.make_key_file(theirs)
-    ours.chmod(0o644)  # readable by everyone: the companion warns
-    rig = Rig(load_scenario(SCENARIO), tmp_path,
-              config=str(_config(tmp_path, "ours.key", autopilot_timeout_s=3.0)))  # fmt: skip
+def test_companion_without_the_vehicles_key_cannot_fly_it(tmp_path):
+    """Two pairs side by side: a vehicle signing with another key, and one that does not sign."""
+    rigs: dict[str, Rig] = {}
+    for case in ("other_key", "unsigned"):
+        d = tmp_path / case
+        d.mkdir()
+        csigning.make_key_file(d / "ours.key")
+        csigning.make_key_file(d / "theirs.key")
+        (d / "ours.key").chmod(0o644)  # readable by everyone: the companion warns
+        rigs[case] = Rig(load_scenario(SCENARIO), d,
+                         config=str(_config(d, "ours.key", autopilot_timeout_s=3.0)))  # fmt: skip
+    rc: dict[str, int | None] = {}
+    counters: dict[str, dict[str, Any]] = {}
     try:
-        rig.start_sitl(*(["--sign-key", str(theirs)] if vehicle == "other_key" else []))
-        comp = rig.start_companion()
-        rc = comp.wait(45.0)
-        assert rig.sitl is not None
-        rig.sitl.stop()
-        counters = rig.sitl_counters()
+        for case, rig in rigs.items():
+            rig.start_sitl(*(["--sign-key", str(rig.work_dir / "theirs.key")]
+                             if case == "other_key" else []))  # fmt: skip
+            rig.start_companion()
+        for case, rig in rigs.items():
+            assert rig.companion is not None and rig.sitl is not None
+            rc[case] = rig.companion.wait(60.0)
+            rig.sitl.stop()
+            counters[case] = rig.sitl_counters()
     finally:
-        rig.close()
-    err = (tmp_path / "companion.stderr").read_text()
-    assert "is accessible by other users (mode 0644)" in err and "chmod 600" in err
-    assert rc == 1, comp.lines
-    line = next(s for s in comp.lines if "error:" in s)
-    assert "no autopilot heartbeat" in line and "missing or wrong signature" in line, line
-    assert "ours.key" in line
-    assert rig.companion_summary()["signing"]["bad_signature"] >= 2  # heartbeats at 1 Hz, 3 s
-    # the vehicle was never commanded: no command, no setpoint reached it
-    assert counters.get("commands", 0) == 0 and counters.get("setpoints_accepted", 0) == 0
+        for rig in rigs.values():
+            rig.close()
+    for case, rig in rigs.items():
+        assert rig.companion is not None
+        err = (rig.work_dir / "companion.stderr").read_text()
+        assert "is accessible by other users (mode 0644)" in err and "chmod 600" in err, err
+        assert rc[case] == 1, rig.companion.lines
+        line = next(s for s in rig.companion.lines if "error:" in s)
+        assert "no autopilot heartbeat" in line and "missing or wrong signature" in line, line
+        assert "ours.key" in line
+        # every heartbeat of the vehicle (1 Hz for 3 s) was dropped
+        assert rig.companion_summary()["signing"]["bad_signature"] >= 2
+        # the vehicle was never commanded: no command, no setpoint reached it
+        c = counters[case]
+        assert c.get("commands", 0) == 0 and c.get("setpoints_accepted", 0) == 0, c
 
 
 # -- the signature check itself (no processes) ---------------------------------------------------
