@@ -19,6 +19,7 @@ within ``lost_speed_mps * (now - last seen + tau)`` of her last position counts 
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections import deque
@@ -54,6 +55,7 @@ ESCAPE_REACTIONS = ("widen", "land", "none")
 REACTION_KEYS = (
     "lost_person_forecasts", "lost_episodes", "overruns", "replans_skipped",
     "late_plans_adopted", "late_plans_discarded", "tracking_escapes", "widenings", "landings",
+    "reinit_ghosts", "ghost_forecasts",
 )  # fmt: skip
 
 
@@ -73,6 +75,7 @@ class PipelineSettings:
     escape_widen_factor: float = 1.25  # widen the box to this times the largest observed error
     escape_land_factor: float = 3.0  # land once the observed error exceeds this times bound_m
     splice_tol_m: float = 1e-3  # a late plan is adopted only this close to the reference
+    reinit_ghost_s: float = 2.0  # after a track restart the old track stays a lost person this long
 
     def __post_init__(self) -> None:
         parse_method(self.method)
@@ -83,7 +86,7 @@ class PipelineSettings:
                 f"escape_reaction must be one of {', '.join(ESCAPE_REACTIONS)}, "
                 f"got {self.escape_reaction!r}"
             )
-        for name in ("escape_tol_m", "splice_tol_m"):
+        for name in ("escape_tol_m", "splice_tol_m", "reinit_ghost_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -107,6 +110,8 @@ class _Person:
         self.next_tick_s = math.floor(t_s / dt) * dt + dt
         self.fresh = False  # an accepted sample since the last belief tick
         self.was_lost = False  # lost at the last replan (to count lost episodes)
+        # after a track restart: the old track (no more measurements) and until when it is kept
+        self.ghost: tuple[PersonTracker, float] | None = None
 
 
 def _recent() -> deque[float]:
@@ -169,6 +174,8 @@ class Pipeline:
         self.reactions: dict[str, int] = dict.fromkeys(REACTION_KEYS, 0)
         self.pending: tuple[Plan, float, Occupancy] | None = None  # a late plan, when it is due
         self._overdue = False  # a replan fell due while the planner was busy
+        self._latencies_s: deque[float] = deque(maxlen=5)  # of the latest plans (0: on time)
+        self._computed_s = t0_s  # when the pending plan was started
         self.effective_bound_m = self.bound_m.copy()  # the planner's box (widened on escapes)
         self.max_observed_error_m = np.zeros(3)
         self.guarantee_holds = True  # False once the observed tracking error has left E
@@ -203,11 +210,24 @@ class Pipeline:
             raise ValueError(f"pose of {person_id!r} must be finite, got t={t_s}, xy={xy.tolist()}")
         p = self._person(person_id, t_s)
         self._ticks(p, t_s)
-        verdict = p.tracker.update(t_s, xy)
+        tr = p.tracker
+        # a restart is imminent: keep the old track (rare, so the copy is cheap on average)
+        old = (
+            copy.deepcopy(tr)
+            if tr.kf is not None and tr.consecutive_rejects >= tr.settings.reinit_after - 1
+            else None
+        )
+        verdict = tr.update(t_s, xy)
         if verdict in ("accepted", "reinit"):
             p.fresh = True
             if verdict == "reinit":
                 p.predictor.reset_track()
+                if old is not None and self.settings.reinit_ghost_s > 0:
+                    # the track jumped: either she really is there, or the mocap confused her
+                    # with someone else (an identity swap).  Until that is settled the old track
+                    # stays in the forecast as a person no longer seen (a ghost)
+                    p.ghost = (old, t_s + self.settings.reinit_ghost_s)
+                    self.reactions["reinit_ghosts"] += 1
         self.pose_results[verdict] = self.pose_results.get(verdict, 0) + 1
         return verdict
 
@@ -277,11 +297,19 @@ class Pipeline:
                 if not p.was_lost:
                     self.reactions["lost_episodes"] += 1
             p.was_lost = lost
+            if p.ghost is not None and now_s >= p.ghost[1]:
+                p.ghost = None
+            if p.ghost is not None:
+                self.reactions["ghost_forecasts"] += 1
         t0 = time.perf_counter()
         occ = self.forecast(now_s)
         t1 = time.perf_counter()
-        start, _ = self.plan.sample(max(now_s, float(self.plan.times_s[0])))
-        plan = self.planner.plan(occ, start, self.goal_enu_m, now_s)
+        # plan from where the reference will be when the plan is expected in: the largest latency
+        # of the latest plans (0 while the planner is on time: the lockstep's instant plan)
+        ahead_s = max(self._latencies_s, default=0.0)
+        t_start = max(now_s + ahead_s, float(self.plan.times_s[0]))
+        start, _ = self.plan.sample(t_start)
+        plan = self.planner.plan(occ, start, self.goal_enu_m, t_start)
         t2 = time.perf_counter()
         self.timings.forecast_ms.append(1e3 * (t1 - t0))
         self.timings.plan_ms.append(1e3 * (t2 - t1))
@@ -289,8 +317,10 @@ class Pipeline:
             self.pending = (plan, now_s + plan_latency_s, occ)
             if plan_latency_s > period + 1e-9:
                 self.reactions["overruns"] += 1
+            self._computed_s = now_s
             return adopted
-        self._adopt(plan, occ)
+        self._latencies_s.append(0.0)
+        self._adopt(splice_plans(self.plan, plan, now_s), occ)
         return True
 
     def _adopt(self, plan: Plan, occ: Occupancy) -> None:
@@ -305,7 +335,12 @@ class Pipeline:
         assert self.pending is not None
         plan, _, occ = self.pending
         self.pending = None
-        new_pos, _ = plan.sample(max(now_s, float(plan.times_s[0])))
+        self._latencies_s.append(now_s - self._computed_s)
+        if float(plan.times_s[0]) >= now_s - 1e-9:  # planned ahead far enough: continuous
+            self._adopt(splice_plans(self.plan, plan, now_s), occ)
+            self.reactions["late_plans_adopted"] += 1
+            return True
+        new_pos, _ = plan.sample(now_s)
         cur_pos, _ = self.setpoint(now_s)
         if float(np.max(np.abs(new_pos - cur_pos))) <= self.settings.splice_tol_m:
             self._adopt(plan, occ)
@@ -394,23 +429,9 @@ class Pipeline:
         for p in self.persons.values():
             if p.tracker.kf is None:
                 continue
-            if p.tracker.lost(now_s):
-                assert p.tracker.last_accept_s is not None
-                xy, _ = p.tracker.estimate(p.tracker.last_accept_s)
-                occs.append(
-                    lost_person_occupancy(
-                        self.grid,
-                        xy,
-                        now_s - p.tracker.last_accept_s,
-                        now_s,
-                        dt,
-                        n,
-                        self.settings.lost_speed_mps,
-                    )  # fmt: skip
-                )
-            else:
-                xy, cov = p.tracker.estimate(now_s)
-                occs.append(p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n)))
+            occs.append(self._track_occupancy(p, p.tracker, now_s, dt, n))
+            if p.ghost is not None and now_s < p.ghost[1]:
+                occs.append(self._track_occupancy(p, p.ghost[0], now_s, dt, n))
         if not occs:
             return Occupancy(
                 self.grid,
@@ -428,6 +449,26 @@ class Pipeline:
             np.sum([o.sat for o in occs], axis=0),
             np.sum([o.slack for o in occs], axis=0),
         )
+
+    def _track_occupancy(
+        self, p: _Person, tracker: PersonTracker, now_s: float, dt: float, n: int
+    ) -> Occupancy:
+        """One track's forecast: from its filtered position and covariance, or, once it is lost,
+        everywhere she could have walked since it last saw her (``lost_person_occupancy``)."""
+        if tracker.lost(now_s):
+            assert tracker.last_accept_s is not None
+            xy, _ = tracker.estimate(tracker.last_accept_s)
+            return lost_person_occupancy(
+                self.grid,
+                xy,
+                now_s - tracker.last_accept_s,
+                now_s,
+                dt,
+                n,
+                self.settings.lost_speed_mps,
+            )  # fmt: skip
+        xy, cov = tracker.estimate(now_s)
+        return p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
 
     def setpoint(self, now_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Reference (position_enu_m, velocity_enu_mps) along the current plan at now_s."""
@@ -473,6 +514,26 @@ def hold_plan(pos: NDArray[np.float64], t_s: float) -> Plan:
         expansions=0,
         reached_goal=False,
         kind="hold",
+    )
+
+
+def splice_plans(current: Plan, new: Plan, now_s: float) -> Plan:
+    """``new`` as it takes over from ``current`` at now_s: if it starts later (planned ahead, from
+    where ``current`` is at its start), ``current`` from now_s to that start, then ``new``; the
+    reference stays continuous.  A plan starting by now_s is returned as it is."""
+    t_new = float(new.times_s[0])
+    if t_new <= now_s + 1e-9:
+        return new
+    ts = current.times_s
+    inner = ts[(ts > now_s + 1e-9) & (ts < t_new - 1e-9)]
+    knots = np.concatenate([[now_s], inner])
+    pos = np.array([current.sample(max(t, float(ts[0])))[0] for t in knots])
+    vel = np.array([current.sample(max(t, float(ts[0])))[1] for t in knots])
+    return replace(
+        new,
+        times_s=np.concatenate([knots, new.times_s]),
+        positions_enu_m=np.concatenate([pos, new.positions_enu_m]),
+        velocities_enu_mps=np.concatenate([vel, new.velocities_enu_mps]),
     )
 
 

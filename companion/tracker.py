@@ -88,6 +88,11 @@ class PersonTracker:
             self.kf.predict(F=_transition(dt), Q=q)
             self.t_s = t_s
 
+    @property
+    def consecutive_rejects(self) -> int:
+        """Measurements rejected in a row (``reinit_after`` of them restart the track)."""
+        return self._rejects
+
     def lost(self, now_s: float) -> bool:
         return self.last_accept_s is None or now_s - self.last_accept_s > self.settings.lost_after_s
 

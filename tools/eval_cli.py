@@ -10,9 +10,11 @@ import sys
 from pathlib import Path
 
 from companion.errors import InputError
-from companion.pipeline import parse_method
+from companion.pipeline import ESCAPE_REACTIONS, PipelineSettings, parse_method
 from companion.scenario import builtin_names, load_scenario
 from tools.evaluate import EvalSettings, run_one
+from tools.faults import add_arguments as add_fault_arguments
+from tools.faults import from_args as faults_from_args
 from tools.replay import check_in_room, load_walk_spec
 
 
@@ -40,6 +42,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, help="one flight: write its metrics here")
     p.add_argument("--out", type=Path, help="a study: directory for metrics.json, report, plots")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--monte-carlo", type=int, metavar="N",
+                   help="N randomised flights: violation rate with its 95 %% interval vs P_th "
+                   "(docs/montecarlo.md); --json OUT for the numbers")  # fmt: skip
+    p.add_argument("--mc-replay", type=int, metavar="I",
+                   help="with --monte-carlo: fly trial I of --seed again, alone")  # fmt: skip
+    p.add_argument("--on-escape", choices=ESCAPE_REACTIONS, default="widen",
+                   help="tracking error outside E: widen, land, none [widen]")  # fmt: skip
+    add_fault_arguments(p)
 
 
 def _methods(text: str) -> list[str]:
@@ -66,7 +76,12 @@ def _walk_files(spec: str) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     from tools.study import Job, paper_jobs, run_jobs, write_report
 
-    settings = EvalSettings(disturbance=args.disturbance, seed=args.seed)
+    settings = EvalSettings(
+        disturbance=args.disturbance,
+        seed=args.seed,
+        pipeline=PipelineSettings(escape_reaction=getattr(args, "on_escape", "widen")),
+        faults=faults_from_args(args),
+    )
     from sitl.disturbance import make_disturbance
     from sitl.factory import load_vehicle_and_certificate
 
@@ -74,6 +89,10 @@ def run(args: argparse.Namespace) -> int:
     command = getattr(args, "command_line", None) or "wary eval " + " ".join(
         shlex.quote(a) for a in sys.argv[2:]
     )
+    if args.monte_carlo is not None or args.mc_replay is not None:
+        from tools.montecarlo_eval import run_cli as run_monte_carlo
+
+        return run_monte_carlo(args, settings, command)
     if args.reproduce_paper or args.walks:
         if args.out is None:
             raise InputError("a study needs --out DIR")
@@ -110,4 +129,8 @@ def run(args: argparse.Namespace) -> int:
         for k in ("min_distance_m", "travel_time_s", "reached_goal", "violations",
                   "max_tracking_error_m", "plans", "fallbacks", "realtime_factor"):  # fmt: skip
             print(f"{k:22s} {res[k]}")
+        if res["faults"] != "none" or not res["guarantee_holds"]:
+            for k in ("faults", "poses_dropped", "poses_swapped", "reactions", "guarantee_holds",
+                      "max_observed_error_m", "landing_at_s"):  # fmt: skip
+                print(f"{k:22s} {res[k]}")
     return 0

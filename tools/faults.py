@@ -74,7 +74,7 @@ class FaultSettings:
             v = getattr(self, f.name)
             if f.name == "stamp":
                 if v not in STAMPS:
-                    raise InputError(f"fault stamp must be one of {', '.join(STAMPS)}, got {v!r}")
+                    raise InputError(f"pose stamp must be one of {', '.join(STAMPS)}, got {v!r}")
                 continue
             values = v if isinstance(v, tuple) else (v,)
             for x in values:
@@ -222,43 +222,66 @@ def _times(text: str, flag: str) -> tuple[float, ...]:
     return out
 
 
+def _number(text: str, flag: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise InputError(f"{flag} {text!r}: expected a number") from None
+    if not math.isfinite(v):
+        raise InputError(f"{flag} {text!r}: expected a finite number")
+    return v
+
+
+_NUMBER_FLAGS = {
+    "drop_prob": "--drop-prob", "burst_rate_hz": "--burst-rate-hz", "burst_max_s": "--burst-max-s",
+    "latency_s": "--latency-s", "jitter_s": "--jitter-s", "noise_sigma_m": "--noise-sigma-m",
+    "swap_rate_hz": "--swap-rate-hz", "swap_s": "--swap-s", "swap_m": "--swap-m",
+    "overrun_s": "--overrun-s", "overrun_prob": "--overrun-prob",
+}  # fmt: skip
+
+
 def from_args(args: Any) -> FaultSettings:
-    """The ``wary eval`` fault flags (``add_arguments``) as FaultSettings (InputError if bad)."""
+    """The ``wary eval`` fault flags (``add_arguments``) as FaultSettings (InputError naming the
+    flag if one is not a number or out of range)."""
     kw: dict[str, Any] = {}
-    for name in ("drop_prob", "burst_rate_hz", "burst_max_s", "latency_s", "jitter_s",
-                 "noise_sigma_m", "swap_rate_hz", "swap_s", "swap_m", "overrun_s",
-                 "overrun_prob"):  # fmt: skip
+    for name, flag in _NUMBER_FLAGS.items():
         v = getattr(args, name, None)
         if v is not None:
-            kw[name] = v
+            kw[name] = _number(str(v), flag)
     if getattr(args, "burst_at", None):
         kw["burst_at_s"] = _times(args.burst_at, "--burst-at")
     if getattr(args, "swap_at", None):
         kw["swap_at_s"] = _times(args.swap_at, "--swap-at")
-    if getattr(args, "pose_stamp", None):
+    if getattr(args, "pose_stamp", None) is not None:
         kw["stamp"] = args.pose_stamp
-    return FaultSettings(**kw)
+    try:
+        return FaultSettings(**kw)
+    except InputError as exc:  # name the flag, not the field
+        text = str(exc)
+        for name, flag in _NUMBER_FLAGS.items():
+            text = text.replace(f"setting {name}", flag)
+        raise InputError(text) from None
 
 
 def add_arguments(p: Any) -> None:
     """The fault flags of ``wary eval`` (an argument group)."""
     g = p.add_argument_group("faults in the loop (docs/faults.md)")
-    g.add_argument("--drop-prob", type=float, metavar="P", help="each pose lost with prob. P [0]")
-    g.add_argument("--burst-rate-hz", type=float, metavar="HZ",
+    g.add_argument("--drop-prob", metavar="P", help="each pose lost with prob. P [0]")
+    g.add_argument("--burst-rate-hz", metavar="HZ",
                    help="random dropout bursts per second [0]")  # fmt: skip
-    g.add_argument("--burst-max-s", type=float, metavar="S",
+    g.add_argument("--burst-max-s", metavar="S",
                    help="random bursts last U(0, S]; fixed ones S [2]")  # fmt: skip
     g.add_argument("--burst-at", metavar="T[,T...]", help="dropout bursts starting at these times")
-    g.add_argument("--latency-s", type=float, metavar="S", help="poses delivered S late [0]")
-    g.add_argument("--jitter-s", type=float, metavar="S", help="plus U[0, S] of delay [0]")
-    g.add_argument("--pose-stamp", choices=STAMPS,
+    g.add_argument("--latency-s", metavar="S", help="poses delivered S late [0]")
+    g.add_argument("--jitter-s", metavar="S", help="plus U[0, S] of delay [0]")
+    g.add_argument("--pose-stamp",
                    help="poses carry their capture (mocap) or arrival time [capture]")  # fmt: skip
-    g.add_argument("--noise-sigma-m", type=float, metavar="M", help="Gaussian mocap noise [0]")
-    g.add_argument("--swap-rate-hz", type=float, metavar="HZ", help="random identity swaps [0]")
+    g.add_argument("--noise-sigma-m", metavar="M", help="Gaussian mocap noise [0]")
+    g.add_argument("--swap-rate-hz", metavar="HZ", help="random identity swaps [0]")
     g.add_argument("--swap-at", metavar="T[,T...]", help="identity swaps starting at these times")
-    g.add_argument("--swap-s", type=float, metavar="S", help="a swap lasts S [0.25]")
-    g.add_argument("--swap-m", type=float, metavar="M", help="the wrong position is M away [1.5]")
-    g.add_argument("--overrun-s", type=float, metavar="S",
+    g.add_argument("--swap-s", metavar="S", help="a swap lasts S [0.25]")
+    g.add_argument("--swap-m", metavar="M", help="the wrong position is M away [1.5]")
+    g.add_argument("--overrun-s", metavar="S",
                    help="an overrunning plan is available S after it started [0]")  # fmt: skip
-    g.add_argument("--overrun-prob", type=float, metavar="P",
+    g.add_argument("--overrun-prob", metavar="P",
                    help="probability that a replan overruns [1]")  # fmt: skip
