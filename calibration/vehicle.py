@@ -199,7 +199,11 @@ def load_vehicle(name_or_path: str | Path) -> VehicleParams:
         path = BUILTIN_DIR / f"{text}.toml"
     else:
         path = Path(name_or_path)
-        if not path.is_file():
+        try:
+            found = path.is_file()
+        except OSError:  # e.g. a name longer than the file system allows
+            found = False
+        if not found:
             raise CalibrationError(
                 f"vehicle {text!r}: not a built-in ({', '.join(builtin_names())}) and no such file"
             )
