@@ -211,7 +211,7 @@ def load_vehicle(name_or_path: str | Path) -> VehicleParams:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
         raise CalibrationError(f"{path}: not a UTF-8 text file") from None
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
         raise CalibrationError(f"{path}: not valid TOML ({exc})") from None
     except OSError as exc:
         raise CalibrationError(f"{path}: cannot read ({exc.strerror})") from None
