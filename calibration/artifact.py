@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -160,7 +161,7 @@ def read_manifest(path: str | Path) -> tuple[dict[str, Any], dict[str, NDArray[n
             tables = {k: npz[k] for k in npz.files if k != "manifest"}
     except CalibrationError:
         raise
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError) as exc:
         raise CalibrationError(
             f"{path}: not a readable calibration artifact (truncated or corrupt: {exc})"
         ) from None
