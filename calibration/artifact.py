@@ -159,6 +159,12 @@ def read_manifest(path: str | Path) -> tuple[dict[str, Any], dict[str, NDArray[n
                 raise CalibrationError(f"{path}: not a wary calibration artifact (no manifest)")
             raw = npz["manifest"]
             tables = {k: npz[k] for k in npz.files if k != "manifest"}
+            # np.load hands back raw bytes for a member that is not a .npy array
+            odd = [
+                k for k, v in (("manifest", raw), *tables.items()) if not isinstance(v, np.ndarray)
+            ]
+            if odd:
+                raise CalibrationError(f"{path}: artifact member(s) {odd} are not numpy arrays")
     except CalibrationError:
         raise
     except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError) as exc:
