@@ -44,7 +44,7 @@ from companion.config import DaemonConfig
 from companion.daemon_core import GRID_DT_S, CoreProcess, PoseItem, TickResult
 from companion.flightlog import FlightLog
 from companion.intake import GoalIntake, PoseIntake
-from companion.mavlink.action import Action, CommandError
+from companion.mavlink.action import Action, CommandError, FlightMode
 from companion.mavlink.heartbeat import AutopilotInfo, AutopilotKind, Heartbeat, LinkEvent
 from companion.mavlink.link import Link, LinkSettings, Message, mavlink2
 from companion.mavlink.offboard import SetpointStreamer
@@ -636,9 +636,28 @@ class Daemon:
             self.say(f"note: vehicle at {np.round(here, 2).tolist()}, scenario start "
                      f"{sc_start.tolist()}: flying from where the vehicle is")  # fmt: skip
         self.start_enu_m = start
+        taken_over = self._airborne() and self._take_over_in_hold()
         self._start_core(start)
+        if not taken_over:
+            self._hold_here()
+            self._streaming_enabled = True
+
+    def _take_over_in_hold(self) -> bool:
+        """A restarted daemon and a flying vehicle (its offboard-loss failsafe holding): stream
+        a hold at where it is and switch to offboard *before* the core's slow start (seconds),
+        because the autopilot's clock towards its failsafe landing is running.  A vehicle already
+        landing (the failsafe acted) is left to land: refused with a clear error."""
+        st = self.telemetry.state()
+        if st.mode is FlightMode.LAND:
+            raise RuntimeError("the vehicle is landing (its failsafe acted): not taking over")
         self._hold_here()
         self._streaming_enabled = True
+        assert self.action is not None
+        self._wait(lambda: self.streamer.streaming_for_s() >= 1.0, 5.0,
+                   "setpoints did not stream for 1 s")  # fmt: skip
+        self.action.start_offboard()
+        self.say("took over in offboard, holding")
+        return True
 
     def _airborne(self) -> bool:
         """Armed and in the air (EXTENDED_SYS_STATE, or above 0.2 m when it is not sent)."""

@@ -17,7 +17,9 @@ was logged, ``publish_time`` the source time when there is one (else ``log_time`
 Crash safety: the writer closes the chunk in progress and flushes it to the OS at least every
 ``flush_interval_s`` (1 s default), from the writing thread and, when nothing is written, from a
 background flusher, so a killed process loses at most that much.  A file cut short this way has
-no summary; :func:`read_log` reads it to its last complete chunk.
+no summary and no footer: :func:`read_log` reads it to its last complete chunk, and
+:func:`recover_log` rewrites it as a finished file that every MCAP reader opens (the ``mcap``
+package's seeking and non-seeking readers both raise on the cut tail; docs/crash-restart.md).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message
+from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -224,3 +226,79 @@ def read_log(path: str | os.PathLike[str]) -> Iterator[LogRecord]:
                 yield LogRecord(
                     channels[r.channel_id].topic, r.log_time, r.publish_time, json.loads(r.data)
                 )
+
+
+@dataclass(frozen=True)
+class RecoveredLog:
+    """What :func:`recover_log` kept: messages, their last log time, and whether the source was
+    already finished (it had its footer)."""
+
+    messages: int
+    last_log_time_ns: int | None
+    was_finished: bool
+
+
+def _complete_records(f: IO[bytes]) -> Iterator[Any]:
+    """The records of an MCAP stream up to the first incomplete one (a killed writer's tail)."""
+    records = StreamReader(f).records
+    while True:
+        try:
+            yield next(records)
+        except StopIteration:
+            return
+        except (McapError, EOFError, ValueError, OSError, struct.error):
+            return
+
+
+def recover_log(
+    src: str | os.PathLike[str], dst: str | os.PathLike[str], *, finished_ok: bool = True
+) -> RecoveredLog:
+    """Rewrite the flight log ``src`` (finished, or cut short by a killed writer) as a finished
+    MCAP file ``dst``: every message of every complete chunk, the same schemas, channels, times
+    and sequence numbers, then a summary and footer, so seeking readers (Foxglove,
+    ``mcap.reader.make_reader``) open it.  ``src`` is only read; ``dst`` must differ from it."""
+    src_p, dst_p = Path(src), Path(dst)
+    if src_p.resolve() == dst_p.resolve():
+        raise InputError(f"recover_log: {dst_p} is the source; write the recovered log elsewhere")
+    try:
+        f = open(src_p, "rb")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise InputError(f"cannot read flight log {src_p}: {exc.strerror or exc}") from None
+    with f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise InputError(f"{src_p}: not an MCAP file")
+        f.seek(-8, os.SEEK_END)
+        was_finished = f.read(8) == b"\x89MCAP0\r\n"
+        if was_finished and not finished_ok:
+            raise InputError(f"{src_p}: already a finished MCAP file")
+        f.seek(0)
+        try:
+            out = open(dst_p, "wb")  # noqa: SIM115 - closed below
+        except OSError as exc:
+            raise InputError(f"cannot write {dst_p}: {exc.strerror or exc}") from None
+        with out:
+            w = Writer(out, compression=CompressionType.ZSTD)
+            w.start(profile="", library="wary recover_log")
+            schemas: dict[int, int] = {}
+            channels: dict[int, int] = {}
+            n, last = 0, None
+            for r in _complete_records(f):
+                if isinstance(r, Schema) and r.id not in schemas:
+                    schemas[r.id] = w.register_schema(r.name, r.encoding, r.data)
+                elif isinstance(r, Channel) and r.id not in channels:
+                    sid = schemas.get(r.schema_id, 0)
+                    channels[r.id] = w.register_channel(
+                        r.topic, r.message_encoding, sid, dict(r.metadata)
+                    )
+                elif isinstance(r, Message) and r.channel_id in channels:
+                    w.add_message(
+                        channel_id=channels[r.channel_id],
+                        log_time=r.log_time,
+                        data=r.data,
+                        publish_time=r.publish_time,
+                        sequence=r.sequence,
+                    )
+                    n += 1
+                    last = r.log_time if last is None else max(last, r.log_time)
+            w.finish()
+    return RecoveredLog(n, last, was_finished)

@@ -1,0 +1,282 @@
+"""Crash and restart over real processes on 127.0.0.1 (docs/crash-restart.md).
+
+- ``wary companion`` SIGKILLed mid-flight: the SITL's offboard-loss failsafe holds (seen by an
+  independent pymavlink client of the SITL), the flight log up to the last second is readable and
+  recoverable; a restarted daemon takes the vehicle over in hold (no disarm, no second takeoff,
+  from where it is) and finishes the mission within the SITL's hold time, before its failsafe
+  would land.
+- a link outage with the vehicle in the air (the SITL frozen with SIGSTOP): the daemon stops
+  streaming, waits, and resumes the mission from where the vehicle holds (the default,
+  ``resume_offboard_after_regain = true``).
+
+The SITL listens (``udpin``) and answers every client, so the observer and the companions (each
+``udpout``, a restarted one from a new port) all see its telemetry.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from companion.flightlog import read_log, recover_log  # noqa: E402
+from companion.scenario import load_scenario  # noqa: E402
+from tests.mavpeer import AutopilotPeer  # noqa: E402
+from tests.netutil import free_port, wait_until  # noqa: E402
+from tools.demo import Rig, demo_walk, with_standing_tail  # noqa: E402
+from tools.walkio import save_walk_csv  # noqa: E402
+
+pytestmark = [pytest.mark.network, pytest.mark.slow]
+
+# the SITL's hold after offboard loss before it lands (PX4: COM_FAIL_ACT_T); a restart must come
+# within it.  Generous here: the daemon's start-up on this loaded 2-core machine is several seconds
+SITL_HOLD_S = 20.0
+OFFBOARD_LOSS_S = 1.0  # the SITL's COM_OF_LOSS_T (default)
+
+
+@dataclass
+class Sample:
+    t_wall_s: float
+    mode: str
+    armed: bool
+    pos_enu_m: tuple[float, float, float] | None
+
+
+class Observer:
+    """An independent pymavlink ground station of the SITL: its mode, arming and position."""
+
+    def __init__(self, port: int) -> None:
+        self.conn = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{port}", source_system=250, source_component=190
+        )
+        self.samples: list[Sample] = []
+        self._mode, self._armed = "?", False
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() >= next_hb:  # so that the SITL adds us as a client
+                next_hb = time.monotonic() + 0.5
+                self.conn.mav.heartbeat_send(6, 8, 0, 0, 0)  # GCS, MAV_AUTOPILOT_INVALID
+            msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            if msg is None or msg.get_srcSystem() != 1:
+                continue
+            t = msg.get_type()
+            with self._lock:
+                if t == "HEARTBEAT" and msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4:
+                    self._mode = mavutil.mode_string_v10(msg)
+                    self._armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                    self.samples.append(Sample(time.time(), self._mode, self._armed, None))
+                elif t == "LOCAL_POSITION_NED":  # NED -> ENU: (east, north, up)
+                    pos = (float(msg.y), float(msg.x), -float(msg.z))
+                    self.samples.append(Sample(time.time(), self._mode, self._armed, pos))
+
+    def between(self, t0_s: float, t1_s: float = float("inf")) -> list[Sample]:
+        with self._lock:
+            return [s for s in self.samples if t0_s <= s.t_wall_s <= t1_s]
+
+    def positions(self, t0_s: float, t1_s: float = float("inf")) -> np.ndarray:
+        return np.asarray([s.pos_enu_m for s in self.between(t0_s, t1_s) if s.pos_enu_m])
+
+    def last(self) -> Sample:
+        with self._lock:
+            return self.samples[-1]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.conn.close()
+
+
+def _rig(tmp_path: Path, tail_s: float) -> tuple[Rig, Path, int]:
+    sc = load_scenario("demo-crossing")
+    rig = Rig(sc, tmp_path)
+    walk_csv = tmp_path / "walk.csv"
+    save_walk_csv(walk_csv, with_standing_tail(demo_walk(sc), tail_s))
+    port = free_port(socket.SOCK_DGRAM)
+    return rig, walk_csv, port
+
+
+def _start(rig: Rig, port: int, *sitl_extra: str) -> None:
+    # the suite's launchers; the later --mavlink wins: the SITL listens, the companion sends
+    rig.start_sitl("--mavlink", f"udpin:127.0.0.1:{port}", *sitl_extra)
+    rig.start_companion("--mavlink", f"udpout:127.0.0.1:{port}")
+
+
+def _texts(log_path: Path) -> list[str]:
+    return [r.data.get("text", "") for r in read_log(log_path) if r.topic == "/events"]
+
+
+def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_finishes(
+    tmp_path,
+):
+    """One flight, three faults in turn (one flight keeps the suite short): the daemon SIGKILLed,
+    a restarted daemon, then a link outage under the restarted daemon."""
+    rig, walk_csv, port = _rig(tmp_path, tail_s=80.0)
+    obs = Observer(port)
+    sc = rig.scenario
+    goal = np.asarray(sc.robot_goal_m)
+    first_log = rig.log_path
+    try:
+        _start(rig, port, "--failsafe-land-after", str(SITL_HOLD_S))
+        assert rig.wait_phase("waiting_person", 240.0), rig.companion.lines
+        rig.start_bridge(walk_csv)
+        assert rig.wait_phase("mission", 30.0), rig.companion.lines
+        time.sleep(2.5)  # on its way round her
+        # -- 1. SIGKILL: no landing, no log footer, no goodbye
+        first = rig.companion
+        first.kill()
+        kill_s = time.time()
+        first.stop()  # (closes the launcher's files; the process is gone)
+        at_kill = obs.last()
+        # the SITL's failsafe: offboard setpoints lost for COM_OF_LOSS_T -> hold where it is
+        assert wait_until(lambda: obs.last().mode == "LOITER", 5.0), obs.last()
+        hold_s = time.time()
+        time.sleep(2.0)
+        held = obs.positions(hold_s)
+        cut = tmp_path / "killed.mcap"  # the log as the killed daemon left it
+        shutil.copyfile(first_log, cut)
+        # -- 2. the same command again (its own log file)
+        rig.log_path = tmp_path / "flight-restarted.mcap"
+        restart_s = time.time()
+        rig.start_companion("--mavlink", f"udpout:127.0.0.1:{port}")
+        assert rig.wait_phase("mission", 60.0), rig.companion.lines
+        took_over_s = time.time()
+        time.sleep(2.0)
+        # -- 3. a link outage in the air: the SITL frozen (SIGSTOP), the vehicle stays up
+        assert rig.sitl is not None
+        rig.sitl.proc.send_signal(signal.SIGSTOP)
+        stop_s = time.time()
+        assert rig.wait_phase("link_lost", 10.0), rig.companion.lines
+        time.sleep(1.0)
+        rig.sitl.proc.send_signal(signal.SIGCONT)
+        cont_s = time.time()
+        assert rig.wait_phase("resuming", 15.0), rig.companion.lines[-10:]
+        rc = rig.companion.wait(90.0)
+        end_s = time.time()
+        assert rc == 0, rig.companion.lines[-20:]
+    finally:
+        if rig.sitl is not None and rig.sitl.alive():
+            rig.sitl.proc.send_signal(signal.SIGCONT)
+        rig.close()
+        obs.close()
+    summary = rig.companion_summary()
+    offboard_s = next(s.t_wall_s for s in obs.between(restart_s) if s.mode == "OFFBOARD")
+    print(f"\nkill -> hold {hold_s - kill_s:.2f} s; restart {restart_s - kill_s:.2f} s after "
+          f"the kill; offboard again {offboard_s - restart_s:.2f} s, mission "
+          f"{took_over_s - restart_s:.2f} s after the restart; outage {cont_s - stop_s:.2f} s; "
+          f"reached {summary.get('reached_goal')}; "
+          f"losses {summary.get('heartbeat_losses')}")  # fmt: skip
+
+    # -- 1. the hold: armed, in the air, within reach of where it was
+    assert at_kill.armed and at_kill.pos_enu_m is not None and at_kill.pos_enu_m[2] > 1.0
+    p_kill = np.asarray(at_kill.pos_enu_m)
+    # it coasts on the last position+velocity setpoint for COM_OF_LOSS_T, then brakes
+    drift_m = np.linalg.norm(held - p_kill, axis=1).max()
+    assert drift_m <= sc.robot_speed_mps * (OFFBOARD_LOSS_S + 1.0), drift_m
+    # once held, it stays put (tracking error within the calibrated bound, a few cm)
+    assert np.ptp(held, axis=0).max() < 0.1, np.ptp(held, axis=0)
+    # the killed daemon's log: the mcap package's readers refuse it; read_log and recover_log
+    # read every complete chunk, up to the last second
+    from mcap.reader import make_reader
+
+    kill_ns = int(kill_s * 1e9)
+    recs = list(read_log(cut))
+    assert recs and (kill_ns - max(r.log_time_ns for r in recs)) * 1e-9 <= 1.5
+    assert {"/telemetry", "/setpoint", "/plan", "/poses"} <= {r.topic for r in recs}
+    fixed = tmp_path / "killed-recovered.mcap"
+    info = recover_log(cut, fixed)
+    assert not info.was_finished and info.messages == len(recs)
+    with open(fixed, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == len(recs)
+        assert sum(1 for _ in reader.iter_messages()) == len(recs)
+
+    # -- 2. the restart took over in hold: never disarmed, no second takeoff, from where it was
+    recs2 = list(read_log(rig.log_path))
+    ev = [(r.log_time_ns * 1e-9, r.data.get("text", "")) for r in recs2 if r.topic == "/events"]
+    texts = [e for _, e in ev]
+    assert any(t.startswith("vehicle already flying") for t in texts), texts
+    assert "phase takeoff" not in texts and "phase arming" not in texts
+    assert "phase waiting_person" not in texts  # the mission carried on at once
+    during = obs.between(kill_s, end_s)
+    landing_at = next((s.t_wall_s for s in during if s.mode == "LAND"), end_s)
+    flying = [s for s in during if s.t_wall_s < landing_at]
+    assert all(s.armed for s in flying)  # no disarm between the kill and the final landing
+    z = np.asarray([s.pos_enu_m[2] for s in flying if s.pos_enu_m])
+    assert z.min() > 1.0, z.min()  # no failsafe landing, no re-climb from the floor
+    assert "OFFBOARD" in {s.mode for s in obs.between(restart_s, stop_s)}
+    sp0 = next(r for r in recs2 if r.topic == "/setpoint")  # its first setpoint: the hold point
+    assert np.linalg.norm(np.asarray(sp0.data["p"]) - held[-1]) < 0.1
+
+    # -- 3. the outage: streaming stopped while the autopilot was silent, then the mission resumed
+    lost_s = next(t for t, e in ev if e == "autopilot heartbeat lost")
+    back_s = next(t for t, e in ev if e == "autopilot heartbeat regained")
+    sp_t = np.asarray([r.log_time_ns * 1e-9 for r in recs2 if r.topic == "/setpoint"])
+    assert not np.any((sp_t > lost_s + 0.1) & (sp_t < back_s))
+    assert np.sum(sp_t > back_s) > 100
+    assert summary["heartbeat_losses"] == 1
+    after = texts[texts.index("phase resuming") :]
+    assert "phase takeoff" not in after and "phase arming" not in after
+    modes_after = [s.mode for s in obs.between(cont_s)]
+    assert "LOITER" in modes_after and "OFFBOARD" in modes_after[modes_after.index("LOITER") :]
+
+    # -- and the mission finished: the goal reached (independent telemetry), then landed
+    assert summary["reached_goal"] is True
+    pos = obs.positions(cont_s, end_s)
+    assert np.linalg.norm(pos - goal, axis=1).min() <= 0.1
+    assert pos[-1, 2] < 0.1
+
+
+def test_restart_finds_the_vehicle_landing_by_its_failsafe_and_leaves_it_to_land(tmp_path):
+    """Restarted too late (the failsafe's hold is over, the vehicle is landing): no take-over,
+    no arming, no climb; one clear error, exit status 1."""
+    port = free_port(socket.SOCK_DGRAM)
+    peer = AutopilotPeer(f"udpout:127.0.0.1:{port}")
+    with peer.lock:  # armed, in the air, PX4 AUTO.LAND
+        peer.armed, peer.custom_mode = True, 0x06040000
+        peer.landed, peer.pos_ned = 4, [0.8, -1.5, -1.2]  # MAV_LANDED_STATE_LANDING
+    done = threading.Event()
+
+    def touch_down() -> None:  # the peer reports the ground; put its position there too
+        while not done.wait(0.05):
+            with peer.lock:
+                if peer.landed == 1:
+                    peer.pos_ned = [0.8, -1.5, 0.0]
+
+    threading.Thread(target=touch_down, daemon=True).start()
+    try:
+        env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+        r = subprocess.run(
+            [sys.executable, "-m", "tools.cli", "companion", "--config", "demo", "--mavlink",
+             f"udpin:127.0.0.1:{port}", "--listen", f"tcp/127.0.0.1:{free_port()}", "--log",
+             str(tmp_path / "late.mcap")],
+            capture_output=True, text=True, env=env, timeout=90.0,
+        )  # fmt: skip
+    finally:
+        done.set()
+        peer.close()
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "the vehicle is landing (its failsafe acted): not taking over" in r.stdout
+    cmds = [c.msg for c in peer.commands]
+    assert not any(c.command == 400 and c.param1 == 1.0 for c in cmds)  # never armed
+    assert not any(c.command == 176 and int(c.param2) == 6 for c in cmds)  # no offboard
+    assert not peer.setpoints  # nothing streamed
