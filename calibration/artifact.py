@@ -184,6 +184,16 @@ def read_manifest(path: str | Path) -> tuple[dict[str, Any], dict[str, NDArray[n
     return manifest, tables
 
 
+def _is_finite_number(x: Any) -> bool:
+    """A JSON number (not a bool) that is finite as a float (JSON ints can exceed the range)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
 def _vec3(manifest: dict[str, Any], key: str, path: Path, allow_null: bool = False) -> list[float]:
     val = manifest.get(key)
     if not isinstance(val, list) or len(val) != 3:
@@ -192,7 +202,7 @@ def _vec3(manifest: dict[str, Any], key: str, path: Path, allow_null: bool = Fal
     for x in val:
         if x is None and allow_null:
             out.append(math.nan)
-        elif isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+        elif not _is_finite_number(x):
             raise CalibrationError(f"{path}: manifest '{key}' must hold finite numbers, got {val}")
         else:
             out.append(float(x))
@@ -232,6 +242,8 @@ def certificate_from_manifest(
     cont = _vec3(manifest, "continuous_bound_m", path)
     grid = _vec3(manifest, "grid_bound_m", path, allow_null=True)
     residual = manifest.get("residual")
+    if residual is not None and not _is_finite_number(residual):
+        raise CalibrationError(f"{path}: manifest residual must be a finite number or null")
     residual_f = math.nan if residual is None else float(residual)
     period = manifest.get("control_period_s")
     if isinstance(period, bool) or not isinstance(period, int | float) or not 0 < period <= 1.0:
@@ -251,12 +263,14 @@ def certificate_from_manifest(
         "kd_per_s",
     )
     for i, entry in enumerate(raw_ctrl):
-        if not isinstance(entry, dict) or any(
-            isinstance(entry.get(k), bool) or not isinstance(entry.get(k), int | float)
-            for k in keys
-        ):
-            raise CalibrationError(f"{path}: manifest controllers[{i}] needs numbers {list(keys)}")
-        ctrls.append(AxisController(**{k: float(entry[k]) for k in keys}))
+        if not isinstance(entry, dict) or not all(_is_finite_number(entry.get(k)) for k in keys):
+            raise CalibrationError(
+                f"{path}: manifest controllers[{i}] needs finite numbers {list(keys)}"
+            )
+        try:
+            ctrls.append(AxisController(**{k: float(entry[k]) for k in keys}))
+        except ValueError as exc:
+            raise CalibrationError(f"{path}: manifest controllers[{i}]: {exc}") from None
     # the controllers must be the ones this vehicle defines (refuse hand-edited artifacts)
     for axis, c, sys in zip(AXES, ctrls, made_for.axis_systems(), strict=True):
         expect = (sys.w_max_mps, sys.da_max_mps2, sys.accel_pos_max_mps2, sys.accel_neg_max_mps2)
