@@ -280,18 +280,21 @@ def certificate_from_manifest(
         if abs(c.box_m - bound[AXES.index(axis)]) > 1e-12 or abs(c.dt_s - period) > 1e-12:
             raise CalibrationError(f"{path}: axis {axis} controller box/period != manifest bound")
     info = manifest.get("info") if isinstance(manifest.get("info"), dict) else {}
-    return TrackingCertificate(
-        vehicle=made_for,
-        bound_m=np.array(bound),
-        closed_form_m=np.array(closed),
-        continuous_bound_m=np.array(cont),
-        grid_bound_m=np.array(grid),
-        residual=residual_f,
-        control_period_s=float(period),
-        controllers=(ctrls[0], ctrls[1], ctrls[2]),
-        tables=tables,
-        info=info or {},
-    )
+    try:
+        return TrackingCertificate(
+            vehicle=made_for,
+            bound_m=np.array(bound),
+            closed_form_m=np.array(closed),
+            continuous_bound_m=np.array(cont),
+            grid_bound_m=np.array(grid),
+            residual=residual_f,
+            control_period_s=float(period),
+            controllers=(ctrls[0], ctrls[1], ctrls[2]),
+            tables=tables,
+            info=info or {},
+        )
+    except CalibrationError as exc:  # the certificate's own checks do not know the file
+        raise CalibrationError(f"{path}: {exc}") from None
 
 
 def load_certificate(
