@@ -131,6 +131,8 @@ def read_csv_log(path: Path, margin: float = DEFAULT_MARGIN) -> LogEstimate:
                     ) from None
     except UnicodeDecodeError:
         raise CalibrationError(f"{path}: not a UTF-8 CSV file") from None
+    except csv.Error as exc:  # e.g. a field beyond csv's field size limit
+        raise CalibrationError(f"{path}: not readable as CSV ({exc})") from None
     except OSError as exc:
         raise CalibrationError(f"{path}: cannot read ({exc.strerror})") from None
     if not rows:
