@@ -22,7 +22,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from companion.config import load_config
+from companion.config import CONFIG_DIR, load_config
 from companion.intake import PoseIntake
 from companion.messages import PoseMessage, decode_pose, encode_pose, pose_key
 from companion.zenoh_io import (
@@ -53,23 +53,34 @@ def lab(tmp_path_factory) -> Path:
     return root
 
 
+def start_companion(settings: ZenohSettings, room) -> SimpleNamespace:
+    """A companion session with the daemon's PoseIntake and a raw tap on wary/humans/**."""
+    session = open_session(settings)
+    accepted: list[tuple[str, float, np.ndarray]] = []
+    intake = PoseIntake(session, room, lambda pid, t, xy: accepted.append((pid, t, xy)))
+    raw = ReceiveQueue()  # everything that reaches the companion on wary/humans/**, unvalidated
+    taps = [intake, Subscriber(session, "wary/humans/**", raw)]
+    ep = settings.listen[0] if settings.listen else settings.connect[0]
+    return SimpleNamespace(
+        ep=ep, session=session, intake=intake, accepted=accepted, raw=raw, taps=taps
+    )
+
+
+def stop_companion(c: SimpleNamespace) -> None:
+    for tap in c.taps:
+        tap.close()
+    c.session.close()
+
+
 @pytest.fixture
 def companion(lab, monkeypatch):
     """The shipped secure config, run from the lab directory, listening on a free port."""
     monkeypatch.chdir(lab)
     cfg = load_config("secure-companion")
     ep = f"tls/127.0.0.1:{free_port()}"
-    session = open_session(dataclasses.replace(cfg.zenoh, listen=(ep,)))
-    accepted: list[tuple[str, float, np.ndarray]] = []
-    intake = PoseIntake(
-        session, cfg.scenario.room, lambda pid, t, xy: accepted.append((pid, t, xy))
-    )
-    raw = ReceiveQueue()  # everything that reaches the companion on wary/humans/**, unvalidated
-    raw_sub = Subscriber(session, "wary/humans/**", raw)
-    yield SimpleNamespace(ep=ep, session=session, intake=intake, accepted=accepted, raw=raw)
-    raw_sub.close()
-    intake.close()
-    session.close()
+    c = start_companion(dataclasses.replace(cfg.zenoh, listen=(ep,)), cfg.scenario.room)
+    yield c
+    stop_companion(c)
 
 
 def peer(ep: str, certs: Path | None, role: str | None, mode: str = "peer", **tls) -> ZenohSettings:
@@ -157,6 +168,62 @@ def test_make_certs_naive_time_and_file_as_dir(tmp_path):
 # -- the real thing on loopback ------------------------------------------------------------------
 
 
+def replay_while_rogue_injects(c: SimpleNamespace, rogue, ep: str, *bridge_args: str) -> int:
+    """Run ``wary mocap-bridge --tls-dir`` for 2.5 s while ``rogue`` puts a fake h0 and an
+    ``intruder`` pose every 20 ms; returns how many rounds the rogue put."""
+    argv = ["mocap-bridge", "--generate", "straight", "--tls-dir", CERTS, "--connect", ep]
+    argv += ["--duration", "2.5", "--quiet", "--wait-subscriber", "10", *bridge_args]
+    codes: list[int] = []
+    bridge = threading.Thread(target=lambda: codes.append(wary_main(argv)), daemon=True)
+    bridge.start()
+    fake_xy = (-1.5, -0.5)  # inside the room, > 1 m from the bridge's straight walk
+    inject = Publisher(rogue)
+    rounds = 0
+    deadline = time.monotonic() + 30.0
+    while bridge.is_alive() and time.monotonic() < deadline:
+        now_s = time.time()
+        for pid in ("h0", "intruder"):
+            inject.put(pose_key(pid), encode_pose(PoseMessage(pid, now_s, rounds, (*fake_xy, 1.7))))
+        rounds += 1
+        c.intake.poll()
+        time.sleep(0.02)
+    bridge.join(5.0)
+    assert codes == [0]
+    time.sleep(0.3)  # let the last of the bridge's poses land
+    c.intake.poll()
+    return rounds
+
+
+def assert_only_the_bridge_got_through(c: SimpleNamespace, rounds: int) -> None:
+    assert rounds > 50  # the rogue really kept trying during the replay
+    raw = c.raw.drain()
+    assert {k for k, _, _ in raw} == {"wary/humans/h0/pose"}
+    walk_xy = generate("straight", seed=0, person_id="h0").xy_m
+    for _, payload, _ in raw:
+        xy = np.array(decode_pose(payload).p_room_m[:2])
+        assert np.min(np.linalg.norm(walk_xy - xy, axis=1)) < 1e-9  # one of the bridge's samples
+    assert len(c.accepted) >= 30  # 2.5 s of a 20 Hz walk, validated by the intake
+    assert {pid for pid, _, _ in c.accepted} == {"h0"}
+    assert "intruder" not in c.intake.last_accepted
+
+
+def assert_link_is_up(c: SimpleNamespace, other) -> None:
+    """``other`` is connected and authenticated: the drone's state, which the ACL allows
+    everyone, reaches it."""
+    seen = ReceiveQueue()
+    sub = Subscriber(other, "wary/drones/**", seen)
+    state = Publisher(c.session)
+
+    def state_arrives() -> bool:
+        state.put("wary/drones/d0/state", b'{"phase": "test"}')
+        return len(seen) > 0
+
+    assert wait_until(state_arrives, 10.0, 0.05)
+    assert seen.get(0.0)[0] == "wary/drones/d0/state"
+    sub.close()
+    state.close()
+
+
 @pytest.mark.network
 def test_only_the_bridge_certificate_may_publish_poses(lab, companion):
     """(a) A peer whose certificate is from the lab CA but says CN wary-viewer connects, sees
@@ -165,51 +232,42 @@ def test_only_the_bridge_certificate_may_publish_poses(lab, companion):
     rogue = open_session(peer(companion.ep, lab / CERTS, "viewer"))
     try:
         assert wait_until(lambda: connected(companion.session, rogue), 10.0)
-        # the rogue's link is up and authenticated: what the ACL allows it, it gets
-        seen = ReceiveQueue()
-        Subscriber(rogue, "wary/drones/**", seen)
-        state = Publisher(companion.session)
-
-        def state_reaches_rogue() -> bool:
-            state.put("wary/drones/d0/state", b'{"phase": "test"}')
-            return len(seen) > 0
-
-        assert wait_until(state_reaches_rogue, 10.0, 0.05)
-        assert seen.get(0.0)[0] == "wary/drones/d0/state"
-
-        argv = ["mocap-bridge", "--generate", "straight", "--tls-dir", CERTS, "--connect"]
-        argv += [companion.ep, "--duration", "2.5", "--quiet", "--wait-subscriber", "10"]
-        codes: list[int] = []
-        bridge = threading.Thread(target=lambda: codes.append(wary_main(argv)), daemon=True)
-        bridge.start()
-        fake_xy = (-1.5, -0.5)  # inside the room, > 1 m from the bridge's straight walk
-        inject = Publisher(rogue)
-        seq = 0
-        deadline = time.monotonic() + 30.0
-        while bridge.is_alive() and time.monotonic() < deadline:
-            now_s = time.time()
-            for pid in ("h0", "intruder"):
-                msg = PoseMessage(pid, now_s, seq, (*fake_xy, 1.7))
-                inject.put(pose_key(pid), encode_pose(msg))
-            seq += 1
-            companion.intake.poll()
-            time.sleep(0.02)
-        bridge.join(5.0)
-        assert codes == [0]
-        time.sleep(0.3)  # let the last of the bridge's poses land
-        companion.intake.poll()
+        assert_link_is_up(companion, rogue)
+        rounds = replay_while_rogue_injects(companion, rogue, companion.ep)
     finally:
         rogue.close()
-    assert seq > 50  # the rogue really kept trying during the replay
-    raw = companion.raw.drain()
-    assert {k for k, _, _ in raw} == {"wary/humans/h0/pose"}
-    walk_xy = generate("straight", seed=0, person_id="h0").xy_m
-    for _, payload, _ in raw:
-        xy = np.array(decode_pose(payload).p_room_m[:2])
-        assert np.min(np.linalg.norm(walk_xy - xy, axis=1)) < 1e-9  # one of the bridge's samples
-    assert len(companion.accepted) >= 30  # 2.5 s of a 20 Hz walk, validated by the intake
-    assert {pid for pid, _, _ in companion.accepted} == {"h0"}
-    assert "intruder" not in companion.intake.last_accepted
+    assert_only_the_bridge_got_through(companion, rounds)
+
+
+@pytest.mark.network
+def test_a_router_in_between_enforces_the_rule(lab, monkeypatch):
+    """Behind a router the companion sees the router's certificate, not the bridge's: the
+    shipped secure-router.json5 enforces the rule there (with its egress allow), and the
+    companion, a client of the router, gets the bridge's poses only."""
+    monkeypatch.chdir(lab)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = open_session(
+        ZenohSettings(
+            mode="router", listen=(ep,), config_file=str(CONFIG_DIR / "secure-router.json5")
+        )
+    )
+    cfg = load_config("secure-companion")
+    client = ZenohSettings(
+        mode="client",
+        connect=(ep,),
+        json5={"transport/link/tls": dict(cfg.zenoh.json5["transport/link/tls"])},
+    )
+    c = start_companion(client, cfg.scenario.room)
+    rogue = open_session(peer(ep, lab / CERTS, "viewer", mode="client"))
+    try:
+        assert wait_until(lambda: connected(router, rogue), 10.0)
+        assert_link_is_up(c, rogue)
+        rounds = replay_while_rogue_injects(c, rogue, ep, "--mode", "client")
+    finally:
+        rogue.close()
+        stop_companion(c)
+        router.close()
+    assert_only_the_bridge_got_through(c, rounds)
 
 
 @pytest.mark.network

@@ -7,6 +7,7 @@ certificate per role, each with its private key::
     DIR/companion.pem DIR/companion.key   CN wary-companion (the drone's listener)
     DIR/bridge.pem    DIR/bridge.key      CN wary-bridge    (the only one allowed to publish poses)
     DIR/viewer.pem    DIR/viewer.key      CN wary-viewer    (viewers, tools: may subscribe)
+    DIR/router.pem    DIR/router.key      CN wary-router    (a zenoh router, if the lab runs one)
 
 Every leaf carries the subject alternative names given as ``hosts`` (default ``127.0.0.1`` as an
 IP SAN and ``localhost`` as a DNS SAN) and both TLS server and client usage, so any role may
@@ -35,7 +36,12 @@ from typing import Any
 from companion.errors import InputError
 
 CA_COMMON_NAME = "wary lab CA"
-ROLES = {"companion": "wary-companion", "bridge": "wary-bridge", "viewer": "wary-viewer"}
+ROLES = {
+    "companion": "wary-companion",
+    "bridge": "wary-bridge",
+    "viewer": "wary-viewer",
+    "router": "wary-router",
+}
 DEFAULT_HOSTS = ("127.0.0.1", "localhost")
 DEFAULT_DAYS = 30
 _LABEL = r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
