@@ -228,7 +228,10 @@ class Overload(WorstCase):
         return f"overload x{self.factor:g}: {super().describe()}"
 
 
-DISTURBANCE_HELP = "none | gusts | worst | overload:FACTOR (FACTOR > 1 times the calibrated bound)"
+DISTURBANCE_HELP = (
+    "none | gusts | gusts:SCALE[:PERIOD_S] (0 < SCALE <= 1) | worst | "
+    "overload:FACTOR (FACTOR > 1 times the calibrated bound)"
+)
 
 
 def make_disturbance(spec: str, vehicle: Any) -> Disturbance:
@@ -240,6 +243,22 @@ def make_disturbance(spec: str, vehicle: Any) -> Disturbance:
         return NoDisturbance()
     if text == "gusts":
         return Gusts(dv, da)
+    if text.startswith("gusts:"):
+        # gusts:SCALE[:PERIOD_S]: gusts within SCALE (0 < SCALE <= 1) times the calibrated bound
+        parts = text.split(":")[1:]
+        try:
+            vals = [float(x) for x in parts]
+        except ValueError:
+            raise SitlError(f"disturbance {spec!r}: expected gusts:SCALE[:PERIOD_S]") from None
+        if len(vals) not in (1, 2):
+            raise SitlError(f"disturbance {spec!r}: expected gusts:SCALE[:PERIOD_S]")
+        scale = vals[0]
+        if not (math.isfinite(scale) and 0.0 < scale <= 1.0):
+            raise SitlError(
+                f"disturbance {spec!r}: gust scale must be in (0, 1] (beyond the calibrated "
+                "bound use overload:F)"
+            )
+        return Gusts(dv * scale, da * scale, *(vals[1:]))
     if text in ("worst", "worst-case", "worstcase"):
         return WorstCase.for_vehicle(vehicle)
     if text.startswith("overload"):

@@ -6,7 +6,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,20 +51,27 @@ def _run_job(job: Job) -> dict[str, Any]:
     return {"env": job.env, "walk": job.walk_name, **res}
 
 
-def run_jobs(jobs: Sequence[Job], workers: int | None = None, progress: bool = True) -> list[dict]:
-    """Run every job on ``workers`` processes (default: all cores) with a progress bar."""
+def run_jobs(
+    jobs: Sequence[Any],
+    workers: int | None = None,
+    progress: bool = True,
+    fn: Callable[[Any], dict[str, Any]] | None = None,
+) -> list[dict]:
+    """Run every job on ``workers`` processes (default: all cores) with a progress bar, in job
+    order; ``fn`` (a module-level function, default: one study flight) runs one job."""
     from tqdm import tqdm
 
+    fn = fn or _run_job
     workers = workers or os.cpu_count() or 1
     results: list[dict[str, Any]] = []
     bar = tqdm(total=len(jobs), unit="flight", file=sys.stderr, disable=not progress)
     if workers == 1:
         for j in jobs:
-            results.append(_run_job(j))
+            results.append(fn(j))
             bar.update(1)
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for r in pool.map(_run_job, jobs, chunksize=1):
+            for r in pool.map(fn, jobs, chunksize=1):
                 results.append(r)
                 bar.update(1)
     bar.close()
