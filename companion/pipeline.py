@@ -181,9 +181,13 @@ class Pipeline:
         self.guarantee_holds = True  # False once the observed tracking error has left E
         self._outside = False
         self.landing_since_s: float | None = None
+        self.final_descent = False  # straight down to the floor, no more replans
 
     # -- inputs ---------------------------------------------------------------------------------
     def set_goal(self, goal_enu_m: ArrayLike) -> None:
+        """A new goal for the robot (replans at the next step); ignored once landing."""
+        if self.landing_since_s is not None:
+            return
         g = np.asarray(goal_enu_m, dtype=np.float64).reshape(3)
         r = self.room
         if not (
@@ -282,12 +286,16 @@ class Pipeline:
             if self._overdue:
                 self.next_replan_s = min(self.next_replan_s, now_s)
                 self._overdue = False
+        if self.final_descent:
+            return adopted
+        if self.landing_since_s is not None and self.reached_goal(now_s):
+            # over the landing spot, low: the last bit straight down to the floor
+            pos, _ = self.setpoint(now_s)
+            self.plan = land_plan(pos, now_s, self.settings.planner.speed_mps, self.room.z_min_m)
+            self.final_descent = True
+            return True
         # 1 ns tolerance, as the belief ticks: k * dt_control + period must not miss a step
-        if (
-            now_s < self.next_replan_s - 1e-9
-            or self.goal_enu_m is None
-            or self.landing_since_s is not None
-        ):
+        if now_s < self.next_replan_s - 1e-9 or self.goal_enu_m is None:
             return adopted
         self.next_replan_s = now_s + period
         for p in self.persons.values():  # lost-person widening (counted; forecast() applies it)
@@ -309,6 +317,9 @@ class Pipeline:
         ahead_s = max(self._latencies_s, default=0.0)
         t_start = max(now_s + ahead_s, float(self.plan.times_s[0]))
         start, _ = self.plan.sample(t_start)
+        if not self._box_fits(start, self.effective_bound_m):  # only after a widening
+            self.land(now_s)
+            return True
         plan = self.planner.plan(occ, start, self.goal_enu_m, t_start)
         t2 = time.perf_counter()
         self.timings.forecast_ms.append(1e3 * (t1 - t0))
@@ -394,23 +405,47 @@ class Pipeline:
             self.land(t_s)
             return "land"
         if np.any(err > self.effective_bound_m + s.escape_tol_m):
-            self.effective_bound_m = np.maximum(self.effective_bound_m, s.escape_widen_factor * err)
+            wider = np.maximum(self.effective_bound_m, s.escape_widen_factor * err)
+            ref_now, _ = self.setpoint(t_s)
+            if not (self._box_fits(ref_now, wider) and self._box_fits(self.goal_enu_m, wider)):
+                self.land(t_s)  # the mission does not fit the room with the wider box
+                return "land"
+            self.effective_bound_m = wider
             self.planner = Planner(s.planner, self.room, self.effective_bound_m)
             self.reactions["widenings"] += 1
             self.next_replan_s = -math.inf
             return "widen"
         return out
 
+    def _box_fits(self, center: NDArray[np.float64] | None, half_m: NDArray[np.float64]) -> bool:
+        """The box center +- half_m inside the room (the planner's condition on start and goal)."""
+        if center is None:
+            return True
+        r = self.room
+        lo = np.array([r.x_min_m, r.y_min_m, r.z_min_m]) - 1e-9
+        hi = np.array([r.x_max_m, r.y_max_m, r.z_max_m]) + 1e-9
+        return bool(np.all(center - half_m >= lo) and np.all(center + half_m <= hi))
+
     def land(self, t_s: float) -> None:
-        """Descend from the reference's position now, straight down at the planner's speed to the
-        floor (room z_min_m); no more replans."""
+        """Land below where the reference is now, still planning round people: the goal becomes
+        that point as low as the planner's box allows (z_min_m + box), so the descent is a plan
+        like any other (the planner holds aloft while the spot is not safe to hold); once the
+        reference is there, the last bit straight down to the floor (``land_plan``) and no more
+        replans.  If that low goal does not fit the box, straight down from here."""
         if self.landing_since_s is not None:
             return
-        pos, _ = self.setpoint(t_s)
-        self.plan = land_plan(pos, t_s, self.settings.planner.speed_mps, self.room.z_min_m)
-        self.pending = None
         self.landing_since_s = t_s
         self.reactions["landings"] += 1
+        self.pending = None
+        pos, _ = self.setpoint(t_s)
+        low = pos.copy()
+        low[2] = self.room.z_min_m + self.effective_bound_m[2] + 1e-6
+        if low[2] < pos[2] and self._box_fits(low, self.effective_bound_m):
+            self.goal_enu_m = low
+            self.next_replan_s = -math.inf
+            return
+        self.plan = land_plan(pos, t_s, self.settings.planner.speed_mps, self.room.z_min_m)
+        self.final_descent = True
 
     def forecast_clock(self) -> tuple[float, int]:
         """One forecast clock for everyone: the shortest step among the people (in the
