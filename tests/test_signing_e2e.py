@@ -288,10 +288,11 @@ def test_companion_without_the_vehicles_key_cannot_fly_it(tmp_path):
         assert "is accessible by other users (mode 0644)" in err and "chmod 600" in err, err
         assert rc[case] == 1, rig.companion.lines
         line = next(s for s in rig.companion.lines if "error:" in s)
+        print(f"\n{case}: {line}")
         assert "no autopilot heartbeat" in line and "missing or wrong signature" in line, line
         assert "ours.key" in line
-        # every heartbeat of the vehicle (1 Hz for 3 s) was dropped
-        assert rig.companion_summary()["signing"]["bad_signature"] >= 2
+        # every frame of the vehicle (heartbeats, telemetry streams) was dropped: > 100 in 3 s
+        assert rig.companion_summary()["signing"]["bad_signature"] > 100
         # the vehicle was never commanded: no command, no setpoint reached it
         c = counters[case]
         assert c.get("commands", 0) == 0 and c.get("setpoints_accepted", 0) == 0, c
