@@ -59,7 +59,7 @@ from typing import Any
 from companion.errors import InputError
 from companion.mavlink.link import LinkSettings
 from companion.messages import check_id
-from companion.scenario import Scenario, load_scenario, parse_scenario
+from companion.scenario import Scenario, is_finite_number, load_scenario, parse_scenario
 from companion.zenoh_io import DEFAULT_ENDPOINT, ZenohSettings
 
 CONFIG_DIR = Path(__file__).with_name("configs")
@@ -146,7 +146,7 @@ def _only(table: Mapping[str, Any], known: set[str], where: str) -> None:
 def _pos(table: Mapping[str, Any], key: str, default: float, where: str, lo: float = 0.0,
          hi: float = math.inf) -> float:  # fmt: skip
     v = table.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+    if not is_finite_number(v):
         raise InputError(f"{where} {key}: expected a finite number, got {v!r}")
     if not lo < float(v) <= hi:
         raise InputError(f"{where} {key}: {v} is outside ({lo}, {hi}]")
@@ -227,9 +227,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     goal = None
     if "goal" in ft:
         g = ft["goal"]
-        if not (isinstance(g, list) and len(g) == 3 and all(
-            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in g
-        )):  # fmt: skip
+        if not (isinstance(g, list) and len(g) == 3 and all(is_finite_number(v) for v in g)):
             raise InputError(f"{w} goal: expected [x, y, z] finite metres, got {g!r}")
         goal = (float(g[0]), float(g[1]), float(g[2]))
         if not (room.contains_xy(goal[0], goal[1]) and room.z_min_m <= goal[2] <= room.z_max_m):

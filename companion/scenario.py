@@ -76,7 +76,7 @@ def _req(table: dict[str, Any], key: str, where: str) -> Any:
     return table[key]
 
 
-def _is_finite_number(v: Any) -> bool:
+def is_finite_number(v: Any) -> bool:
     """A TOML int or float (not a bool) that is finite as a float (ints can exceed the range)."""
     if isinstance(v, bool) or not isinstance(v, int | float):
         return False
@@ -91,14 +91,14 @@ def _floats(value: Any, n: int, what: str) -> tuple[float, ...]:
         raise InputError(f"{what}: expected a list of {n} numbers, got {value!r}")
     out = []
     for v in value:
-        if not _is_finite_number(v):
+        if not is_finite_number(v):
             raise InputError(f"{what}: expected finite numbers, got {value!r}")
         out.append(float(v))
     return tuple(out)
 
 
 def _number(value: Any, what: str, lo: float, hi: float) -> float:
-    if not _is_finite_number(value):
+    if not is_finite_number(value):
         raise InputError(f"{what}: expected a number, got {value!r}")
     if not lo < float(value) <= hi:
         raise InputError(f"{what}: {value} is outside ({lo}, {hi}]")
