@@ -214,7 +214,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         kf = mt["signing_key_file"]
         if not isinstance(kf, str) or not kf.strip():
             raise InputError(f"{w} signing_key_file: expected a path string, got {kf!r}")
-        kp = Path(kf).expanduser()
+        try:
+            kp = Path(kf).expanduser()
+        except RuntimeError:  # ~user of no such user
+            raise InputError(f"{w} signing_key_file {kf!r}: cannot expand '~'") from None
         if not kp.is_absolute() and source not in ("<config>", ""):
             kp = Path(source).parent / kp
         mav = with_signing_key(mav, str(kp))
