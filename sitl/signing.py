@@ -51,6 +51,8 @@ def load_key(path: str | Path) -> bytes:
         raw = p.read_bytes()
     except OSError as exc:
         raise SitlError(f"signing key {p}: cannot read ({exc.strerror or exc})") from None
+    except ValueError:  # open() refuses a path with a NUL in it
+        raise SitlError(f"signing key {str(p)!r}: not a usable path") from None
     try:
         text = raw.decode("ascii").strip()
     except UnicodeDecodeError:

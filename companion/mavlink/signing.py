@@ -60,6 +60,8 @@ def load_key_file(path: str | Path) -> bytes:
         raise InputError(f"signing key {p}: cannot read it ({exc.strerror or exc})") from None
     except UnicodeDecodeError:
         raise InputError(f"signing key {p}: not a text file of 64 hex characters") from None
+    except ValueError:  # open() refuses a path with a NUL in it
+        raise InputError(f"signing key {str(p)!r}: not a usable path") from None
     return parse_key_text(text, str(p))
 
 
