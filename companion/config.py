@@ -321,12 +321,12 @@ def load_config(path_or_name: str | Path) -> DaemonConfig:
     """A config file by path, or a shipped one by name (``companion/configs/NAME.toml``)."""
     text = str(path_or_name)
     path = Path(text)
-    if not path.suffix and (CONFIG_DIR / f"{text}.toml").exists():
-        path = CONFIG_DIR / f"{text}.toml"
     try:
+        if not path.suffix and (CONFIG_DIR / f"{text}.toml").exists():
+            path = CONFIG_DIR / f"{text}.toml"
         raw = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read companion config {text}: {exc}") from None
+    except (OSError, ValueError) as exc:  # ValueError: not UTF-8, or a NUL in the path
+        raise InputError(f"cannot read companion config {text!r}: {exc}") from None
     try:
         data = tomllib.loads(raw)
     except tomllib.TOMLDecodeError as exc:
