@@ -329,6 +329,6 @@ def load_config(path_or_name: str | Path) -> DaemonConfig:
         raise InputError(f"cannot read companion config {text!r}: {exc}") from None
     try:
         data = tomllib.loads(raw)
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
         raise InputError(f"{path}: not valid TOML: {exc}") from None
     return parse_config(data, source=str(path))
