@@ -198,7 +198,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     url = mt.get("url", MavlinkConfig.url)
     if not isinstance(url, str):
         raise InputError(f"{w} url: expected a string like udpin:127.0.0.1:14540, got {url!r}")
-    LinkSettings(url=url)  # validates the URL
+    try:
+        LinkSettings(url=url)  # validates the URL
+    except InputError as exc:
+        raise InputError(f"{w} url: {exc}") from None
     sysid = mt.get("system_id", 1)
     if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 < sysid < 256:
         raise InputError(f"{w} system_id: expected 1-255, got {sysid!r}")
