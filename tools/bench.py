@@ -10,6 +10,8 @@ Sections:
 - sitl: lockstep simulation speed of dynamics + controller (when present).
 - latency (only with --only latency): a real demo flight over loopback; pose published ->
   setpoint that used it (median, p99) and the largest setpoint gap.
+
+``--soak SECONDS`` runs the soak instead (``tools/soak.py``: the whole loop for SECONDS).
 """
 
 from __future__ import annotations
@@ -43,6 +45,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="",
         help="comma-separated sections (reference,fine,fine_replayed,planner,sitl; and latency, "
         "a real demo flight, only when named)",
+    )
+    p.add_argument(
+        "--soak",
+        type=float,
+        nargs="?",
+        const=600.0,
+        metavar="SECONDS",
+        help="instead: the whole loop (SITL, companion, bridge) for SECONDS [600]: memory growth, "
+        "drops, largest setpoint gap, p99 latency (tools/soak.py; --json writes its report)",
     )
 
 
@@ -169,6 +180,10 @@ def _optional(module: str, fn: str) -> Callable[[], dict[str, Any]] | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "soak", None) is not None:
+        from tools.soak import run_soak
+
+        return run_soak(args.soak, args.json)
     if args.repeat < 1:
         raise ValueError(f"--repeat must be at least 1, got {args.repeat}")
     wanted = {w for w in args.only.split(",") if w}
