@@ -5,7 +5,8 @@ leaves 127.0.0.1.  By convention the companion *listens* on ``tcp/127.0.0.1:7447
 (and viewers) *connect* to it; zenoh keeps retrying a connect endpoint, so start order does not
 matter.  A site's deployment sets ``mode``/``connect``/``listen`` to join its routers and passes
 TLS (``transport/link/tls``) and access control (``access_control``) sections through untouched;
-see docs/companion.md.
+see docs/companion.md.  :func:`open_session` first checks the TLS certificate files
+(:func:`check_tls`); the lab setup with mutual TLS and an ACL is docs/zenoh-security.md.
 
 The subscriber stamps each sample with the receiver's clock on arrival and hands
 ``(key, payload_bytes, receive_time_s)`` to a callback or a bounded :class:`ReceiveQueue`.
