@@ -159,6 +159,7 @@ class Pipeline:
         if not np.all(np.isfinite(start)):
             raise ValueError("robot start must be finite")
         self.goal_enu_m: NDArray[np.float64] | None = None
+        self.landing_since_s: float | None = None
         if robot_goal_enu_m is not None:
             self.set_goal(robot_goal_enu_m)
         self.persons: dict[str, _Person] = {}
@@ -180,7 +181,6 @@ class Pipeline:
         self.max_observed_error_m = np.zeros(3)
         self.guarantee_holds = True  # False once the observed tracking error has left E
         self._outside = False
-        self.landing_since_s: float | None = None
         self.final_descent = False  # straight down to the floor, no more replans
 
     # -- inputs ---------------------------------------------------------------------------------
