@@ -47,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(docs/montecarlo.md); --json OUT for the numbers")  # fmt: skip
     p.add_argument("--mc-replay", type=int, metavar="I",
                    help="with --monte-carlo: fly trial I of --seed again, alone")  # fmt: skip
-    p.add_argument("--on-escape", choices=ESCAPE_REACTIONS, default="widen",
+    p.add_argument("--on-escape", default="widen", metavar="|".join(ESCAPE_REACTIONS),
                    help="tracking error outside E: widen, land, none [widen]")  # fmt: skip
     add_fault_arguments(p)
 
