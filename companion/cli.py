@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import signal
 import sys
+from pathlib import Path
 from typing import Any
 
 from companion.config import CONFIG_DIR, load_config, with_signing_key
@@ -43,12 +44,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="write a new random signing key to FILE (mode 0600, never overwrites) and exit",
     )
     parser.add_argument(
+        "--provision-key",
+        metavar="FILE",
+        help="send the key in FILE to the autopilot on --mavlink URL (SETUP_SIGNING; vehicle "
+        "disarmed, over a trusted link; --sign-key: the key it signs with now), check that it "
+        "signs with it, and exit",
+    )
+    parser.add_argument(
+        "--provision-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="--provision-key: wait this long for each heartbeat (default %(default)s s)",
+    )
+    parser.add_argument(
         "--listen", action="append", default=[], metavar="EP", help="override [zenoh] listen"
     )
     parser.add_argument(
         "--connect", action="append", default=[], metavar="EP", help="override [zenoh] connect"
     )
     parser.add_argument("--log", metavar="FILE", help="override [log] path ('' for none)")
+    parser.add_argument(
+        "--recover-log",
+        metavar="FILE",
+        help="rewrite a flight log cut short (a killed daemon) as a finished MCAP file "
+        "FILE-stem.recovered.mcap that every MCAP reader opens, and exit (docs/crash-restart.md)",
+    )
     parser.add_argument(
         "--foxglove",
         nargs="?",
@@ -111,6 +132,19 @@ def run(args: argparse.Namespace) -> int:
               "give the same file to wary sitl --sign-key, or provision it on the autopilot "
               "(docs/signing.md)")  # fmt: skip
         return 0
+    if getattr(args, "provision_key", None):
+        return _provision(args)
+    if getattr(args, "recover_log", None):
+        from companion.flightlog import recover_log
+
+        src = Path(args.recover_log)
+        dst = src.with_name(src.stem + ".recovered.mcap")
+        info = recover_log(src, dst)
+        state = "finished" if info.was_finished else "cut short"
+        last = "none" if info.last_log_time_ns is None else f"{info.last_log_time_ns * 1e-9:.3f}"
+        print(f"wary companion: {src} ({state}): {info.messages} messages, the last logged at "
+              f"{last} s (wall clock), written to {dst}")  # fmt: skip
+        return 0
     from companion.daemon import Daemon
 
     cfg = build_config(args)
@@ -134,3 +168,28 @@ def run(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old_term)
         signal.signal(signal.SIGINT, old_int)
+
+
+def _provision(args: argparse.Namespace) -> int:
+    """``--provision-key FILE --mavlink URL [--sign-key CURRENT]`` (docs/signing.md)."""
+    from companion.mavlink.link import LinkSettings
+    from companion.mavlink.provision import provision
+    from companion.mavlink.signing import load_key_file
+
+    if not args.mavlink:
+        raise InputError("--provision-key needs --mavlink URL (the autopilot's link)")
+    LinkSettings(url=args.mavlink)
+    new_key = load_key_file(args.provision_key)
+    current = load_key_file(args.sign_key) if args.sign_key else None
+    try:
+        r = provision(args.mavlink, new_key, current, timeout_s=args.provision_timeout)
+    except TimeoutError as exc:
+        hint = ": is --sign-key the key the vehicle signs with now?" if current is not None else ""
+        print(f"wary companion: error: {exc}{hint}", flush=True)
+        return 1
+    where = f"autopilot {r.autopilot.kind.value} system {r.autopilot.system_id}"
+    if not r.ok:
+        print(f"wary companion: error: {where}: {r.detail}", flush=True)
+        return 1
+    print(f"wary companion: {where} now signs with the key in {args.provision_key}", flush=True)
+    return 0

@@ -179,6 +179,9 @@ class Daemon:
         self.phase = "starting"
         self.events: list[str] = []
         self.log: FlightLog | None = FlightLog(cfg.log_path) if cfg.log_path else None
+        if self.log is not None and self.log.preserved is not None:
+            self.say(f"the previous flight log {cfg.log_path} was unfinished (its daemon was "
+                     f"killed?): kept as {self.log.preserved}")  # fmt: skip
         self.fox: Any = None
         if cfg.foxglove_port is not None:
             from companion.foxglove_view import FoxgloveView

@@ -74,6 +74,39 @@ def encode_json(obj: Any) -> bytes:
     return json.dumps(_jsonable(obj), separators=(",", ":"), allow_nan=False).encode()
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def preserve_unfinished(path: str | os.PathLike[str]) -> Path | None:
+    """If ``path`` is an MCAP file without its footer (its writer was killed: a crash log), move
+    it aside to ``STEM.unfinished-YYYYmmddTHHMMSS.mcap`` (its modification time) so that a
+    restarted daemon writing the same path does not overwrite it; returns the new path.  A
+    finished log, a non-MCAP file or no file: left alone (None)."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            head = f.read(8)
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 8))
+            tail = f.read(8)
+        mtime_s = p.stat().st_mtime
+    except OSError:
+        return None
+    if head != MCAP_MAGIC or (size >= 16 and tail == MCAP_MAGIC):
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(mtime_s))
+    for k in range(1000):
+        dst = p.with_name(f"{p.stem}.unfinished-{stamp}{'' if k == 0 else f'-{k}'}{p.suffix}")
+        if not dst.exists():
+            try:
+                p.rename(dst)
+            except OSError as exc:
+                raise InputError(f"cannot keep the unfinished flight log {p}: {exc}") from None
+            return dst
+    raise InputError(f"cannot keep the unfinished flight log {p}: too many with its name")
+
+
 class FlightLog:
     """Writes an MCAP flight log; thread-safe; flushed at least every ``flush_interval_s``.
 
@@ -92,6 +125,8 @@ class FlightLog:
         if not (math.isfinite(flush_interval_s) and 0.0 < flush_interval_s <= 60.0):
             raise InputError(f"flush interval must be in (0, 60] s, got {flush_interval_s}")
         self.path = Path(path)
+        #: where a previous, unfinished log at ``path`` (a killed writer's) was moved, if any
+        self.preserved: Path | None = preserve_unfinished(self.path)
         try:
             self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as exc:

@@ -16,7 +16,6 @@ The SITL listens (``udpin``) and answers every client, so the observer and the c
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -134,7 +133,7 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
     obs = Observer(port)
     sc = rig.scenario
     goal = np.asarray(sc.robot_goal_m)
-    first_log = rig.log_path
+    first_log = rig.log_path  # (the restarted daemon writes the same path)
     try:
         _start(rig, port, "--failsafe-land-after", str(SITL_HOLD_S))
         assert rig.wait_phase("waiting_person", 240.0), rig.companion.lines
@@ -152,12 +151,12 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
         hold_s = time.time()
         time.sleep(2.0)
         held = obs.positions(hold_s)
-        cut = tmp_path / "killed.mcap"  # the log as the killed daemon left it
-        shutil.copyfile(first_log, cut)
-        # -- 2. the same command again (its own log file)
-        rig.log_path = tmp_path / "flight-restarted.mcap"
+        size_at_kill = first_log.stat().st_size
+        # -- 2. the same command again (the same log path: the killed daemon's log is kept)
         restart_s = time.time()
         rig.start_companion("--mavlink", f"udpout:127.0.0.1:{port}")
+        kept = rig.companion.wait_line(lambda s: "was unfinished" in s, 60.0)
+        assert kept is not None, rig.companion.lines
         assert rig.wait_phase("mission", 60.0), rig.companion.lines
         took_over_s = time.time()
         time.sleep(2.0)
@@ -196,9 +195,15 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
     assert np.ptp(held, axis=0).max() < 0.1, np.ptp(held, axis=0)
     # the killed daemon's log: the mcap package's readers refuse it; read_log and recover_log
     # read every complete chunk, up to the last second
-    from mcap.reader import make_reader
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader, make_reader
 
+    cut = Path(kept.rsplit("kept as ", 1)[1])
+    assert cut.parent == tmp_path and cut.stat().st_size == size_at_kill
     kill_ns = int(kill_s * 1e9)
+    for readers in (make_reader, NonSeekingReader):  # the mcap package refuses the cut tail
+        with open(cut, "rb") as f, pytest.raises(McapError):
+            sum(1 for _ in readers(f).iter_messages())
     recs = list(read_log(cut))
     assert recs and (kill_ns - max(r.log_time_ns for r in recs)) * 1e-9 <= 1.5
     assert {"/telemetry", "/setpoint", "/plan", "/poses"} <= {r.topic for r in recs}
