@@ -351,6 +351,7 @@ def test_garbage_fault_flags_are_one_line_and_exit_2(capsys: pytest.CaptureFixtu
         (["--pose-stamp", "gps"], "capture, arrival"),
         (["--overrun-prob", "2"], "--overrun-prob is a probability"),
         (["--on-escape", "pray"], "must be one of widen, land, none, got 'pray'"),
+        (["--reinit-ghost-s", "-1"], "reinit_ghost_s must be finite and >= 0"),
     ]
     for args, needle in cases:
         code = wary_main(["eval", "--quiet", "--walk", "generate:straight", *args])

@@ -15,6 +15,7 @@ from companion.scenario import builtin_names, load_scenario
 from tools.evaluate import EvalSettings, run_one
 from tools.faults import add_arguments as add_fault_arguments
 from tools.faults import from_args as faults_from_args
+from tools.faults import reaction_settings
 from tools.replay import check_in_room, load_walk_spec
 
 
@@ -79,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     settings = EvalSettings(
         disturbance=args.disturbance,
         seed=args.seed,
-        pipeline=PipelineSettings(escape_reaction=getattr(args, "on_escape", "widen")),
+        pipeline=PipelineSettings(**reaction_settings(args)),
         faults=faults_from_args(args),
     )
     from sitl.disturbance import make_disturbance

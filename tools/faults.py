@@ -263,6 +263,16 @@ def from_args(args: Any) -> FaultSettings:
         raise InputError(text) from None
 
 
+def reaction_settings(args: Any) -> dict[str, Any]:
+    """The companion's reactions set by ``--on-escape`` and ``--reinit-ghost-s``, as
+    ``PipelineSettings`` keywords (the pipeline validates them)."""
+    out: dict[str, Any] = {"escape_reaction": getattr(args, "on_escape", None) or "widen"}
+    ghost = getattr(args, "reinit_ghost_s", None)
+    if ghost is not None:
+        out["reinit_ghost_s"] = _number(str(ghost), "--reinit-ghost-s")
+    return out
+
+
 def add_arguments(p: Any) -> None:
     """The fault flags of ``wary eval`` (an argument group)."""
     g = p.add_argument_group("faults in the loop (docs/faults.md)")
@@ -283,5 +293,7 @@ def add_arguments(p: Any) -> None:
     g.add_argument("--swap-m", metavar="M", help="the wrong position is M away [1.5]")
     g.add_argument("--overrun-s", metavar="S",
                    help="an overrunning plan is available S after it started [0]")  # fmt: skip
+    g.add_argument("--reinit-ghost-s", metavar="S",
+                   help="reaction: keep a restarted track's old one S (0: off) [2]")  # fmt: skip
     g.add_argument("--overrun-prob", metavar="P",
                    help="probability that a replan overruns [1]")  # fmt: skip
