@@ -253,8 +253,38 @@ class MavlinkEndpoint:
             if msg.tc1 == 0:
                 now_ns = int(max(self.ap.t_s, 0.0) * 1e9)
                 self._send(self.mav.timesync_encode(now_ns, msg.ts1))
+        elif t == "SETUP_SIGNING":
+            if self._for_us(msg):
+                self._handle_setup_signing(msg)
+            else:
+                self.counters["not_for_us"] += 1
         else:
             self.counters["ignored_messages"] += 1
+
+    def _handle_setup_signing(self, msg: Any) -> None:
+        """Provisioning (``sitl.signing.setup_signing_action``); no answer exists in MAVLink."""
+        key = bytes(msg.secret_key)
+        ts = int(msg.initial_timestamp)
+        action = signing.setup_signing_action(
+            self.signing_policy is not None, self.ap.armed, key, ts
+        )
+        self.counters[f"setup_signing_{action}"] += 1
+        if action in ("enable", "change"):
+            if self.signing_policy is None:
+                self.signing_policy = signing.SigningPolicy()
+            before = int(self.mav.signing.timestamp)
+            signing.enable(self.conn, key, self.signing_policy)
+            self.mav.signing.timestamp = max(int(self.mav.signing.timestamp), before, ts)
+            text = b"signing key set" if action == "enable" else b"signing key changed"
+        elif action == "disable":
+            self.conn.disable_signing()
+            self.signing_policy = None
+            text = b"signing disabled"
+        elif action == "refused_armed":
+            text = b"signing key change refused: armed"
+        else:
+            return
+        self._send(self.mav.statustext_encode(5, text))
 
     def _handle_command(self, msg: Any, is_int: bool) -> None:
         if is_int:

@@ -115,6 +115,23 @@ class SigningPolicy:
         return False
 
 
+def setup_signing_action(signing_on: bool, armed: bool, key: bytes, initial_timestamp: int) -> str:
+    """What SETUP_SIGNING does, as PX4 documents it (docs/signing.md): refused while armed; with
+    no key yet it is accepted unsigned and turns signing on; with a key it has reached us only if
+    signed with that key (a guarded message), and changes the key, or turns signing off when the
+    key is all zero (PX4 asks for a zero timestamp too; here any all-zero key means off, as
+    :func:`load_key` refuses it as a key).  Returns ``enable``, ``change``, ``disable``,
+    ``refused_armed`` or ``ignored`` (an all-zero key while signing is off)."""
+    if initial_timestamp < 0:
+        raise SitlError(f"SETUP_SIGNING initial_timestamp must be >= 0, got {initial_timestamp}")
+    if armed:
+        return "refused_armed"
+    zero = key == bytes(len(key))
+    if not signing_on:
+        return "ignored" if zero else "enable"
+    return "disable" if zero else "change"
+
+
 def enable(conn: Any, key: bytes, policy: SigningPolicy) -> None:
     """Turn signing on for a pymavlink connection (``mavfile.setup_signing``): sign everything we
     send, and ask ``policy`` about every incoming message without a valid signature."""

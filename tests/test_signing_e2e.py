@@ -23,11 +23,14 @@ import pytest
 from calibration.artifact import load_certificate
 from companion.flightlog import read_log
 from companion.mavlink import signing as csigning
+from companion.mavlink.heartbeat import Heartbeat
+from companion.mavlink.link import Link, LinkSettings
 from companion.scenario import load_scenario
 from frames import enu_to_ned
 from sitl import signing as ssigning
 from sitl.mavlink_endpoint import mavutil_v2
 from sitl.px4_modes import MAIN_AUTO, SUB_AUTO_LAND, SUB_AUTO_LOITER, FlightMode, encode
+from tests.netutil import wait_until
 from tools.cli import main
 from tools.demo import Rig
 
@@ -256,46 +259,32 @@ def test_signed_flight_refuses_forged_unsigned_wrong_key_and_replayed_messages(t
 
 @pytest.mark.network
 @pytest.mark.slow
-def test_companion_without_the_vehicles_key_cannot_fly_it(tmp_path):
-    """Two pairs side by side: a vehicle signing with another key, and one that does not sign."""
-    rigs: dict[str, Rig] = {}
-    for case in ("other_key", "unsigned"):
-        d = tmp_path / case
-        d.mkdir()
-        csigning.make_key_file(d / "ours.key")
-        csigning.make_key_file(d / "theirs.key")
-        (d / "ours.key").chmod(0o644)  # readable by everyone: the companion warns
-        rigs[case] = Rig(load_scenario(SCENARIO), d,
-                         config=str(_config(d, "ours.key", autopilot_timeout_s=3.0)))  # fmt: skip
-    rc: dict[str, int | None] = {}
-    counters: dict[str, dict[str, Any]] = {}
+def test_companion_with_another_key_cannot_fly_the_vehicle(tmp_path):
+    csigning.make_key_file(tmp_path / "ours.key")
+    csigning.make_key_file(tmp_path / "theirs.key")
+    (tmp_path / "ours.key").chmod(0o644)  # readable by everyone: the companion warns
+    rig = Rig(load_scenario(SCENARIO), tmp_path,
+              config=str(_config(tmp_path, "ours.key", autopilot_timeout_s=3.0)))  # fmt: skip
     try:
-        for case, rig in rigs.items():
-            rig.start_sitl(*(["--sign-key", str(rig.work_dir / "theirs.key")]
-                             if case == "other_key" else []))  # fmt: skip
-            rig.start_companion()
-        for case, rig in rigs.items():
-            assert rig.companion is not None and rig.sitl is not None
-            rc[case] = rig.companion.wait(60.0)
-            rig.sitl.stop()
-            counters[case] = rig.sitl_counters()
+        rig.start_sitl("--sign-key", str(tmp_path / "theirs.key"))
+        comp = rig.start_companion()
+        rc = comp.wait(60.0)
+        assert rig.sitl is not None
+        rig.sitl.stop()
+        counters = rig.sitl_counters()
     finally:
-        for rig in rigs.values():
-            rig.close()
-    for case, rig in rigs.items():
-        assert rig.companion is not None
-        err = (rig.work_dir / "companion.stderr").read_text()
-        assert "is accessible by other users (mode 0644)" in err and "chmod 600" in err, err
-        assert rc[case] == 1, rig.companion.lines
-        line = next(s for s in rig.companion.lines if "error:" in s)
-        print(f"\n{case}: {line}")
-        assert "no autopilot heartbeat" in line and "missing or wrong signature" in line, line
-        assert "ours.key" in line
-        # every frame of the vehicle (heartbeats, telemetry streams) was dropped: > 100 in 3 s
-        assert rig.companion_summary()["signing"]["bad_signature"] > 100
-        # the vehicle was never commanded: no command, no setpoint reached it
-        c = counters[case]
-        assert c.get("commands", 0) == 0 and c.get("setpoints_accepted", 0) == 0, c
+        rig.close()
+    err = (tmp_path / "companion.stderr").read_text()
+    assert "is accessible by other users (mode 0644)" in err and "chmod 600" in err, err
+    assert rc == 1, comp.lines
+    line = next(s for s in comp.lines if "error:" in s)
+    print("\n" + line)
+    assert "no autopilot heartbeat" in line and "missing or wrong signature" in line, line
+    assert "ours.key" in line
+    # every frame of the vehicle (heartbeats, telemetry streams) was dropped: > 100 in 3 s
+    assert rig.companion_summary()["signing"]["bad_signature"] > 100
+    # the vehicle was never commanded: no command, no setpoint reached it
+    assert counters.get("commands", 0) == 0 and counters.get("setpoints_accepted", 0) == 0
 
 
 # -- the signature check itself (no processes) ---------------------------------------------------
@@ -410,3 +399,83 @@ def test_make_key_never_overwrites_and_companion_needs_a_config(capsys, tmp_path
     key.chmod(0o640)
     warning = csigning.permission_warning(key)
     assert warning is not None and "0640" in warning
+
+
+# -- provisioning --------------------------------------------------------------------------------
+
+
+@pytest.mark.network
+def test_provision_key_on_a_vehicle_then_change_it_only_with_the_current_key(capsys, tmp_path):
+    """``wary companion --provision-key`` sends SETUP_SIGNING and checks the vehicle then signs
+    with the new key; once it signs, only a SETUP_SIGNING signed with its key changes it."""
+    k1, k2 = tmp_path / "k1.key", tmp_path / "k2.key"
+    csigning.make_key_file(k1)
+    csigning.make_key_file(k2)
+    rig = Rig(load_scenario(SCENARIO), tmp_path)
+    url = f"udpin:127.0.0.1:{rig.mav_port}"
+    steps: list[tuple[int, str]] = []
+    try:
+        rig.start_sitl()  # no key: signing off
+        # a signed companion link hears nothing from a vehicle that does not sign
+        link = Link(LinkSettings(url=url, sign_key=csigning.load_key_file(k1)))
+        hb = Heartbeat(link)
+        try:
+            assert wait_until(lambda: link.bad_signature > 5, 20.0)
+            assert hb.info is None  # not one of them was taken for a heartbeat
+            unsigned_dropped = link.bad_signature
+        finally:
+            hb.close()
+            link.close()
+        for argv in (
+            ["--provision-key", str(k1)],  # accepted unsigned while the vehicle has no key
+            ["--provision-key", str(k2)],  # unsigned, now refused: still k1
+            ["--provision-key", str(k2), "--sign-key", str(k2)],  # signed with the wrong key
+            ["--provision-key", str(k2), "--sign-key", str(k1)],  # signed with k1: changed
+        ):
+            rc, out, err = _cli(capsys, "companion", "--mavlink", url, "--provision-timeout",
+                                "2", *argv)  # fmt: skip
+            steps.append((rc, out.strip() + err.strip()))
+        assert rig.sitl is not None
+        rig.sitl.stop()
+        counters = rig.sitl_counters()
+    finally:
+        rig.close()
+    print("\n" + "\n".join(f"{rc}: {text}" for rc, text in steps), "\nSITL:", counters)
+    assert unsigned_dropped > 5  # its heartbeats and telemetry, all unsigned
+    assert steps[0][0] == 0 and "now signs with the key in" in steps[0][1]
+    assert steps[1][0] == 1 and "did not take the key" in steps[1][1]
+    assert steps[2][0] == 1 and "no autopilot heartbeat" in steps[2][1]
+    assert steps[3][0] == 0 and "k2.key" in steps[3][1]
+    assert counters["setup_signing_enable"] == 1 and counters["setup_signing_change"] == 1
+    assert counters["signing_refused_by_type"]["SETUP_SIGNING"] == 1  # the unsigned attempt
+
+
+def test_setup_signing_decisions():
+    key, zero = bytes(range(1, 33)), bytes(32)
+    act = ssigning.setup_signing_action
+    assert act(False, False, key, 5) == "enable"
+    assert act(False, False, zero, 0) == "ignored"
+    assert act(True, False, key, 5) == "change"
+    assert act(True, False, zero, 0) == "disable"
+    assert act(True, True, zero, 0) == act(False, True, key, 5) == "refused_armed"
+    with pytest.raises(ValueError, match="initial_timestamp"):
+        act(False, False, key, -1)
+
+
+@pytest.mark.parametrize(
+    "argv,match",
+    [
+        (["--provision-key", "K"], "needs --mavlink"),
+        (["--provision-key", "K", "--mavlink", "serial:/dev/x"], "MAVLink URL"),
+        (["--provision-key", "/nonexistent.key", "--mavlink", "udpin:127.0.0.1:9"], "cannot read"),
+        (["--provision-key", "K", "--mavlink", "udpin:127.0.0.1:9", "--provision-timeout", "0"],
+         "timeout"),
+    ],
+)  # fmt: skip
+def test_provision_garbage_is_one_line_and_exit_2(capsys, tmp_path, argv, match):
+    key = tmp_path / "K"
+    csigning.make_key_file(key)
+    argv = [str(key) if a == "K" else a for a in argv]
+    rc, _, err = _cli(capsys, "companion", *argv)
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and match in lines[0], err
