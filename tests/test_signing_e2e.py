@@ -334,6 +334,26 @@ def test_a_forged_future_timestamp_cannot_block_the_genuine_stream(side):
         receiver.close()
 
 
+def test_pymavlinks_own_check_lets_a_forged_timestamp_block_the_stream():
+    """Why both sides replace ``MAVLink.check_signature`` (docs/signing.md).  If this fails,
+    pymavlink checks in the specification's order now and the replacement could go."""
+    key, wrong = os.urandom(32), os.urandom(32)
+    now = _now_10us()
+    receiver = _sender(9, (1, 1), key, 0, now)
+    try:
+        mav = receiver.mav
+        assert mav.check_signature(bytearray(_signed_frame(key, COMPANION_IDS, 0, now + 10)),
+                                   *COMPANION_IDS)  # fmt: skip
+        forged = _signed_frame(wrong, COMPANION_IDS, 0, now + 86_400 * 100_000)
+        assert not mav.check_signature(bytearray(forged), *COMPANION_IDS)
+        genuine = _signed_frame(key, COMPANION_IDS, 0, now + 20)
+        assert not mav.check_signature(bytearray(genuine), *COMPANION_IDS), (
+            "pymavlink now accepts the genuine frame after a forged one"
+        )
+    finally:
+        receiver.close()
+
+
 # -- key files -----------------------------------------------------------------------------------
 
 
