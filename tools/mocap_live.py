@@ -169,9 +169,11 @@ def load_mocap_config(path: str | Path | None, overrides: Mapping[str, Any]) -> 
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
         except OSError as exc:
             raise InputError(f"mocap config {p}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise InputError(f"mocap config {p}: not UTF-8 text") from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"mocap config {p}: not TOML: {exc}") from None
         table = dict(data.get("mocap", {}))
