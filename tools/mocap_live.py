@@ -176,7 +176,10 @@ def load_mocap_config(path: str | Path | None, overrides: Mapping[str, Any]) -> 
             raise InputError(f"mocap config {p}: not UTF-8 text") from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"mocap config {p}: not TOML: {exc}") from None
-        table = dict(data.get("mocap", {}))
+        mocap = data.get("mocap", {})
+        if not isinstance(mocap, dict):
+            raise InputError(f"mocap config {p}: [mocap] must be a table")
+        table = dict(mocap)
         unknown = set(table) - {"up_axis", "yaw_deg", "offset_m", "bodies"}
         if unknown:
             raise InputError(f"mocap config {p}: unknown keys {sorted(unknown)} in [mocap]")
