@@ -174,7 +174,7 @@ def load_mocap_config(path: str | Path | None, overrides: Mapping[str, Any]) -> 
             raise InputError(f"mocap config {p}: {exc.strerror or exc}") from None
         except UnicodeDecodeError:
             raise InputError(f"mocap config {p}: not UTF-8 text") from None
-        except tomllib.TOMLDecodeError as exc:
+        except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
             raise InputError(f"mocap config {p}: not TOML: {exc}") from None
         mocap = data.get("mocap", {})
         if not isinstance(mocap, dict):
@@ -193,7 +193,7 @@ def load_mocap_config(path: str | Path | None, overrides: Mapping[str, Any]) -> 
     try:
         offset_t = tuple(float(v) for v in offset)
         yaw = float(table.get("yaw_deg", 0.0))
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(f"mocap offset_m/yaw_deg must be numbers, got {offset!r}") from None
     transform = RoomTransform(
         up_axis=str(table.get("up_axis", "z")),
