@@ -686,17 +686,31 @@ class Daemon:
                 self._mission()
                 return
             except LinkLost:
+                pass
+            while True:  # until the mission can go on (or a stop); every loss is recovered
                 self._recover()
                 if self.cfg.failsafe.resume_offboard_after_regain and self._airborne():
                     # docs/crash-restart.md: the same vehicle, still in the air (its failsafe
                     # holds): a fresh core from where it is, the same goal, the mission again
                     self._set_phase("resuming")
                     self._restart_core_here()
-                    continue
+                    break
                 self._set_phase("hold")
                 self.say("holding after link loss; Ctrl-C/SIGTERM lands and exits")
-                self.stop_event.wait()
-                raise Stop() from None
+                try:
+                    self._wait_for_stop()
+                except LinkLost:
+                    continue
+
+    def _wait_for_stop(self) -> None:
+        """Main thread, nothing left to do (hold, at the goal, landed): wait for Ctrl-C/SIGTERM
+        (raises Stop), but a lost heartbeat raises LinkLost so that it is recovered: a plain
+        ``stop_event.wait()`` here left the streamer paused for good after a link blip (found by
+        the soak, docs/bench.md)."""
+        while not self.stop_event.wait(0.1):
+            if self._link_lost.is_set():
+                raise LinkLost()
+        raise Stop()
 
     def _restart_core_here(self) -> None:
         """Main thread, in hold: the core loop makes a fresh pipeline at the held position when
@@ -776,9 +790,9 @@ class Daemon:
         self.ready_mono_s = self.mono()
         self._set_phase("ready")
         # the core loop starts the mission (so that the goal lands on the right grid point): at
-        # the first pose from now on, or when asked to; a mission taken over in the air (restart,
-        # link regained) starts at once: nobody's first step to wait for
-        if f.start_on == "first_pose" and not (st.armed and airborne):
+        # the first pose from now on, or when asked to.  A mission taken over in the air (restart,
+        # link regained) waits the same way: its fresh core must see the people as they are now
+        if f.start_on == "first_pose":
             self._set_phase("waiting_person")
             self._start_on_pose = True
             deadline = self.mono() + f.wait_for_person_s
@@ -799,10 +813,10 @@ class Daemon:
             self._land()
             if not f.exit_after_land:
                 self._set_phase("landed")
-                self.stop_event.wait()
+                self._wait_for_stop()
         else:
             self._set_phase("at_goal")
-            self.stop_event.wait()
+            self._wait_for_stop()  # (goals from Zenoh still fly: the core loop takes them)
 
     def _land(self) -> None:
         assert self.action is not None

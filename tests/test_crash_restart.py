@@ -221,7 +221,10 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
     texts = [e for _, e in ev]
     assert any(t.startswith("vehicle already flying") for t in texts), texts
     assert "phase takeoff" not in texts and "phase arming" not in texts
-    assert "phase waiting_person" not in texts  # the mission carried on at once
+    # the fresh core saw the people as they are now before the mission went on
+    first_pose_s = next(r.log_time_ns * 1e-9 for r in recs2 if r.topic == "/poses")
+    mission_s = next(t for t, e in ev if e == "phase mission")
+    assert first_pose_s <= mission_s
     during = obs.between(kill_s, end_s)
     landing_at = next((s.t_wall_s for s in during if s.mode == "LAND"), end_s)
     flying = [s for s in during if s.t_wall_s < landing_at]
@@ -251,6 +254,21 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
     assert pos[-1, 2] < 0.1
 
 
+def _touch_down(peer: AutopilotPeer) -> threading.Event:
+    """When the peer reports the ground (after LAND), put its position there too; set the
+    returned event to stop."""
+    done = threading.Event()
+
+    def run() -> None:
+        while not done.wait(0.05):
+            with peer.lock:
+                if peer.landed == 1:
+                    peer.pos_ned = [peer.pos_ned[0], peer.pos_ned[1], 0.0]
+
+    threading.Thread(target=run, daemon=True).start()
+    return done
+
+
 def test_restart_finds_the_vehicle_landing_by_its_failsafe_and_leaves_it_to_land(tmp_path):
     """Restarted too late (the failsafe's hold is over, the vehicle is landing): no take-over,
     no arming, no climb; one clear error, exit status 1."""
@@ -259,15 +277,7 @@ def test_restart_finds_the_vehicle_landing_by_its_failsafe_and_leaves_it_to_land
     with peer.lock:  # armed, in the air, PX4 AUTO.LAND
         peer.armed, peer.custom_mode = True, 0x06040000
         peer.landed, peer.pos_ned = 4, [0.8, -1.5, -1.2]  # MAV_LANDED_STATE_LANDING
-    done = threading.Event()
-
-    def touch_down() -> None:  # the peer reports the ground; put its position there too
-        while not done.wait(0.05):
-            with peer.lock:
-                if peer.landed == 1:
-                    peer.pos_ned = [0.8, -1.5, 0.0]
-
-    threading.Thread(target=touch_down, daemon=True).start()
+    done = _touch_down(peer)
     try:
         env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
         r = subprocess.run(
@@ -285,3 +295,66 @@ def test_restart_finds_the_vehicle_landing_by_its_failsafe_and_leaves_it_to_land
     assert not any(c.command == 400 and c.param1 == 1.0 for c in cmds)  # never armed
     assert not any(c.command == 176 and int(c.param2) == 6 for c in cmds)  # no offboard
     assert not peer.setpoints  # nothing streamed
+
+
+def test_link_blip_at_the_goal_is_recovered_and_streaming_goes_on(tmp_path):
+    """At the goal with ``land = false`` (phase at_goal) the main thread only waited for a stop:
+    a heartbeat blip paused the streamer for good and the autopilot's failsafe landed the drone
+    (found by the soak).  Now every loss is recovered.  A pymavlink autopilot peer already in the
+    air (so the daemon takes it over, the restart path) flies the setpoints it gets."""
+    from companion.config import CONFIG_DIR
+
+    cfg = tmp_path / "at-goal.toml"
+    text = (CONFIG_DIR / "demo.toml").read_text()
+    text = text.replace("land = true", "land = false").replace(
+        "[flight]\n", "[flight]\ngoal = [-1.2, 0.8, 1.5]\n"
+    )
+    cfg.write_text(text)
+    port = free_port(socket.SOCK_DGRAM)
+    peer = AutopilotPeer(f"udpout:127.0.0.1:{port}")
+    with peer.lock:  # armed, in the air at the scenario's start, PX4 AUTO.LOITER
+        peer.armed, peer.custom_mode = True, 0x03040000
+        peer.landed, peer.pos_ned = 2, [0.8, -1.5, -1.5]
+    done = _touch_down(peer)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "companion", "--config", str(cfg), "--mavlink",
+         f"udpin:127.0.0.1:{port}", "--listen", f"tcp/127.0.0.1:{free_port()}", "--log",
+         str(tmp_path / "blip.mcap"), "--wait-for-person", "0"],
+        stdout=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    lines: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line.rstrip("\n"))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert wait_until(lambda: "wary companion: phase at_goal" in lines, 90.0), lines
+        peer.beating = False  # the autopilot goes silent for 2.5 s (heartbeat timeout 1.5 s)
+        assert wait_until(lambda: "wary companion: phase link_lost" in lines, 5.0), lines
+        time.sleep(1.0)
+        silent_s = time.monotonic()
+        peer.beating = True
+        assert wait_until(lambda: "wary companion: phase resuming" in lines, 10.0), lines
+        assert wait_until(lambda: lines.count("wary companion: phase at_goal") == 2, 30.0), lines
+        time.sleep(1.0)
+        with peer.lock:
+            recent = [s for s in peer.setpoints if s.rx_s > time.monotonic() - 1.0]
+            paused = [s for s in peer.setpoints if silent_s - 0.8 < s.rx_s < silent_s]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(40.0) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        done.set()
+        peer.close()
+        reader.join(timeout=5.0)
+    assert len(recent) > 30  # streaming again at ~50 Hz, at the goal
+    assert not paused  # nothing was streamed while the autopilot was silent
+    assert np.allclose([recent[-1].msg.x, recent[-1].msg.y, recent[-1].msg.z], [0.8, -1.2, -1.5],
+                       atol=0.1)  # fmt: skip
+    assert any(t.startswith("wary companion: vehicle already flying") for t in lines)
