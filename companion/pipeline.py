@@ -583,18 +583,14 @@ def land_plan(
     end = pos.copy()
     end[2] = min(float(pos[2]), floor_z_m)
     dur_s = drop_m / speed_mps
+    hold = replace(hold_plan(end, t_s), kind="land")
     if dur_s <= 0:
-        return replace(hold_plan(end, t_s), kind="land")
-    return Plan(
+        return hold
+    return replace(
+        hold,
         times_s=np.array([t_s, t_s + dur_s]),
         positions_enu_m=np.stack([pos, end]),
         velocities_enu_mps=np.array([[0.0, 0.0, -speed_mps], [0.0, 0.0, 0.0]]),
-        max_marginal=0.0,
-        sum_marginal=0.0,
-        fallback=None,
-        expansions=0,
-        reached_goal=False,
-        kind="land",
     )
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from companion.errors import InputError
-from companion.pipeline import Pipeline, PipelineSettings, hold_plan, splice_plans
+from companion.pipeline import Pipeline, PipelineSettings, hold_plan, land_plan, splice_plans
 from companion.planner import PAPER_ROBOT_GOAL_ENU_M, PAPER_ROBOT_START_ENU_M, PAPER_ROOM
 from companion.scenario import load_scenario
 from tools import walkgen
@@ -182,6 +182,19 @@ def test_a_tracking_error_outside_the_box_widens_it_then_lands() -> None:
     assert core.goal_enu_m[2] == pytest.approx(PAPER_ROOM.z_min_m + 0.05, abs=1e-5)
     core.set_goal(GOAL)  # ignored once landing
     assert core.goal_enu_m[2] < 0.1
+
+
+def test_the_last_bit_of_a_landing_goes_straight_down_at_the_planner_speed() -> None:
+    plan = land_plan(np.array([0.5, 0.2, 1.5]), 10.0, 0.25, 0.0)
+    assert plan.kind == "land"
+    np.testing.assert_allclose(plan.times_s, [10.0, 16.0])  # 1.5 m at 0.25 m/s
+    np.testing.assert_allclose(plan.sample(13.0)[0], [0.5, 0.2, 0.75])
+    np.testing.assert_allclose(plan.sample(13.0)[1], [0.0, 0.0, -0.25])
+    np.testing.assert_allclose(plan.sample(99.0)[0], [0.5, 0.2, 0.0])  # then stays on the floor
+    on_floor = land_plan(np.array([0.5, 0.2, 0.0]), 10.0, 0.25, 0.0)
+    assert on_floor.times_s.size == 1 and on_floor.kind == "land"
+    with pytest.raises(ValueError, match="landing speed"):
+        land_plan(np.array([0.5, 0.2, 1.5]), 10.0, 0.0, 0.0)
 
 
 @pytest.mark.parametrize("reaction", ["land", "none"])
