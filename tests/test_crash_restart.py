@@ -42,8 +42,8 @@ from tools.walkio import save_walk_csv  # noqa: E402
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 # the SITL's hold after offboard loss before it lands (PX4: COM_FAIL_ACT_T); a restart must come
-# within it.  Generous here: the daemon's start-up on this loaded 2-core machine is several seconds
-SITL_HOLD_S = 20.0
+# within it.  The daemon's start-up on this loaded 2-core machine: 6-19 s (docs/crash-restart.md)
+SITL_HOLD_S = 25.0  # PX4's largest COM_FAIL_ACT_T
 OFFBOARD_LOSS_S = 1.0  # the SITL's COM_OF_LOSS_T (default)
 
 
@@ -149,10 +149,9 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
         # the SITL's failsafe: offboard setpoints lost for COM_OF_LOSS_T -> hold where it is
         assert wait_until(lambda: obs.last().mode == "LOITER", 5.0), obs.last()
         hold_s = time.time()
-        time.sleep(2.0)
-        held = obs.positions(hold_s)
         size_at_kill = first_log.stat().st_size
-        # -- 2. the same command again (the same log path: the killed daemon's log is kept)
+        # -- 2. the same command again at once (the same log path: the killed daemon's log is
+        # kept); its start-up takes seconds, during which the SITL holds on its own
         restart_s = time.time()
         rig.start_companion("--mavlink", f"udpout:127.0.0.1:{port}")
         kept = rig.companion.wait_line(lambda s: "was unfinished" in s, 60.0)
@@ -179,6 +178,8 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
         obs.close()
     summary = rig.companion_summary()
     offboard_s = next(s.t_wall_s for s in obs.between(restart_s) if s.mode == "OFFBOARD")
+    held = obs.positions(hold_s, min(hold_s + 2.0, offboard_s - 0.1))  # the SITL's own hold
+    assert len(held) > 20
     print(f"\nkill -> hold {hold_s - kill_s:.2f} s; restart {restart_s - kill_s:.2f} s after "
           f"the kill; offboard again {offboard_s - restart_s:.2f} s, mission "
           f"{took_over_s - restart_s:.2f} s after the restart; outage {cont_s - stop_s:.2f} s; "
@@ -225,12 +226,14 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
     first_pose_s = next(r.log_time_ns * 1e-9 for r in recs2 if r.topic == "/poses")
     mission_s = next(t for t, e in ev if e == "phase mission")
     assert first_pose_s <= mission_s
-    during = obs.between(kill_s, end_s)
-    landing_at = next((s.t_wall_s for s in during if s.mode == "LAND"), end_s)
-    flying = [s for s in during if s.t_wall_s < landing_at]
-    assert all(s.armed for s in flying)  # no disarm between the kill and the final landing
+    # until the restarted daemon's own landing (after the goal): never LAND, never disarmed
+    landing_at = next(t for t, e in ev if e == "phase landing")
+    assert next(t for t, e in ev if e.startswith("goal reached")) < landing_at
+    flying = obs.between(kill_s, landing_at - 0.2)
+    assert not [s for s in flying if s.mode == "LAND"]  # the failsafe never began its landing
+    assert all(s.armed for s in flying)
     z = np.asarray([s.pos_enu_m[2] for s in flying if s.pos_enu_m])
-    assert z.min() > 1.0, z.min()  # no failsafe landing, no re-climb from the floor
+    assert z.min() > 1.0, z.min()  # no descent, no re-climb from the floor
     assert "OFFBOARD" in {s.mode for s in obs.between(restart_s, stop_s)}
     sp0 = next(r for r in recs2 if r.topic == "/setpoint")  # its first setpoint: the hold point
     assert np.linalg.norm(np.asarray(sp0.data["p"]) - held[-1]) < 0.1

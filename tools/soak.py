@@ -293,6 +293,14 @@ def soak(
         "plans": comp.get("plans"),
         "fallbacks": comp.get("fallbacks"),
         "companion_exit": None if rig.companion is None else rig.companion.proc.returncode,
+        # the daemon's phases in order (link_lost / resuming would show a heartbeat blip)
+        "phases": []
+        if rig.companion is None
+        else [
+            line.split("phase ", 1)[1]
+            for line in rig.companion.lines
+            if line.startswith("wary companion: phase ")
+        ],  # fmt: skip
         "flight_log_mb": round(rig.log_path.stat().st_size / 2**20, 2)
         if rig.log_path.exists()
         else None,
@@ -321,6 +329,7 @@ def print_report(r: dict[str, Any], out: IO[str]) -> None:
         f"  faults             heartbeat losses {r['heartbeat_losses']}, core errors "
         f"{r['core_errors']}, SITL offboard losses {r['sitl_offboard_losses']}, refused "
         f"{r['sitl_refused'] or 0}, bound violations {r['sitl_bound_violations']}",
+        f"  phases             {' '.join(r['phases'])}",
     ]
     print("\n".join(lines), file=out, flush=True)
 
