@@ -630,7 +630,8 @@ class Daemon:
         start = np.array([here[0], here[1], self.cfg.takeoff_alt_m])
         if not self.cfg.flight.takeoff:
             start = here.copy()
-        if self._airborne():  # a restarted daemon: take over in hold from where it flies
+        airborne = self._airborne()
+        if airborne:  # a restarted daemon: take over in hold from where it flies
             start = here.copy()
             self.say(f"vehicle already flying at {np.round(here, 2).tolist()} (armed, in the "
                      "air): taking over in hold; no arming, no takeoff")  # fmt: skip
@@ -639,7 +640,7 @@ class Daemon:
             self.say(f"note: vehicle at {np.round(here, 2).tolist()}, scenario start "
                      f"{sc_start.tolist()}: flying from where the vehicle is")  # fmt: skip
         self.start_enu_m = start
-        taken_over = self._airborne() and self._take_over_in_hold()
+        taken_over = airborne and self._take_over_in_hold()
         self._start_core(start)
         if not taken_over:
             self._hold_here()
