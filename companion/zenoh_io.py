@@ -55,18 +55,20 @@ class ZenohSettings:
     ``tls/host:7447``.  ``multicast_scouting``: off by default so a default session stays on
     loopback.  ``json5``: zenoh config path -> JSON-able value, inserted last (so it wins), e.g.
     ``{"transport/link/tls": {...}, "access_control": {...}}``.  ``config_file``: a zenoh JSON5
-    config file to start from.
+    config file to start from; its own mode, endpoints and scouting then stay unless given here
+    (``mode``/``multicast_scouting`` not None, ``listen``/``connect`` not empty).  Without a file,
+    ``mode`` None is ``peer`` and ``multicast_scouting`` None is off.
     """
 
-    mode: str = "peer"
+    mode: str | None = None
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    multicast_scouting: bool = False
+    multicast_scouting: bool | None = None
     json5: Mapping[str, Any] = field(default_factory=dict)
     config_file: str | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
+        if self.mode is not None and self.mode not in MODES:
             raise InputError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
         for ep in (*self.listen, *self.connect):
             if not isinstance(ep, str) or "/" not in ep:
@@ -110,14 +112,14 @@ class ZenohSettings:
                 raise InputError(f"{where}: '{key}' must be a list of endpoint strings")
             return tuple(v)
 
-        scouting = table.get("multicast_scouting", False)
-        if not isinstance(scouting, bool):
+        scouting = table.get("multicast_scouting")
+        if scouting is not None and not isinstance(scouting, bool):
             raise InputError(f"{where}: 'multicast_scouting' must be true or false")
         cfile = table.get("config_file")
         if cfile is not None and not isinstance(cfile, str):
             raise InputError(f"{where}: 'config_file' must be a path string")
         return ZenohSettings(
-            mode=str(table.get("mode", "peer")),
+            mode=None if "mode" not in table else str(table["mode"]),
             listen=endpoints("listen"),
             connect=endpoints("connect"),
             multicast_scouting=scouting,
@@ -134,13 +136,20 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         )
     except zenoh.ZError as exc:
         raise InputError(f"zenoh config file {settings.config_file}: {exc}") from None
+    # with a config file, only what the settings give explicitly overrides the file's own values
+    from_file = settings.config_file is not None
+    mode = settings.mode if settings.mode is not None or from_file else "peer"
+    scouting = settings.multicast_scouting
+    if scouting is None and not from_file:
+        scouting = False
     items: list[tuple[str, Any]] = [
-        ("mode", settings.mode),
+        ("mode", mode),
         ("listen/endpoints", list(settings.listen)),
         ("connect/endpoints", list(settings.connect)),
-        ("scouting/multicast/enabled", settings.multicast_scouting),
-        *settings.json5.items(),
+        ("scouting/multicast/enabled", scouting),
     ]
+    items = [(k, v) for k, v in items if v is not None and not (from_file and v == [])]
+    items += settings.json5.items()
     for path, value in items:
         try:
             config.insert_json5(path, json.dumps(value))

@@ -3,6 +3,7 @@ stats, the plan cell, the CLI's one-line errors, no autopilot, and stopping whil
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -21,6 +22,7 @@ from companion.daemon_core import compact_forecast
 from companion.errors import InputError
 from companion.pipeline import Pipeline, PipelineSettings
 from companion.scenario import load_scenario
+from companion.zenoh_io import build_config
 from tools.demo import with_standing_tail
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,7 +38,8 @@ def test_shipped_demo_config_loads():
     assert cfg.goal_enu_m == (1.2, 0.8, 1.5)
     assert cfg.takeoff_alt_m == 1.5
     assert cfg.mavlink.setpoint_rate_hz == 50.0
-    assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",) and cfg.zenoh.mode == "peer"
+    assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
+    assert json.loads(build_config(cfg.zenoh).get_json("mode")) == "peer"
     assert cfg.flight.start_on == "first_pose"
 
 

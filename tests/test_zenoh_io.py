@@ -184,6 +184,26 @@ def test_zenoh_error_type_is_wrapped():
         build_config(ZenohSettings(config_file="/nonexistent/zenoh.json5"))
 
 
+def test_config_file_keeps_its_own_mode_and_endpoints_unless_given(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text(
+        '{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:7999"]}, '
+        "scouting: {multicast: {enabled: false}}}"
+    )
+
+    def get(settings: ZenohSettings, path: str):
+        return json.loads(build_config(settings).get_json(path))
+
+    from_file = ZenohSettings(config_file=str(f))
+    assert get(from_file, "mode") == "client"
+    assert get(from_file, "connect/endpoints") == ["tcp/127.0.0.1:7999"]
+    given = ZenohSettings(mode="peer", connect=("tcp/127.0.0.1:7001",), config_file=str(f))
+    assert get(given, "mode") == "peer"
+    assert get(given, "connect/endpoints") == ["tcp/127.0.0.1:7001"]
+    assert get(ZenohSettings(), "mode") == "peer"  # no file: the defaults
+    assert get(ZenohSettings(), "scouting/multicast/enabled") is False
+
+
 @pytest.mark.network
 def test_publisher_sees_a_matching_subscriber(pair):
     listener, talker = pair

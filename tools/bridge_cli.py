@@ -110,7 +110,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"endpoint to connect to (default {DEFAULT_ENDPOINT})",
     )
     z.add_argument("--listen", action="append", default=[], metavar="EP", help="endpoint to listen")
-    z.add_argument("--mode", default="peer", choices=("peer", "client", "router"))
+    z.add_argument(
+        "--mode",
+        default=None,
+        choices=("peer", "client", "router"),
+        help="zenoh mode [peer, or the --zenoh-config file's]",
+    )
     z.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast")
     z.add_argument("--zenoh-config", metavar="JSON5", help="a zenoh config file to start from")
     t = parser.add_argument_group("zenoh TLS with mutual authentication (docs/zenoh-security.md)")
@@ -245,12 +250,13 @@ def tls_section(args: argparse.Namespace) -> dict[str, Any] | None:
 def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
     tls = tls_section(args)
     default = DEFAULT_ENDPOINT if tls is None else DEFAULT_TLS_ENDPOINT
-    connect = tuple(args.connect) or ((default,) if not args.listen else ())
+    # a --zenoh-config file keeps its own endpoints unless --connect/--listen are given
+    connect = tuple(args.connect) or ((default,) if not (args.listen or args.zenoh_config) else ())
     return ZenohSettings(
         mode=args.mode,
         listen=tuple(args.listen),
         connect=connect,
-        multicast_scouting=args.multicast_scouting,
+        multicast_scouting=True if args.multicast_scouting else None,
         json5={} if tls is None else {"transport/link/tls": tls},
         config_file=args.zenoh_config,
     )
