@@ -270,6 +270,10 @@ def soak(
         "walk": walk.source,
         "goals_sent": k_goal,
         "memory": {k: memory_summary(*v) for k, v in mem.items()},
+        # every sample: [seconds into the soak, MB], to see where a growth happens
+        "memory_samples": {
+            k: [[round(t, 1), round(m, 2)] for t, m in zip(*v, strict=True)] for k, v in mem.items()
+        },
         "poses_received": poses.get("received"),
         "poses_accepted": poses.get("accepted"),
         "poses_dropped": drops,
