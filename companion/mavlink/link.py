@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,6 +75,33 @@ def load_sign_key(path: str | Path) -> bytes:
     return signing.load_key_file(path)
 
 
+def _frame_per_datagram(conn: Any) -> None:
+    """Parse each UDP datagram on its own: a UDP datagram carries whole frames, so bytes left
+    over from the previous one are a truncated frame.  pymavlink keeps them and lets them swallow
+    the start of the next datagram, so one garbage datagram from anyone on the port would cost
+    the autopilot's next frame (a heartbeat, a position).  The SITL endpoint does the same."""
+    mav = conn.mav
+    queue: deque[Message] = deque()
+
+    def recv_msg() -> Message | None:
+        conn.pre_message()
+        if not queue:
+            data = conn.recv()
+            if not data:
+                return None
+            if mav.buf_len() > 0:  # a truncated frame: drop it, wait for a header again
+                mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, 8
+                mav.have_prefix_error = False
+            queue.extend(mav.parse_buffer(bytearray(data)) or ())
+            if not queue:
+                return None
+        msg = queue.popleft()
+        conn.post_message(msg)
+        return msg
+
+    conn.recv_msg = recv_msg
+
+
 class Link:
     """An open MAVLink connection with a receive thread dispatching messages by type.
 
@@ -115,6 +143,8 @@ class Link:
         if s.sign_key is not None:
             # sign all we send; accept only correctly signed messages (no unsigned callback)
             signing.install(conn, s.sign_key, self.signing_refused)
+        if isinstance(conn, mavutil.mavudp):
+            _frame_per_datagram(conn)
         return conn
 
     # -- subscriptions ------------------------------------------------------------------------
