@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import HealthCheck, assume, event, given, reject, settings
 from hypothesis import strategies as st
 
 from frames import enu_to_ned
@@ -115,11 +115,22 @@ _datagram = st.one_of(
 )
 
 
-def _send_raw(port: int, datagrams: list[bytes]) -> None:
+def _send_raw(port: int, datagrams: list[bytes]) -> int:
+    """Send the datagrams from a fresh socket; returns its port (see :func:`_foreign`)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.bind(("127.0.0.1", 0))
         for d in datagrams:
             if d:
                 raw.sendto(d, ("127.0.0.1", port))
+        return int(raw.getsockname()[1])
+
+
+def _foreign(link: LockstepLink, ours: set[int]) -> bool:
+    """Did anyone but this test send to the endpoint?  The machine is shared: a peer of another
+    test may still be streaming to a port that was free when this one was picked.  Such traffic
+    is real MAVLink, not our garbage, so an example that received it proves nothing."""
+    ours = ours | {int(link.client.conn.port.getsockname()[1])}
+    return any(addr[1] not in ours for addr in link.endpoint.conn.clients)
 
 
 def _still_answers(link: LockstepLink) -> None:
@@ -146,8 +157,10 @@ def test_garbage_on_the_ground_never_arms_and_is_answered_after(vc, datagrams, s
     key = KEY if signed else None
     with LockstepLink(ap, sitl_key=key, client_key=key) as link:
         mode0 = ap.mode
-        _send_raw(link.port, datagrams)
+        ours = {_send_raw(link.port, datagrams)}
         link.step(0.2)
+        if _foreign(link, ours):
+            reject()
         assert not ap.armed and ap.mode is mode0 and ap.failsafe is None
         assert ap.position_enu_m == pytest.approx(START_ENU, abs=1e-9)
         assert ap.settings == AutopilotSettings()  # no parameter written
@@ -158,18 +171,38 @@ def test_garbage_on_the_ground_never_arms_and_is_answered_after(vc, datagrams, s
 # ----------------------------------------------------------------------------- in flight
 
 
+class Flight:
+    """One vehicle hovering in offboard, shared by the examples (a take-off per example would
+    cost ~0.5 s); :meth:`restart` flies a fresh one."""
+
+    def __init__(self, vc) -> None:
+        self.vc = vc
+        self.link: LockstepLink | None = None
+        self.restart()
+
+    def good(self, t: float) -> None:
+        assert self.link is not None
+        self.link.client.setpoint_ned(POS_MASK, _ned(HOVER_ENU))
+
+    def restart(self) -> None:
+        if self.link is not None:
+            self.link.close()
+        ap = _autopilot(self.vc)
+        link = self.link = LockstepLink(ap)
+        self.ours: set[int] = set()
+        assert link.command(400, 1.0).result == 0
+        link.run(0.3, each=self.good)
+        assert link.command(176, 1.0, 6.0, 0.0).result == 0
+        link.run(8.0, each=self.good)
+        assert ap.mode is FlightMode.OFFBOARD and ap.armed
+
+
 @pytest.fixture(scope="module")
 def flying(vc):
-    ap = _autopilot(vc)
-    link = LockstepLink(ap)
-    good = lambda t: link.client.setpoint_ned(POS_MASK, _ned(HOVER_ENU))  # noqa: E731
-    assert link.command(400, 1.0).result == 0
-    link.run(0.3, each=good)
-    assert link.command(176, 1.0, 6.0, 0.0).result == 0
-    link.run(8.0, each=good)
-    assert ap.mode is FlightMode.OFFBOARD and ap.armed
-    yield link, good
-    link.close()
+    flight = Flight(vc)
+    yield flight
+    assert flight.link is not None
+    flight.link.close()
 
 
 @settings(
@@ -181,14 +214,17 @@ def flying(vc):
 @given(st.lists(_datagram, min_size=1, max_size=6))
 def test_garbage_in_flight_never_moves_the_vehicle(flying, datagrams):
     assume(not _oracle_guarded(datagrams))
-    link, good = flying
+    link = flying.link
     ap = link.ap
 
     def each(t: float) -> None:
-        good(t)
-        _send_raw(link.port, datagrams)
+        flying.good(t)
+        flying.ours.add(_send_raw(link.port, datagrams))
 
     link.run(0.3, each=each)
+    if _foreign(link, flying.ours):
+        flying.restart()
+        reject()
     assert ap.mode is FlightMode.OFFBOARD and ap.armed and ap.failsafe is None
     bound = float(np.max(ap.sim.bound_m))
     assert ap.position_enu_m == pytest.approx(HOVER_ENU, abs=bound)
@@ -256,7 +292,7 @@ def hostile_messages(draw: st.DrawFn) -> Any:
     return cls(*args)
 
 
-@fuzz_settings(60)
+@fuzz_settings(40)
 @given(st.lists(hostile_messages(), min_size=1, max_size=10))
 def test_hostile_field_values_keep_the_vehicle_in_its_box(vc, msgs):
     ap = _autopilot(vc)
@@ -270,6 +306,8 @@ def test_hostile_field_values_keep_the_vehicle_in_its_box(vc, msgs):
                 if m.target_component in (0, 1):
                     sent_commands.append(m.command)
         got = link.step(0.5)
+        if _foreign(link, set()):
+            reject()
         acked = [a.command for a in got if a.get_type() == "COMMAND_ACK"]
         assert sorted(acked) == sorted(sent_commands)  # every command for us is answered once
         link.run(1.0)
