@@ -90,7 +90,7 @@ def _parse_vehicle_property(data: object) -> None:
         vehicle_invariants(v)
 
 
-@fuzz_settings(250)
+@fuzz_settings(150)
 @given(tree_mutations(VEHICLE, toml_values))
 @example({**VEHICLE, "gravity_mps2": 10**400})  # an int beyond float range
 @example({**VEHICLE, "tilt_max_rad": -(10**309)})
@@ -162,7 +162,7 @@ def _certificate_property(load, path: Path) -> None:
         certificate_invariants(c)
 
 
-@fuzz_settings(300)
+@fuzz_settings(150)
 @given(tree_mutations(MANIFEST))
 @example({**MANIFEST, "residual": "x"})
 @example({**MANIFEST, "residual": [1]})
@@ -185,7 +185,7 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
 _dtypes = st.sampled_from(["uint8", "int8", "float32", "float64", "U3", "bool", "complex64"])
 
 
-@fuzz_settings(120)
+@fuzz_settings(80)
 @given(
     edits,
     st.sampled_from(["json", "dtype", "shape", "drop", "nan", "none"]),

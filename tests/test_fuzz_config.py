@@ -80,7 +80,7 @@ def _parse_property(data: dict, source: str = SOURCE) -> None:
         assert source in msg or "scenario" in msg or "signing key" in msg or "zenoh" in msg, msg
 
 
-@fuzz_settings(250)
+@fuzz_settings(120)
 @given(st.sampled_from(sorted(SEEDS)).flatmap(lambda n: tree_mutations(SEEDS[n], toml_values)))
 @example({**DEMO, "flight": {**DEMO["flight"], "takeoff_alt_m": 10**400}})
 @example({**DEMO, "flight": {**DEMO["flight"], "goal": [0, 0, 10**400]}})

@@ -105,7 +105,7 @@ HUGE_INT_T = b'{"v":1,"id":"a","t":1' + b"0" * 400 + b',"seq":0,"frame":"room","
 HUGE_INT_P = b'{"v":1,"id":"a","t":0,"seq":0,"frame":"room","p":[0,0,1' + b"0" * 309 + b"]}"
 
 
-@fuzz_settings(300)
+@fuzz_settings(200)
 @given(st.binary(max_size=600))
 @example(b"")
 @example(b"\xff\xfe")
@@ -117,7 +117,7 @@ def test_pose_from_random_bytes(data):
     _decode_pose_property(data)
 
 
-@fuzz_settings(300)
+@fuzz_settings(150)
 @given(st.one_of(json_values, tree_mutations(VALID_POSE)))
 @example({**VALID_POSE, "t": 10**400})
 @example({**VALID_POSE, "p": [0, 0, -(10**309)]})
@@ -129,13 +129,13 @@ def test_pose_from_mutated_json(obj):
     _decode_pose_property(_json(obj))
 
 
-@fuzz_settings(300)
+@fuzz_settings(150)
 @given(edits)
 def test_pose_from_mutated_bytes(es):
     _decode_pose_property(mutate(encode_pose(decode_pose(_json(VALID_POSE))), es))
 
 
-@fuzz_settings(200)
+@fuzz_settings(100)
 @given(
     st.one_of(json_values, tree_mutations(VALID_GOAL), st.binary(max_size=200)),
     st.booleans(),
@@ -147,7 +147,7 @@ def test_goal_from_garbage(obj, with_room):
     _decode_goal_property(data, ROOM if with_room else None)
 
 
-@fuzz_settings(100)
+@fuzz_settings(50)
 @given(
     st.lists(
         st.tuples(

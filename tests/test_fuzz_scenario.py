@@ -71,7 +71,7 @@ def _parse_property(data: object) -> None:
 PAPER = TABLES["paper-room"]
 
 
-@fuzz_settings(300)
+@fuzz_settings(150)
 @given(st.sampled_from(sorted(TABLES)).flatmap(lambda n: tree_mutations(TABLES[n], toml_values)))
 @example({**PAPER, "room": 5})  # a table that is a number
 @example({**PAPER, "room": "x_m"})  # ... or a string

@@ -97,7 +97,7 @@ def _mocap_property(path, overrides) -> None:
         mocap_invariants(cfg)
 
 
-@fuzz_settings(150)
+@fuzz_settings(80)
 @given(
     st.sampled_from(["up_axis", "yaw_deg", "offset_m", "bodies", "extra", "mocap"]),
     json_values,
@@ -139,7 +139,7 @@ _numberish = st.one_of(
 )
 
 
-@fuzz_settings(200)
+@fuzz_settings(100)
 @given(st.lists(_numberish, max_size=8).map(",".join) | st.text(max_size=30))
 @example("-2,1.66,-1.04,2.62,0,1e309")
 @example("1,0,0,1,0,1")

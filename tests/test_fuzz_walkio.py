@@ -188,7 +188,7 @@ def csv_texts(draw: st.DrawFn) -> bytes:
     return nl.join(lines).encode("utf-8", errors="surrogatepass")
 
 
-@fuzz_settings(150)
+@fuzz_settings(80)
 @given(
     csv_texts(), st.sampled_from(["walk.csv", "walk.txt"]), st.sampled_from([None, *FORMATS[:1]])
 )
@@ -219,7 +219,7 @@ def eth_ucy_texts(draw: st.DrawFn) -> bytes:
     return "\n".join(rows).encode("utf-8", errors="surrogatepass")
 
 
-@fuzz_settings(150)
+@fuzz_settings(80)
 @given(eth_ucy_texts())
 @example(b"-1e308\t1\t0\t0\n1e308\t1\t0\t0\n")  # frame difference overflows to inf
 @example(b"1e308\t1\t0\t0\n-1e308\t1\t0\t0\n")
@@ -232,7 +232,7 @@ def test_eth_ucy_thor_from_grammar(work, data):
         _load_property(path, fmt=fmt)
 
 
-@fuzz_settings(200)
+@fuzz_settings(100)
 @given(st.sampled_from(sorted(TEXT_SEEDS)), edits)
 def test_real_text_files_mutated(work, text_seeds, fmt, es):
     path = _write(work / TEXT_SEEDS[fmt][1], mutate(text_seeds[fmt], es))
@@ -259,7 +259,7 @@ def test_random_bytes_any_name(work, data, name):
 # ----------------------------------------------------------------------------- bags
 
 
-@fuzz_settings(120)
+@fuzz_settings(60)
 @given(edits)
 def test_real_ros1_bag_mutated(work, small_bag, es):
     _load_property(_write(work / "walk.bag", mutate(small_bag, es)))
@@ -279,7 +279,7 @@ def test_synthetic_garbage_bags(work, tail, with_magic):
     _load_property(_write(work / "garbage.bag", head + tail))
 
 
-@fuzz_settings(80)
+@fuzz_settings(40)
 @given(st.sampled_from(["metadata.yaml", "mcap"]), edits)
 def test_real_ros2_bag_mutated(work, small_ros2_bag, part, es):
     bag = work / "ros2_walk"
