@@ -175,7 +175,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         path = Path(name)
         if path.suffix and not path.is_absolute() and source not in ("<config>", ""):
             path = Path(source).parent / path
-        scenario = load_scenario(path if path.suffix else name)
+        try:
+            scenario = load_scenario(path if path.suffix else name)
+        except InputError as exc:
+            raise InputError(f"{source} scenario: {exc}") from None
     elif inline:
         scenario = parse_scenario({k: data[k] for k in _SCENARIO_TABLES if k in data}, source)
     else:
