@@ -188,11 +188,15 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     check_id(drone_id, f"{source} drone_id")
 
     zt = _table(data, "zenoh", source)
-    zenoh = (
-        ZenohSettings.from_mapping(zt, f"{source} [zenoh]")
-        if zt
-        else ZenohSettings.listening(DEFAULT_ENDPOINT)
-    )
+    try:
+        zenoh = (
+            ZenohSettings.from_mapping(zt, f"{source} [zenoh]")
+            if zt
+            else ZenohSettings.listening(DEFAULT_ENDPOINT)
+        )
+    except InputError as exc:  # ZenohSettings' own checks (mode, ...) do not know the file
+        msg = str(exc)
+        raise InputError(msg if msg.startswith(source) else f"{source} [zenoh]: {msg}") from None
 
     mt = _table(data, "mavlink", source)
     w = f"{source} [mavlink]"
