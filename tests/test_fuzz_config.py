@@ -4,8 +4,8 @@ Property (docs/fuzzing.md): any config either parses into a ``DaemonConfig`` who
 hold (a valid scenario, an id that fits a Zenoh key, rates and timeouts in their ranges, a goal
 and take-off altitude inside the room, take-off only with arming, a port in 0-65535) and whose
 Zenoh settings build a zenoh Config, or raises ``InputError`` whose one-line message names the
-config (or the file it refers to: a scenario or a signing key).  Seeds: the shipped demo config,
-and the same with the scenario written inline.
+config (or, for a signing key, the key file); a value zenoh refuses names its zenoh key.  Seeds:
+the shipped demo config, and the same with the scenario written inline.
 """
 
 from __future__ import annotations
@@ -68,16 +68,20 @@ def config_invariants(c: DaemonConfig) -> None:
     assert 0 < c.replan_period_s <= 10.0 and isinstance(c.method, str)
     assert c.log_path is None or (isinstance(c.log_path, str) and c.log_path)
     assert c.foxglove_port is None or 0 <= c.foxglove_port < 65536
-    build_config(c.zenoh)  # the daemon's next step: an InputError if zenoh refuses a value
+    try:  # the daemon's next step: an InputError naming the zenoh key if zenoh refuses a value
+        build_config(c.zenoh)
+    except InputError as exc:
+        assert_clean_rejection(exc, InputError, "zenoh config")
 
 
 def _parse_property(data: dict, source: str = SOURCE) -> None:
     try:
         c = parse_config(data, source)
-        config_invariants(c)
     except InputError as exc:
         msg = assert_clean_rejection(exc, InputError)
-        assert source in msg or "scenario" in msg or "signing key" in msg or "zenoh" in msg, msg
+        assert source in msg or "signing key" in msg, msg
+    else:
+        config_invariants(c)
 
 
 @fuzz_settings(120)
@@ -100,9 +104,10 @@ def test_config_files_mutated(tmp_path_factory, es):
     path.write_bytes(mutate(DEMO_BYTES, es))
     try:
         c = load_config(path)
-        config_invariants(c)
     except InputError as exc:
         assert_clean_rejection(exc, InputError, str(path))
+    else:
+        config_invariants(c)
 
 
 @fuzz_settings(40)
@@ -111,9 +116,11 @@ def test_config_files_mutated(tmp_path_factory, es):
 @example("a\x00b")
 def test_config_names(name):
     try:
-        config_invariants(load_config(name))
+        c = load_config(name)
     except InputError as exc:
         assert_clean_rejection(exc, InputError)
+    else:
+        config_invariants(c)
 
 
 def test_regressions_found_by_fuzzing(tmp_path):
