@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import DaemonConfig
-from companion.daemon_core import GRID_DT_S, CoreProcess, PoseItem, TickResult
+from companion.daemon_core import GRID_DT_S, CoreProcess, PoseItem, TickResult, TrackItem
 from companion.flightlog import FlightLog
 from companion.intake import GoalIntake, PoseIntake
 from companion.mavlink.action import Action, CommandError, FlightMode
@@ -52,6 +52,7 @@ from companion.mavlink.telemetry import LandedState, Telemetry, local_position_e
 from companion.pipeline import PipelineSettings, hold_plan
 from companion.planner import Plan
 from companion.tracker import TrackerSettings
+from companion.tracking import TRACKING_TOL_M, TrackingMatcher
 from companion.zenoh_io import Publisher, open_session
 
 ARRIVE_TOL_M = 0.1  # the vehicle within this of the goal (and the reference on it): arrived
@@ -59,6 +60,7 @@ TAKEOFF_TOL_M = 0.05
 CORE_PERIOD_S = 0.01
 SETTLE_S = 0.05  # the core runs this far behind now, so that late poses are not reordered
 STATE_PERIOD_S = 0.2
+TRACKING_COUNTS = ("tracking_escapes", "widenings", "landings")
 
 
 class Stop(Exception):
@@ -217,6 +219,16 @@ class Daemon:
         self._last_used_plan = -1
         self._sp_log: deque[tuple[int, list[float], list[float], int]] = deque(maxlen=10_000)
         self._tel_log: deque[tuple[int, Any]] = deque(maxlen=10_000)
+        # the tracking check (docs/daemon.md "Tracking"): streamed references and telemetry
+        # samples on the monotonic clock, matched in the core loop, observed in the core
+        self._ref_q: deque[tuple[float, NDArray[np.float64], bool]] = deque(maxlen=10_000)
+        self._track_q: deque[tuple[float, Any]] = deque(maxlen=10_000)
+        self.matcher = TrackingMatcher()
+        self.tracking: dict[str, Any] = {}  # the core's latest tracking state
+        self.guarantee_holds = True  # False once any core reported the error left E
+        self.max_observed_error_m = np.zeros(3)
+        self.effective_bound_m: NDArray[np.float64] | None = None
+        self._tracking_landing = False  # the core lands (wind too strong): main thread lands
         # MAVLink
         self.link = Link(LinkSettings(url=cfg.mavlink.url, source_system=cfg.mavlink.system_id,
                                       sign_key=cfg.mavlink.sign_key))  # fmt: skip
@@ -271,6 +283,7 @@ class Daemon:
 
     def _on_local_position(self, msg: Message) -> None:
         self._tel_log.append((time.time_ns(), msg))
+        self._track_q.append((time.monotonic(), msg))
 
     def _on_statustext(self, msg: Message) -> None:
         text = str(getattr(msg, "text", ""))
@@ -296,6 +309,7 @@ class Daemon:
         plan, meta = self.cell.get()
         now_s = time.monotonic()
         pos, vel = plan.sample(max(now_s, float(plan.times_s[0])))
+        self._ref_q.append((now_s, pos, self.mission_active))
         if meta.plan_id != self._last_used_plan:
             self._last_used_plan = meta.plan_id
             if meta.pose_t_wall_s is not None:
@@ -411,9 +425,60 @@ class Daemon:
             (pid, round(t - anchor, 6), x, y, tw, rx) for pid, t, x, y, tw, rx in self._pending
         ]
         self._pending = []
-        core.tick(k_to, poses, send_goal, goal_at - anchor)
+        core.tick(k_to, poses, send_goal, goal_at - anchor, self._match_tracking(anchor))
+
+    def _match_tracking(self, anchor_mono_s: float) -> list[TrackItem]:
+        """Core loop: the telemetry samples since the last tick paired with the reference
+        streamed at their time (:class:`companion.tracking.TrackingMatcher`), in core time."""
+        for _ in range(len(self._ref_q)):
+            t_s, pos, tracked = self._ref_q.popleft()
+            try:
+                self.matcher.history.append(t_s, pos, tracked)
+            except ValueError:  # a non-finite setpoint (never sent: the streamer refuses it)
+                self.matcher.refused["nonfinite"] += 1
+        out: list[TrackItem] = []
+        for _ in range(len(self._track_q)):
+            rx_s, msg = self._track_q.popleft()
+            try:
+                p_enu, _ = local_position_enu(msg)
+                boot_ms = int(msg.time_boot_ms)
+            except (TypeError, ValueError, OverflowError):
+                self.matcher.refused["bad_stamp"] += 1
+                continue
+            smp = self.matcher.match(boot_ms, rx_s, p_enu)
+            if smp is None or smp.t_s < anchor_mono_s:
+                continue
+            p, r = smp.pos_enu_m, smp.ref_enu_m
+            out.append((round(smp.t_s - anchor_mono_s, 6), (float(p[0]), float(p[1]), float(p[2])),
+                        (float(r[0]), float(r[1]), float(r[2]))))  # fmt: skip
+        return out
+
+    def _on_tracking(self, tr: dict[str, Any]) -> None:
+        """Core loop: the core's tracking state; say when the guarantee is lost, the box widens
+        or the core lands."""
+        if not tr:
+            return
+        prev = self.tracking
+        self.tracking = tr
+        np.maximum(self.max_observed_error_m, tr["max_observed_error_m"],
+                   out=self.max_observed_error_m)  # fmt: skip
+        self.effective_bound_m = np.asarray(tr["effective_bound_m"], dtype=np.float64)
+        err = np.round(self.max_observed_error_m, 3).tolist()
+        if not tr["guarantee_holds"] and self.guarantee_holds:
+            self.guarantee_holds = False
+            self.say(f"guarantee lost: tracking error {err} m beyond the calibrated bound "
+                     f"{np.round(self.bound_m, 3).tolist()} m (+{TRACKING_TOL_M:g} m): the "
+                     "disturbance exceeds the calibration")  # fmt: skip
+        if tr["widenings"] > prev.get("widenings", 0):
+            self.say(f"widened the planner's box to {np.round(self.effective_bound_m, 3).tolist()}"
+                     f" m (largest error {err} m)")  # fmt: skip
+        if tr["landing"] and not self._tracking_landing:
+            self._tracking_landing = True
+            self.say(f"landing: the tracking error {err} m is too large to plan round (or the "
+                     "wider box does not fit the room)")  # fmt: skip
 
     def _on_result(self, res: TickResult) -> None:
+        self._on_tracking(res.tracking)
         for k, v in res.verdicts.items():
             self.verdicts[k] = self.verdicts.get(k, 0) + v
         if res.replanned and res.plan is not None:
@@ -517,11 +582,25 @@ class Daemon:
                 pid: {"t": m.t_s, "seq": m.seq, "p": list(m.p_room_m)}
                 for pid, m in list(self.intake.last_accepted.items())
             },
+            **self._tracking_obj(),
+        }
+
+    def _tracking_obj(self) -> dict[str, Any]:
+        """The guarantee as observed from telemetry (state message, log, summary)."""
+        eb = self.effective_bound_m
+        if eb is None:
+            eb = getattr(self, "bound_m", None)
+        return {
+            "guarantee_holds": self.guarantee_holds,
+            "effective_bound_m": None if eb is None else np.round(eb, 4).tolist(),
+            "max_observed_error_m": np.round(self.max_observed_error_m, 4).tolist(),
         }
 
     def _publish_state(self) -> None:
         obj = self._state_obj()
         self._publish("state", obj)
+        if self.log is not None:
+            self.log.log("/state", _plain(obj), time.time_ns())
         if self.fox is not None:
             try:
                 self.fox.log("/telemetry", obj, time.time_ns())
@@ -805,7 +884,13 @@ class Daemon:
             self._start_request = True
         self._wait(lambda: self.mission_active, 10.0, "the mission did not start")
         self._set_phase("mission")
-        self._wait(lambda: self.reached_goal, 600.0, "goal not reached")
+        self._wait(lambda: self.reached_goal or self._tracking_landing, 600.0, "goal not reached")
+        if self._tracking_landing and not self.reached_goal:
+            self._descend_then_land()
+            if not f.exit_after_land:
+                self._set_phase("landed")
+                self._wait_for_stop()
+            return
         self.say(f"goal reached after {self.travel_time_s:.2f} s")
         if f.hold_at_goal_s > 0:
             end = self.mono() + f.hold_at_goal_s
@@ -818,6 +903,27 @@ class Daemon:
         else:
             self._set_phase("at_goal")
             self._wait_for_stop()  # (goals from Zenoh still fly: the core loop takes them)
+
+    def _descend_then_land(self) -> None:
+        """The core lands (wind beyond the bound, ``Pipeline.land``): its plans descend round
+        people to just above the floor; stream them until the reference is low (or has stopped
+        for 1 s), then the autopilot's landing."""
+        self._set_phase("wind_descent")
+        box = self.effective_bound_m if self.effective_bound_m is not None else self.bound_m
+        z_low = self.cfg.scenario.room.z_min_m + float(box[2])
+        deadline = self.mono() + 60.0
+        still_since, last = self.mono(), None
+        while self.mono() < deadline:
+            self._check()
+            ref = self.cell.get()[0].sample(self.mono())[0]
+            if ref[2] <= z_low + 0.05:
+                break
+            if last is None or np.linalg.norm(ref - last) > 1e-3:
+                still_since, last = self.mono(), ref
+            elif self.mono() - still_since > 1.0 and ref[2] <= self.start_enu_m[2] - 0.2:
+                break
+            time.sleep(0.05)
+        self._land()
 
     def _land(self) -> None:
         assert self.action is not None
@@ -904,6 +1010,13 @@ class Daemon:
             "core_last_error": self.core_last_error,
             "wall_minus_mono_s": self.wall_minus_mono_s,
             "core_process_errors": [] if self.core is None else self.core.errors[-3:],
+            "tracking": {
+                **self._tracking_obj(),
+                "tolerance_m": TRACKING_TOL_M,
+                "matched": self.matcher.matched,
+                "refused": dict(self.matcher.refused),
+                **{k: self.tracking.get(k, 0) for k in TRACKING_COUNTS},
+            },
         }
         if self.cfg.mavlink.sign_key is not None:
             out["signing"] = {"bad_signature": self.link.bad_signature,
@@ -921,6 +1034,7 @@ def _pipeline_settings(cfg: DaemonConfig) -> PipelineSettings:
         method=cfg.method,
         replan_period_s=cfg.replan_period_s,
         lost_speed_mps=cfg.failsafe.lost_speed_mps,
+        escape_tol_m=TRACKING_TOL_M,  # measured, not simulated: docs/daemon.md "Tracking"
         tracker=replace(TrackerSettings(), lost_after_s=cfg.failsafe.person_lost_after_s),
         planner=replace(
             base.planner,

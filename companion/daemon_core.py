@@ -17,7 +17,11 @@ child process (``spawn``) and talks to it over a pipe:
   catches up at most ``MAX_CATCH_UP`` grid points (the skipped ones only delay replans);
 - it answers :class:`TickResult`, with the new plan (times shifted back to the daemon's
   monotonic clock), the belief summary, the compact forecast and its peak grid when it
-  replanned.
+  replanned, and every tick the tracking state (``tracking``: ``guarantee_holds``,
+  ``effective_bound_m``, ``max_observed_error_m``, the escape counters, ``landing``);
+- tracking samples ``(tau_s, pos_enu_m, ref_enu_m)`` (telemetry matched to the streamed
+  reference by :mod:`companion.tracking`) come with the tick too and are fed to
+  ``observe_tracking`` at the first grid point at or after their time, before its ``step``.
 
 The core is pure: time comes in the message.  The daemon's threads then hold the GIL only for
 short Python work.
@@ -40,6 +44,7 @@ from companion.pipeline import Pipeline, PipelineSettings
 from companion.planner import Plan
 
 PoseItem = tuple[str, float, float, float, float, float]
+TrackItem = tuple[float, tuple[float, float, float], tuple[float, float, float]]
 GRID_DT_S = 0.02  # tools.evaluate.EvalSettings.control_dt_s
 MAX_CATCH_UP = 25  # grid points (0.5 s)
 STAMP_TOL_S = 1e-6  # wall-clock stamps carry ~2e-7 s of rounding
@@ -57,6 +62,23 @@ class TickResult:
     status: dict[str, Any] = field(default_factory=dict)
     forecast: dict[str, Any] = field(default_factory=dict)
     peak_grid: NDArray[np.float64] | None = None
+    tracking: dict[str, Any] = field(default_factory=dict)
+
+
+def tracking_state(p: Pipeline, observed: int, actions: dict[str, int]) -> dict[str, Any]:
+    """What the daemon publishes of the pipeline's tracking check (docs/daemon.md)."""
+    r = p.reactions
+    return {
+        "guarantee_holds": p.guarantee_holds,
+        "effective_bound_m": p.effective_bound_m.tolist(),
+        "max_observed_error_m": p.max_observed_error_m.tolist(),
+        "observed": observed,
+        "tracking_escapes": r["tracking_escapes"],
+        "widenings": r["widenings"],
+        "landings": r["landings"],
+        "landing": p.landing_since_s is not None,
+        "actions": dict(actions),
+    }
 
 
 def compact_forecast(pipeline: Pipeline, min_mass: float = 1e-3) -> tuple[dict[str, Any], Any]:
@@ -109,6 +131,9 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
     goal: Any = None
     goal_at_s = math.inf
     newest: tuple[float, float] | None = None
+    tq: list[TrackItem] = []  # tracking samples not yet due
+    observed = 0
+    actions: dict[str, int] = {}
     while True:
         try:
             msg = conn.recv()
@@ -127,10 +152,12 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
                 _, start_enu_m, anchor_s = msg
                 p = _make(init, start_enu_m)
                 k_next, queue, goal, goal_at_s, newest = 0, [], None, math.inf, None
+                tq, observed, actions = [], 0, {}
                 continue
             assert p is not None, "tick before reset"
-            _, k_to, poses, new_goal, new_goal_at_s = msg
+            _, k_to, poses, new_goal, new_goal_at_s, track = msg
             queue.extend(poses)
+            tq.extend(track)
             if new_goal is not None:
                 goal, goal_at_s = new_goal, new_goal_at_s
             verdicts: dict[str, int] = {}
@@ -150,9 +177,19 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
                 if goal is not None and tau >= goal_at_s - STAMP_TOL_S:
                     p.set_goal(goal)
                     goal = None
+                n_due = 0
+                while n_due < len(tq) and tq[n_due][0] <= tau + STAMP_TOL_S:
+                    n_due += 1
+                for t_s, pos, ref in tq[:n_due]:
+                    done = p.observe_tracking(max(t_s, 0.0), pos, ref)  # finite: matched
+                    observed += 1
+                    if done is not None:
+                        actions[done] = actions.get(done, 0) + 1
+                del tq[:n_due]
                 replanned = p.step(tau) or replanned
             k_next = max(k_next, k_to + 1)
             res = TickResult(tau + anchor_s, replanned, p.reached_goal(tau), verdicts)
+            res.tracking = tracking_state(p, observed, actions)
             if replanned:
                 res.plan = replace(p.plan, times_s=p.plan.times_s + anchor_s)
                 if newest is not None:  # latency is reported for plans that used a new pose
@@ -228,12 +265,18 @@ class CoreProcess:
         self._conn.send(("reset", start, float(anchor_mono_s)))
 
     def tick(
-        self, k_to: int, poses: list[PoseItem], goal_enu_m: Any | None, goal_at_s: float
+        self,
+        k_to: int,
+        poses: list[PoseItem],
+        goal_enu_m: Any | None,
+        goal_at_s: float,
+        tracking: list[TrackItem] | None = None,
     ) -> None:
-        """Run the grid up to ``k_to`` (call only when not :attr:`in_flight`)."""
+        """Run the grid up to ``k_to`` (call only when not :attr:`in_flight`); ``tracking``:
+        matched telemetry samples in core time, oldest first."""
         assert not self.in_flight
         g = None if goal_enu_m is None else np.asarray(goal_enu_m, dtype=np.float64)
-        self._conn.send(("tick", int(k_to), poses, g, float(goal_at_s)))
+        self._conn.send(("tick", int(k_to), poses, g, float(goal_at_s), list(tracking or [])))
         self.in_flight = True
 
     def poll(self, timeout_s: float) -> TickResult | None:
