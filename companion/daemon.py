@@ -57,6 +57,7 @@ from companion.zenoh_io import Publisher, open_session
 
 ARRIVE_TOL_M = 0.1  # the vehicle within this of the goal (and the reference on it): arrived
 TAKEOFF_TOL_M = 0.05
+TAKEOFF_SETTLE_S = 2.0  # after the climb's reference ends, before an offset in wind is accepted
 CORE_PERIOD_S = 0.01
 SETTLE_S = 0.05  # the core runs this far behind now, so that late poses are not reordered
 STATE_PERIOD_S = 0.2
@@ -229,6 +230,7 @@ class Daemon:
         self.max_observed_error_m = np.zeros(3)
         self.effective_bound_m: NDArray[np.float64] | None = None
         self._tracking_landing = False  # the core lands (wind too strong): main thread lands
+        self._ref_at_goal_since_s: float | None = None
         # MAVLink
         self.link = Link(LinkSettings(url=cfg.mavlink.url, source_system=cfg.mavlink.system_id,
                                       sign_key=cfg.mavlink.sign_key))  # fmt: skip
@@ -489,14 +491,29 @@ class Daemon:
                     self.cell.put(res.plan, meta)
             self.last_status = res.status
             self._publish_plan(res)
+        if not res.reached_goal_ref:
+            self._ref_at_goal_since_s = None
+        elif self._ref_at_goal_since_s is None:
+            self._ref_at_goal_since_s = res.now_s
         if self.mission_active and not self.reached_goal and res.reached_goal_ref:
             st = self.telemetry.state()
-            if st.pos_enu_m is not None and np.linalg.norm(st.pos_enu_m - self.goal_enu_m) <= (
-                ARRIVE_TOL_M
+            if st.pos_enu_m is not None and (
+                np.linalg.norm(st.pos_enu_m - self.goal_enu_m) <= ARRIVE_TOL_M
+                or self._arrived_in_wind(st.pos_enu_m, res.now_s)
             ):
                 self.reached_goal = True
                 if self.mission_start_mono_s is not None:
                     self.travel_time_s = res.now_s - self.mission_start_mono_s
+
+    def _arrived_in_wind(self, pos_enu_m: NDArray[np.float64], now_s: float) -> bool:
+        """In wind the vehicle sits off its reference, up to E by the certificate (the worst
+        case within the calibration does): the reference on the goal for TAKEOFF_SETTLE_S and the
+        vehicle within the planner's box (+ the tracking tolerance) of it is arrived."""
+        since = self._ref_at_goal_since_s
+        if since is None or now_s - since < TAKEOFF_SETTLE_S:
+            return False
+        box = self.effective_bound_m if self.effective_bound_m is not None else self.bound_m
+        return bool(np.all(np.abs(pos_enu_m - self.goal_enu_m) <= box + TRACKING_TOL_M))
 
     def _poll_poses(self) -> None:
         # PoseIntake.poll drains its queue, validates and calls _on_pose.  To know each accepted
@@ -862,11 +879,27 @@ class Daemon:
             self._put_plan(ramp)
             climb_s = ramp.duration_s + 10.0
 
+            settled_at = float(ramp.times_s[-1]) + TAKEOFF_SETTLE_S
+
             def at_start() -> bool:
                 p = self.telemetry.state().pos_enu_m
-                return p is not None and bool(np.linalg.norm(p - self.start_enu_m) <= TAKEOFF_TOL_M)
+                if p is None:
+                    return False
+                if np.linalg.norm(p - self.start_enu_m) <= TAKEOFF_TOL_M:
+                    return True
+                # in wind the vehicle may sit off its reference, up to E by the certificate
+                # (the worst case within the calibration does): once settled, within the
+                # landing factor times E of the start is good enough; the mission's tracking
+                # check (docs/daemon.md "Tracking") then widens or lands
+                far = self.pipeline_settings.escape_land_factor * self.bound_m
+                near = bool(np.all(np.abs(p - self.start_enu_m) <= far))
+                return near and self.mono() >= settled_at
 
             self._wait(at_start, climb_s, "takeoff did not reach its altitude")
+            off = self.telemetry.state().pos_enu_m
+            if off is not None and np.linalg.norm(off - self.start_enu_m) > TAKEOFF_TOL_M:
+                self.say(f"took off {np.round(off - self.start_enu_m, 3).tolist()} m off the start "
+                         "(wind?)")  # fmt: skip
         self.ready_mono_s = self.mono()
         self._set_phase("ready")
         # the core loop starts the mission (so that the goal lands on the right grid point): at
