@@ -14,12 +14,14 @@ Hypothesis's example database is off (``database=None``): nothing is written int
 from __future__ import annotations
 
 import os
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
 FUZZ_EXAMPLES_ENV = "WARY_FUZZ_EXAMPLES"
+T = TypeVar("T")
 
 
 def fuzz_examples(default: int) -> int:
@@ -62,6 +64,20 @@ def assert_clean_rejection(exc: BaseException, error_type: type, *mentions: str)
     for m in mentions:
         assert m in msg, f"message {msg!r} does not mention {m!r}"
     return msg
+
+
+def check_reader(
+    load: Callable[[], T], error_type: type, invariants: Callable[[T], None], *mentions: str
+) -> T | None:
+    """The property: ``load()`` gives an object satisfying ``invariants``, or raises
+    ``error_type`` with a one-line message naming ``mentions``.  Returns the object or None."""
+    try:
+        obj = load()
+    except error_type as exc:
+        assert_clean_rejection(exc, error_type, *mentions)
+        return None
+    invariants(obj)
+    return obj
 
 
 # ----------------------------------------------------------------------------- byte mutations
@@ -107,13 +123,14 @@ nasty_numbers = st.one_of(
     st.booleans(),
 )
 
+
 #: JSON/TOML-like values: scalars, lists and tables, nested.
+def _containers(inner: st.SearchStrategy[Any]) -> st.SearchStrategy[Any]:
+    return st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5)
+
+
 json_values = st.recursive(
-    st.none() | nasty_numbers | st.text(max_size=20),
-    lambda inner: (
-        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5)
-    ),
-    max_leaves=20,
+    st.none() | nasty_numbers | st.text(max_size=20), _containers, max_leaves=20
 )
 
 

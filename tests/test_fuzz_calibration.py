@@ -44,6 +44,7 @@ from calibration.vehicle import (
 )
 from tests.fuzzutil import (
     assert_clean_rejection,
+    check_reader,
     edits,
     fuzz_settings,
     json_values,
@@ -82,12 +83,8 @@ def vehicle_invariants(v: VehicleParams) -> None:
 
 
 def _parse_vehicle_property(data: object) -> None:
-    try:
-        v = parse_vehicle(data, SOURCE)  # type: ignore[arg-type]
-    except CalibrationError as exc:
-        assert_clean_rejection(exc, CalibrationError, SOURCE)
-    else:
-        vehicle_invariants(v)
+    parse = lambda: parse_vehicle(data, SOURCE)  # type: ignore[arg-type]  # noqa: E731
+    check_reader(parse, CalibrationError, vehicle_invariants, SOURCE)
 
 
 @fuzz_settings(150)
@@ -104,12 +101,7 @@ def test_vehicle_tables_mutated(data):
 def test_vehicle_files_mutated(work, es):
     path = work / "fuzz-vehicle.toml"
     path.write_bytes(mutate(VEHICLE_BYTES, es))
-    try:
-        v = load_vehicle(path)
-    except CalibrationError as exc:
-        assert_clean_rejection(exc, CalibrationError, str(path))
-    else:
-        vehicle_invariants(v)
+    check_reader(lambda: load_vehicle(path), CalibrationError, vehicle_invariants, str(path))
 
 
 @fuzz_settings(40)
@@ -117,12 +109,7 @@ def test_vehicle_files_mutated(work, es):
 @example("x" * 300)  # a name longer than the file system allows
 @example("/")
 def test_vehicle_names(name):
-    try:
-        v = load_vehicle(name)
-    except CalibrationError as exc:
-        assert_clean_rejection(exc, CalibrationError)
-    else:
-        vehicle_invariants(v)
+    check_reader(lambda: load_vehicle(name), CalibrationError, vehicle_invariants)
 
 
 def test_vehicle_file_with_a_5000_digit_integer(work):
@@ -154,12 +141,7 @@ def certificate_invariants(c: TrackingCertificate) -> None:
 
 
 def _certificate_property(load, path: Path) -> None:
-    try:
-        c = load()
-    except CalibrationError as exc:
-        assert_clean_rejection(exc, CalibrationError, str(path))
-    else:
-        certificate_invariants(c)
+    check_reader(load, CalibrationError, certificate_invariants, str(path))
 
 
 @fuzz_settings(150)

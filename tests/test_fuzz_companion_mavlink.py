@@ -24,7 +24,7 @@ from companion.mavlink.link import Link, LinkSettings
 from companion.mavlink.telemetry import LandedState, Telemetry
 from sitl.testing import free_udp_port
 from tests.fuzzutil import edits, fuzz_settings, mutate
-from tests.test_fuzz_mavlink import _value, mavlink
+from tests.test_fuzz_mavlink import mavlink, random_message
 
 pytestmark = pytest.mark.network
 
@@ -49,13 +49,7 @@ SEEDS = _seed_frames()
 
 @st.composite
 def hostile_frames(draw: st.DrawFn) -> bytes:
-    name = draw(st.sampled_from(_TYPES))
-    cls = mavlink.mavlink_map[getattr(mavlink, f"MAVLINK_MSG_ID_{name}")]
-    args = []
-    for field, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
-        length = cls.array_lengths[cls.ordered_fieldnames.index(field)]
-        args.append(_value(draw, field, ftype, length))
-    return bytes(cls(*args).pack(AUTOPILOT))
+    return bytes(random_message(draw, draw(st.sampled_from(_TYPES))).pack(AUTOPILOT))
 
 
 _datagram = st.one_of(

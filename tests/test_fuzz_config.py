@@ -23,6 +23,7 @@ from companion.scenario import BUILTIN_DIR
 from companion.zenoh_io import build_config
 from tests.fuzzutil import (
     assert_clean_rejection,
+    check_reader,
     edits,
     fuzz_settings,
     json_values,
@@ -102,12 +103,7 @@ def test_config_tables_mutated(data):
 def test_config_files_mutated(tmp_path_factory, es):
     path = tmp_path_factory.getbasetemp() / "fuzz-companion.toml"
     path.write_bytes(mutate(DEMO_BYTES, es))
-    try:
-        c = load_config(path)
-    except InputError as exc:
-        assert_clean_rejection(exc, InputError, str(path))
-    else:
-        config_invariants(c)
+    check_reader(lambda: load_config(path), InputError, config_invariants, str(path))
 
 
 @fuzz_settings(40)
@@ -115,12 +111,7 @@ def test_config_files_mutated(tmp_path_factory, es):
 @example("x" * 300)
 @example("a\x00b")
 def test_config_names(name):
-    try:
-        c = load_config(name)
-    except InputError as exc:
-        assert_clean_rejection(exc, InputError)
-    else:
-        config_invariants(c)
+    check_reader(lambda: load_config(name), InputError, config_invariants)
 
 
 def test_regressions_found_by_fuzzing(tmp_path):

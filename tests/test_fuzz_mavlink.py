@@ -283,7 +283,11 @@ def hostile_messages(draw: st.DrawFn) -> Any:
             length = cls.array_lengths[cls.ordered_fieldnames.index(field)]
             args[i] = _value(draw, field, cls.fieldtypes[i], length)
         return cls(*args)
-    name = draw(st.sampled_from(_HANDLED))
+    return random_message(draw, draw(st.sampled_from(_HANDLED)))
+
+
+def random_message(draw: st.DrawFn, name: str) -> Any:
+    """A message of type ``name`` with every field drawn from its whole range."""
     cls = mavlink.mavlink_map[getattr(mavlink, f"MAVLINK_MSG_ID_{name}")]
     args = []
     for field, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):

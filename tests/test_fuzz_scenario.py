@@ -20,6 +20,7 @@ from companion.errors import InputError
 from companion.scenario import BUILTIN_DIR, Scenario, builtin_names, load_scenario, parse_scenario
 from tests.fuzzutil import (
     assert_clean_rejection,
+    check_reader,
     edits,
     fuzz_settings,
     json_values,
@@ -60,12 +61,8 @@ def scenario_invariants(s: Scenario) -> None:
 
 
 def _parse_property(data: object) -> None:
-    try:
-        s = parse_scenario(data, SOURCE)  # type: ignore[arg-type]
-    except InputError as exc:
-        assert_clean_rejection(exc, InputError, SOURCE)
-    else:
-        scenario_invariants(s)
+    parse = lambda: parse_scenario(data, SOURCE)  # type: ignore[arg-type]  # noqa: E731
+    check_reader(parse, InputError, scenario_invariants, SOURCE)
 
 
 PAPER = TABLES["paper-room"]
@@ -96,12 +93,7 @@ def test_scenario_tables_from_nothing(data):
 def test_scenario_files_mutated(tmp_path_factory, name, es):
     path = tmp_path_factory.getbasetemp() / "fuzz-scenario.toml"
     path.write_bytes(mutate(SHIPPED[name], es))
-    try:
-        s = load_scenario(path)
-    except InputError as exc:
-        assert_clean_rejection(exc, InputError, str(path))
-    else:
-        scenario_invariants(s)
+    check_reader(lambda: load_scenario(path), InputError, scenario_invariants, str(path))
 
 
 @fuzz_settings(60)
@@ -110,12 +102,7 @@ def test_scenario_files_mutated(tmp_path_factory, name, es):
 @example("x" * 300)  # a name longer than the file system allows
 @example("../" * 3)
 def test_scenario_names(name):
-    try:
-        s = load_scenario(name)
-    except InputError as exc:
-        assert_clean_rejection(exc, InputError)
-    else:
-        scenario_invariants(s)
+    check_reader(lambda: load_scenario(name), InputError, scenario_invariants)
 
 
 def test_every_shipped_scenario_satisfies_the_invariants():
