@@ -225,6 +225,7 @@ class Daemon:
         self._ref_q: deque[tuple[float, NDArray[np.float64], bool]] = deque(maxlen=10_000)
         self._track_q: deque[tuple[float, Any]] = deque(maxlen=10_000)
         self.matcher = TrackingMatcher()
+        self._track_pending: list[TrackItem] = []  # matched, not yet sent (monotonic time)
         self.tracking: dict[str, Any] = {}  # the core's latest tracking state
         self.guarantee_holds = True  # False once any core reported the error left E
         self.max_observed_error_m = np.zeros(3)
@@ -376,6 +377,7 @@ class Daemon:
             self.reached_goal = False
             self.say(f"goal from zenoh {list(goal.p_room_m)}")
         self._drain_logs()
+        self._match_tracking()
         if not core.alive:
             if not self._core_dead:
                 self._core_dead = True
@@ -427,18 +429,23 @@ class Daemon:
             (pid, round(t - anchor, 6), x, y, tw, rx) for pid, t, x, y, tw, rx in self._pending
         ]
         self._pending = []
-        core.tick(k_to, poses, send_goal, goal_at - anchor, self._match_tracking(anchor))
+        track: list[TrackItem] = [
+            (round(t - anchor, 6), p, r) for t, p, r in self._track_pending if t >= anchor
+        ]
+        self._track_pending = []
+        core.tick(k_to, poses, send_goal, goal_at - anchor, track)
 
-    def _match_tracking(self, anchor_mono_s: float) -> list[TrackItem]:
-        """Core loop: the telemetry samples since the last tick paired with the reference
-        streamed at their time (:class:`companion.tracking.TrackingMatcher`), in core time."""
+    def _match_tracking(self) -> None:
+        """Core loop, every pass: the telemetry samples since the last pass paired with the
+        reference streamed at their time (:class:`companion.tracking.TrackingMatcher`), kept
+        (monotonic time) for the next tick; none kept while there is no core time yet."""
         for _ in range(len(self._ref_q)):
             t_s, pos, tracked = self._ref_q.popleft()
             try:
                 self.matcher.history.append(t_s, pos, tracked)
             except ValueError:  # a non-finite setpoint (never sent: the streamer refuses it)
                 self.matcher.refused["nonfinite"] += 1
-        out: list[TrackItem] = []
+        out = self._track_pending if self.anchor_mono_s is not None else []
         for _ in range(len(self._track_q)):
             rx_s, msg = self._track_q.popleft()
             try:
@@ -448,12 +455,12 @@ class Daemon:
                 self.matcher.refused["bad_stamp"] += 1
                 continue
             smp = self.matcher.match(boot_ms, rx_s, p_enu)
-            if smp is None or smp.t_s < anchor_mono_s:
+            if smp is None:
                 continue
             p, r = smp.pos_enu_m, smp.ref_enu_m
-            out.append((round(smp.t_s - anchor_mono_s, 6), (float(p[0]), float(p[1]), float(p[2])),
+            out.append((smp.t_s, (float(p[0]), float(p[1]), float(p[2])),
                         (float(r[0]), float(r[1]), float(r[2]))))  # fmt: skip
-        return out
+        self._track_pending = out[-500:]  # (10 s: a core that stopped answering)
 
     def _on_tracking(self, tr: dict[str, Any]) -> None:
         """Core loop: the core's tracking state; say when the guarantee is lost, the box widens

@@ -12,6 +12,7 @@ the vehicle's LOCAL_POSITION_NED against the reference streamed at its sample ti
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -42,8 +43,18 @@ def _fly(tmp_path, *sitl_args: str) -> dict:
             "sitl": rig.sitl_counters()}  # fmt: skip
 
 
-def test_calm_flight_keeps_the_guarantee_and_its_error_under_the_tolerance(tmp_path):
-    f = _fly(tmp_path)
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory) -> dict:
+    """The calm and the windy flight at the same time (two rigs on their own ports), so the
+    module costs one flight's time."""
+    with ThreadPoolExecutor(2) as pool:
+        calm = pool.submit(_fly, tmp_path_factory.mktemp("calm"))
+        windy = pool.submit(_fly, tmp_path_factory.mktemp("wind"), "--disturbance", WIND)
+        return {"calm": calm.result(), "wind": windy.result()}
+
+
+def test_calm_flight_keeps_the_guarantee_and_its_error_under_the_tolerance(flights):
+    f = flights["calm"]
     tr = f["summary"]["tracking"]
     print("\ncalm tracking:", json.dumps(tr), "sitl:", f["sitl"].get("max_tracking_error_m"))
     assert f["rc"] == 0 and f["summary"]["reached_goal"], f["lines"]
@@ -63,8 +74,8 @@ def test_calm_flight_keeps_the_guarantee_and_its_error_under_the_tolerance(tmp_p
     assert np.allclose(f["states"][-1]["max_observed_error_m"], err, atol=1e-4)
 
 
-def test_wind_beyond_the_bound_is_reported_lost_and_widens_or_lands(tmp_path):
-    f = _fly(tmp_path, "--disturbance", WIND)
+def test_wind_beyond_the_bound_is_reported_lost_and_widens_or_lands(flights):
+    f = flights["wind"]
     tr = f["summary"]["tracking"]
     print("\nwind tracking:", json.dumps(tr), "sitl:", f["sitl"])
     lines = [ln for ln in f["lines"] if "guarantee" in ln or "widened" in ln or "landing" in ln]
