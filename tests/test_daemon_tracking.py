@@ -20,6 +20,7 @@ import pytest
 from companion.flightlog import read_log
 from companion.scenario import load_scenario
 from companion.tracking import TRACKING_TOL_M
+from companion.zenoh_io import ZenohSettings, open_session
 from tools.demo import Rig
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
@@ -29,18 +30,28 @@ WIND = "overload:4"  # four times the calibrated disturbance
 
 def _fly(tmp_path, *sitl_args: str) -> dict:
     rig = Rig(load_scenario("demo-crossing"), tmp_path)
+    zenoh_states: list[dict] = []  # wary/drones/d0/state as a Zenoh subscriber sees it
+    session = None
     try:
         rig.start_sitl(*sitl_args)
         rig.start_companion("--wait-for-person", "0")  # nobody comes: fly at once
         assert rig.companion is not None
+        assert rig.wait_phase("waiting_autopilot", 60.0), rig.companion.lines  # zenoh is up
+        session = open_session(ZenohSettings(connect=(rig.zenoh_endpoint,)))
+        session.declare_subscriber(
+            "wary/drones/d0/state",
+            lambda smp: zenoh_states.append(json.loads(smp.payload.to_bytes())),
+        )
         rc = rig.companion.wait(120.0)
     finally:
+        if session is not None:
+            session.close()
         rig.close()
     assert rig.companion is not None
     summary = rig.companion_summary()
     states = [r.data for r in read_log(rig.log_path) if r.topic == "/state"]
     return {"rc": rc, "summary": summary, "states": states, "lines": rig.companion.lines,
-            "sitl": rig.sitl_counters()}  # fmt: skip
+            "sitl": rig.sitl_counters(), "zenoh_states": zenoh_states}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +83,9 @@ def test_calm_flight_keeps_the_guarantee_and_its_error_under_the_tolerance(fligh
     # /state (5 Hz, logged as published on Zenoh) carries the same guarantee state
     assert f["states"] and all(s["guarantee_holds"] is True for s in f["states"])
     assert np.allclose(f["states"][-1]["max_observed_error_m"], err, atol=1e-4)
+    z = f["zenoh_states"]
+    assert len(z) > 20 and all(s["guarantee_holds"] is True for s in z)
+    assert max(max(s["max_observed_error_m"]) for s in z) == pytest.approx(err.max(), abs=0.01)
 
 
 def test_wind_beyond_the_bound_is_reported_lost_and_widens_or_lands(flights):
@@ -95,3 +109,7 @@ def test_wind_beyond_the_bound_is_reported_lost_and_widens_or_lands(flights):
     assert holds[0] is True and holds[-1] is False
     first_lost = holds.index(False)
     assert not any(holds[first_lost:])
+    # and on Zenoh: lost, with the widened box
+    z = f["zenoh_states"]
+    assert z and z[-1]["guarantee_holds"] is False
+    assert np.allclose(z[-1]["effective_bound_m"], tr["effective_bound_m"], atol=1e-3)
