@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.grid import Grid, Room
+from companion.nearfield import nearfield_sat
 from companion.occupancy import Occupancy, summed_area
 from companion.planner import Plan, Planner, PlannerSettings
 from companion.predictor import Predictor
@@ -76,6 +77,11 @@ class PipelineSettings:
     escape_land_factor: float = 3.0  # land once the observed error exceeds this times bound_m
     splice_tol_m: float = 1e-3  # a late plan is adopted only this close to the reference
     reinit_ghost_s: float = 2.0  # after a track restart the old track stays a lost person this long
+    # kinematic near-field (companion/nearfield.py): over the first nearfield_horizon_s she is
+    # within a_max t^2/2 (+ n_sigma tracker std + a cell) of p + v t, mass 1; 0 disables it
+    nearfield_horizon_s: float = 1.0
+    nearfield_accel_mps2: float = 1.0
+    nearfield_n_sigma: float = 3.0
 
     def __post_init__(self) -> None:
         parse_method(self.method)
@@ -86,7 +92,8 @@ class PipelineSettings:
                 f"escape_reaction must be one of {', '.join(ESCAPE_REACTIONS)}, "
                 f"got {self.escape_reaction!r}"
             )
-        for name in ("escape_tol_m", "splice_tol_m", "reinit_ghost_s"):
+        for name in ("escape_tol_m", "splice_tol_m", "reinit_ghost_s", "nearfield_horizon_s",
+                     "nearfield_accel_mps2", "nearfield_n_sigma"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -503,7 +510,16 @@ class Pipeline:
                 self.settings.lost_speed_mps,
             )  # fmt: skip
         xy, cov = tracker.estimate(now_s)
-        return p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
+        occ = p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
+        st = self.settings
+        if st.nearfield_horizon_s <= 0 or tracker.kf is None:
+            return occ
+        vel_cov = np.asarray(tracker.kf.P)[np.ix_([1, 3], [1, 3])]
+        nf = nearfield_sat(
+            self.grid, xy, tracker.velocity(), cov, vel_cov, dt, occ.n_steps,
+            st.nearfield_horizon_s, st.nearfield_accel_mps2, st.nearfield_n_sigma,
+        )  # fmt: skip
+        return replace(occ, sat=occ.sat + nf)  # union bound: the masses add
 
     def setpoint(self, now_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Reference (position_enu_m, velocity_enu_mps) along the current plan at now_s."""
