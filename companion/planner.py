@@ -30,8 +30,12 @@ at the forecast's last step without reaching the goal (a "progress" plan, cost g
 cost-to-go); the pipeline replans long before that step.  When no plan passes (the forecast
 covers the planner's whole horizon and no safe path reaches the goal, or no safe path of any kind
 exists, or the search budget runs out), the planner falls back: hold if holding at the start
-passes to the horizon, otherwise the motion (in the plane, over ``fallback_horizon_s``) that
-minimises the largest marginal, ties broken by the smaller sum.
+passes to the horizon, otherwise a motion in the plane over ``fallback_horizon_s``: with
+``fallback="minimax"`` (default) the one that minimises the largest marginal, ties broken by the
+smaller sum (its first steps may go into risk when the bottleneck comes later); with
+``fallback="escape"`` the one that keeps every marginal <= p_th for the longest time (time to
+violation T = min{k : m_k > p_th}, maximised), ties broken by the smaller largest marginal and
+then the smaller sum.
 
 Known approximations (documented in docs/planner.md): safety is checked at the lattice states
 (every dt_s), not in between; the paper's rectangle ignores z (people are tall); the marginal
@@ -59,6 +63,8 @@ from companion.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
+FALLBACKS = ("escape", "minimax")  # PlannerSettings.fallback: the min-risk motion's objective
+
 
 @dataclass(frozen=True)
 class PlannerSettings:
@@ -72,6 +78,7 @@ class PlannerSettings:
     horizon_s: float = 30.0  # planner horizon (the search stops at min(this, forecast end))
     max_expansions: int = 6_000  # search budget; exhausting it is a fallback, never a guess
     fallback_horizon_s: float = 3.0  # window of the min-risk fallback motion
+    fallback: str = "minimax"  # min-risk motion: "minimax" | "escape" (docs/planner.md)
     free_z: bool = False  # False: z moves only stay or head to the goal altitude (see astar)
     count_off_grid_mass: bool = True  # add Occupancy.out_of_room when the rectangle leaves the grid
 
@@ -82,6 +89,10 @@ class PlannerSettings:
                 raise InputError(f"planner setting {name}: expected a finite number, got {v!r}")
             if v <= 0:
                 raise InputError(f"planner setting {name} must be positive, got {v}")
+        if self.fallback not in FALLBACKS:
+            raise InputError(
+                f"planner setting fallback must be one of {FALLBACKS}, got {self.fallback!r}"
+            )
         if not 0.0 <= self.p_th < 1.0:
             raise InputError(f"planner setting p_th must be in [0, 1), got {self.p_th}")
         if not (math.isfinite(self.keep_out_side_m) and self.keep_out_side_m >= 0):
@@ -580,8 +591,15 @@ class Planner:
             )
         k_fb = max(1, min(k_all, math.ceil(s.fallback_horizon_s / s.dt_s - 1e-9)))
         sx, sy, _ = prob.sidx
+        escape = s.fallback == "escape"
         if reference:
-            xs, ys = _reference_minimax(prob, k_fb)
+            xs, ys = _reference_minimax(prob, k_fb, escape)
+        elif escape:
+            xs, ys, _, _, _ = kern.escape_xy(
+                prob.occ.sat, prob.occ.slack, prob.off, prob.ka, prob.kb,
+                prob.xc0, prob.xc1, prob.xout, prob.yc0, prob.yc1, prob.yout,
+                prob.xvalid, prob.yvalid, sx, sy, k_fb, s.p_th,
+            )  # fmt: skip
         else:
             xs, ys, _, _ = kern.minimax_xy(
                 prob.occ.sat, prob.occ.slack, prob.off, prob.ka, prob.kb,
@@ -591,9 +609,19 @@ class Planner:
         path = np.column_stack([prob.x_of[xs], prob.y_of[ys], np.full(xs.shape[0], prob.start[2])])
         path[0] = prob.start
         plan = self._finish(prob, path, False, expansions, "", "min-risk")
+        # invariants of the fallback motion: it starts at the start, one cell per axis per step
+        step = np.abs(np.diff(path, axis=0))
+        if np.any(step > s.cell_m * (1 + 1e-6)) or np.any(plan.positions_enu_m[0] != prob.start):
+            raise AssertionError("planner invariant: the fallback motion leaves the lattice moves")
+        if escape:
+            t_viol = np.nonzero(plan.marginals[:k_fb] > s.p_th)[0]
+            t_txt = f"{(t_viol[0] + 1) * s.dt_s:.2f} s" if t_viol.size else "none in the window"
+            what = f"moving to keep every marginal <= p_th longest (first above at {t_txt}; "
+        else:
+            what = "moving to minimise the largest marginal ("
         msg = (
             f"{reason}; holding fails (largest marginal {hold.max():.3g} > p_th {s.p_th:g}): "
-            f"moving to minimise the largest marginal (it is {plan.max_marginal:.3g})"
+            f"{what}it is {plan.max_marginal:.3g})"
         )
         object.__setattr__(plan, "fallback", msg)
         return plan
@@ -721,8 +749,13 @@ def _reference_search(
     return kern.EXHAUSTED, None, expansions
 
 
-def _reference_minimax(prob: _Problem, n_steps: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Pure-Python twin of kern.minimax_xy (same recursion, same tie-breaking)."""
+def _reference_minimax(
+    prob: _Problem, n_steps: int, escape: bool = False
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Pure-Python twin of kern.minimax_xy, or of kern.escape_xy if ``escape`` (same recursion,
+    same tie-breaking).  Values are compared as tuples: (largest, sum) for minimax,
+    (-T, largest, sum) for escape (T: the first step whose marginal exceeds p_th, K + 1 if none).
+    """
     occ = prob.occ
     hx, hy = prob.half_x_m, prob.half_y_m
     sx, sy, _ = prob.sidx
@@ -738,11 +771,15 @@ def _reference_minimax(prob: _Problem, n_steps: int) -> tuple[NDArray[np.int64],
             out = max(out, m)
         return out
 
-    layer: dict[tuple[int, int], tuple[float, float]] = {(sx, sy): (0.0, 0.0)}
+    p_th = prob.settings.p_th
+    alive = float(-(n_steps + 1))
+    layer: dict[tuple[int, int], tuple[float, ...]] = {
+        (sx, sy): (alive, 0.0, 0.0) if escape else (0.0, 0.0)
+    }
     parents: list[dict[tuple[int, int], tuple[int, int]]] = [{}]
     order = (4, 0, 1, 2, 3, 5, 6, 7, 8)
     for k in range(1, n_steps + 1):
-        new: dict[tuple[int, int], tuple[float, float]] = {}
+        new: dict[tuple[int, int], tuple[float, ...]] = {}
         par: dict[tuple[int, int], tuple[int, int]] = {}
         for jy in range(sy - k, sy + k + 1):
             if not (0 <= jy < ny and prob.yvalid[jy]):
@@ -750,7 +787,7 @@ def _reference_minimax(prob: _Problem, n_steps: int) -> tuple[NDArray[np.int64],
             for jx in range(sx - k, sx + k + 1):
                 if not (0 <= jx < nx and prob.xvalid[jx]):
                     continue
-                best: tuple[float, float] | None = None
+                best: tuple[float, ...] | None = None
                 bp = (0, 0)
                 for d in order:
                     p = (jx - (d % 3 - 1), jy - (d // 3 - 1))
@@ -761,7 +798,11 @@ def _reference_minimax(prob: _Problem, n_steps: int) -> tuple[NDArray[np.int64],
                 if best is None:
                     continue
                 m = marginal(jx, jy, k)
-                new[(jx, jy)] = (max(best[0], m), best[1] + m)
+                if escape:
+                    t_neg = float(-k) if (best[0] == alive and m > p_th) else best[0]
+                    new[(jx, jy)] = (t_neg, max(best[1], m), best[2] + m)
+                else:
+                    new[(jx, jy)] = (max(best[0], m), best[1] + m)
                 par[(jx, jy)] = bp
         layer = new
         parents.append(par)

@@ -440,83 +440,9 @@ def astar(  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True)
-def minimax_xy(  # type: ignore[no-untyped-def]
-    sat, slack, off, ka, kb, xc0, xc1, xout, yc0, yc1, yout, xvalid, yvalid, sx, sy, n_steps
-):
-    """The motion over steps 1..n_steps (in the plane, at the start's altitude) that minimises the
-    largest marginal, ties broken by the smaller sum of marginals, then by holding still.
-
-    Forward dynamic programme on the reachable square around (sx, sy):
-    B_k(c) = max(m_k(c), min_{c' in N(c)} B_{k-1}(c')), with S the matching sum.  Returns the
-    lattice path (xs, ys) of n_steps + 1 nodes (start first), its largest and summed marginal.
-    """
-    nx = xvalid.shape[0]
-    ny = yvalid.shape[0]
+def _backtrack(par, ea, eb, sx, sy, n_steps):  # type: ignore[no-untyped-def]
+    """The lattice path (xs, ys) ending at offset (ea, eb) of the square, from the parent moves."""
     r = n_steps
-    w = 2 * r + 1
-    big = 1e300
-    bmat = np.full((n_steps + 1, w, w), big)
-    smat = np.full((n_steps + 1, w, w), big)
-    par = np.zeros((n_steps + 1, w, w), dtype=np.int8)
-    bmat[0, r, r] = 0.0
-    smat[0, r, r] = 0.0
-    for k in range(1, n_steps + 1):
-        for a in range(r - k, r + k + 1):  # y offset index
-            jy = sy + a - r
-            if jy < 0 or jy >= ny or not yvalid[jy]:
-                continue
-            for b in range(r - k, r + k + 1):
-                jx = sx + b - r
-                if jx < 0 or jx >= nx or not xvalid[jx]:
-                    continue
-                bestb = big
-                bests = big
-                bestp = -1
-                for d in (4, 0, 1, 2, 3, 5, 6, 7, 8):  # "stay" (4) first: ties keep still
-                    pa = a - (d // 3 - 1)
-                    pb = b - (d % 3 - 1)
-                    if pa < 0 or pa >= w or pb < 0 or pb >= w:
-                        continue
-                    pbv = bmat[k - 1, pa, pb]
-                    if pbv > bestb:
-                        continue
-                    psv = smat[k - 1, pa, pb]
-                    if pbv < bestb or psv < bests:
-                        bestb = pbv
-                        bests = psv
-                        bestp = d
-                if bestp < 0:
-                    continue
-                m = marginal_idx(
-                    sat,
-                    slack,
-                    off,
-                    ka,
-                    kb,
-                    k,
-                    xc0[jx],
-                    xc1[jx],
-                    yc0[jy],
-                    yc1[jy],
-                    xout[jx] or yout[jy],
-                )
-                bmat[k, a, b] = bestb if bestb > m else m
-                smat[k, a, b] = bests + m
-                par[k, a, b] = bestp
-    # best end cell; ties prefer the start cell, then the nearest
-    ea = r
-    eb = r
-    bb = bmat[n_steps, r, r]
-    bs = smat[n_steps, r, r]
-    for a in range(w):
-        for b in range(w):
-            v = bmat[n_steps, a, b]
-            s = smat[n_steps, a, b]
-            if v < bb or (v == bb and s < bs):
-                bb = v
-                bs = s
-                ea = a
-                eb = b
     xs = np.empty(n_steps + 1, dtype=np.int64)
     ys = np.empty(n_steps + 1, dtype=np.int64)
     a = ea
@@ -528,4 +454,112 @@ def minimax_xy(  # type: ignore[no-untyped-def]
             d = par[k, a, b]
             a -= d // 3 - 1
             b -= d % 3 - 1
-    return xs, ys, bb, bs
+    return xs, ys
+
+
+@njit(cache=True)
+def minimax_xy(  # type: ignore[no-untyped-def]
+    sat, slack, off, ka, kb, xc0, xc1, xout, yc0, yc1, yout, xvalid, yvalid, sx, sy, n_steps
+):
+    """The motion over steps 1..n_steps (in the plane, at the start's altitude) that minimises the
+    largest marginal, ties broken by the smaller sum of marginals, then by holding still.
+
+    Forward dynamic programme on the reachable square around (sx, sy):
+    B_k(c) = max(m_k(c), min_{c' in N(c)} B_{k-1}(c')), with S the matching sum.  Returns the
+    lattice path (xs, ys) of n_steps + 1 nodes (start first), its largest and summed marginal.
+    """
+    out = escape_xy(
+        sat, slack, off, ka, kb, xc0, xc1, xout, yc0, yc1, yout, xvalid, yvalid, sx, sy, n_steps,
+        np.inf,
+    )  # fmt: skip
+    # with p_th = inf no path ever violates: every T is K + 1 and the order is (max, sum)
+    return out[0], out[1], out[3], out[4]
+
+
+@njit(cache=True)
+def escape_xy(  # type: ignore[no-untyped-def]
+    sat, slack, off, ka, kb, xc0, xc1, xout, yc0, yc1, yout, xvalid, yvalid, sx, sy, n_steps, p_th
+):
+    """The escape motion over steps 1..n_steps (in the plane, at the start's altitude): the path
+    that keeps every marginal <= p_th for as long as possible, ties broken by the smaller largest
+    marginal, then by the smaller sum, then by holding still.
+
+    For a path c_0..c_K with marginals m_k(c_k) its time to violation is
+    T = min{k >= 1 : m_k(c_k) > p_th} (K + 1 if none); the path minimises, lexicographically,
+    (-T, max_k m_k, sum_k m_k).  The order is monotone under extension (two prefixes ending in the
+    same cell get the same continuation), so the forward programme over the reachable square is
+    exact: V_k(c) = min_{c' in N(c)} V_{k-1}(c') (+) m_k(c), where (+) sets T = k if the prefix
+    has not yet violated and m_k(c) > p_th, takes the max and adds to the sum.  Returns the lattice
+    path (xs, ys) of n_steps + 1 nodes (start first), T, its largest and its summed marginal.
+    """
+    nx = xvalid.shape[0]
+    ny = yvalid.shape[0]
+    r = n_steps
+    w = 2 * r + 1
+    big = 1e300
+    tmat = np.full((n_steps + 1, w, w), -1, dtype=np.int64)  # -1: unreachable
+    bmat = np.full((n_steps + 1, w, w), big)
+    smat = np.full((n_steps + 1, w, w), big)
+    par = np.zeros((n_steps + 1, w, w), dtype=np.int8)
+    tmat[0, r, r] = n_steps + 1
+    bmat[0, r, r] = 0.0
+    smat[0, r, r] = 0.0
+    for k in range(1, n_steps + 1):
+        for a in range(r - k, r + k + 1):  # y offset index
+            jy = sy + a - r
+            if jy < 0 or jy >= ny or not yvalid[jy]:
+                continue
+            for b in range(r - k, r + k + 1):
+                jx = sx + b - r
+                if jx < 0 or jx >= nx or not xvalid[jx]:
+                    continue
+                bestt = -1
+                bestb = big
+                bests = big
+                bestp = -1
+                for d in (4, 0, 1, 2, 3, 5, 6, 7, 8):  # "stay" (4) first: ties keep still
+                    pa = a - (d // 3 - 1)
+                    pb = b - (d % 3 - 1)
+                    if pa < 0 or pa >= w or pb < 0 or pb >= w:
+                        continue
+                    ptv = tmat[k - 1, pa, pb]
+                    if ptv < 0 or ptv < bestt:
+                        continue
+                    pbv = bmat[k - 1, pa, pb]
+                    psv = smat[k - 1, pa, pb]
+                    if ptv > bestt or pbv < bestb or (pbv == bestb and psv < bests):
+                        bestt = ptv
+                        bestb = pbv
+                        bests = psv
+                        bestp = d
+                if bestp < 0:
+                    continue
+                m = marginal_idx(
+                    sat, slack, off, ka, kb, k,
+                    xc0[jx], xc1[jx], yc0[jy], yc1[jy], xout[jx] or yout[jy],
+                )  # fmt: skip
+                tmat[k, a, b] = k if (bestt > n_steps and m > p_th) else bestt
+                bmat[k, a, b] = bestb if bestb > m else m
+                smat[k, a, b] = bests + m
+                par[k, a, b] = bestp
+    # best end cell; ties prefer the start cell, then the first in scan order
+    ea = r
+    eb = r
+    bt = tmat[n_steps, r, r]
+    bb = bmat[n_steps, r, r]
+    bs = smat[n_steps, r, r]
+    for a in range(w):
+        for b in range(w):
+            t = tmat[n_steps, a, b]
+            if t < 0:
+                continue
+            v = bmat[n_steps, a, b]
+            s = smat[n_steps, a, b]
+            if t > bt or (t == bt and (v < bb or (v == bb and s < bs))):
+                bt = t
+                bb = v
+                bs = s
+                ea = a
+                eb = b
+    xs, ys = _backtrack(par, ea, eb, sx, sy, n_steps)
+    return xs, ys, bt, bb, bs
