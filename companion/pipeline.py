@@ -78,8 +78,10 @@ class PipelineSettings:
     splice_tol_m: float = 1e-3  # a late plan is adopted only this close to the reference
     reinit_ghost_s: float = 2.0  # after a track restart the old track stays a lost person this long
     # kinematic near-field (companion/nearfield.py): over the first nearfield_horizon_s she is
-    # within a_max t^2/2 (+ n_sigma tracker std + a cell) of p + v t, mass 1; 0 disables it
-    nearfield_horizon_s: float = 1.0
+    # within a_max t^2/2 (+ n_sigma tracker std + a cell) of p + v t, mass 1; 0 disables it.
+    # Off by default: at 1 s / 1 m/s^2 it removes 11 of the 13 Monte-Carlo violators but costs
+    # reached goals (124 vs 144 of 150) and breaks two of the paper study's comparisons
+    nearfield_horizon_s: float = 0.0
     nearfield_accel_mps2: float = 1.0
     nearfield_n_sigma: float = 3.0
 
