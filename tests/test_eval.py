@@ -136,6 +136,9 @@ def test_cli_bad_inputs_are_one_clear_line_and_exit_2(
          "neither a file nor a built-in"),
         ([], "give --walk FILE"),
         (["--walk", "generate:straight", "--disturbance", "hurricane"], "hurricane"),
+        (["--walk", "generate:straight", "--nearfield", "soon"], "'soon' is not a number"),
+        (["--walk", "generate:straight", "--nearfield", "1,1,1,1"], "expected T_S[,A_MPS2"),
+        (["--walk", "generate:straight", "--nearfield", "-1"], "nearfield_horizon_s"),
     ]  # fmt: skip
     for args, needle in cases:
         code, out, err = _cli(args, capsys)
@@ -226,3 +229,24 @@ def test_a_tiny_study_writes_metrics_report_and_box_plots(
     for png in ("short-leg_min_distance.png", "short-leg_time_difference.png"):
         data = (out / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_nearfield_flag_sets_the_pipeline_and_reaches_a_monte_carlo_replay() -> None:
+    from companion.pipeline import PipelineSettings
+    from companion.scenario import load_scenario
+    from tools.eval_cli import nearfield_settings
+    from tools.evaluate import EvalSettings
+    from tools.montecarlo_eval import replay
+
+    kw = nearfield_settings("1, 0.5")
+    assert kw == {"nearfield_horizon_s": 1.0, "nearfield_accel_mps2": 0.5}
+    assert nearfield_settings(None) == {}
+    # the same trial with and without the near-field differs only if the option reaches the
+    # flight: with it the robot keeps further from her (trial 1 of seed 0 passes close to her)
+    base = load_scenario("paper-room")
+    on = EvalSettings(pipeline=PipelineSettings(**nearfield_settings("1,1,1")))
+    r_off = replay(0, 1, base, record=False)
+    r_on = replay(0, 1, base, record=False, settings=on)
+    assert (
+        r_on["fallbacks"] != r_off["fallbacks"] or r_on["min_distance_m"] != r_off["min_distance_m"]
+    )

@@ -50,7 +50,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --monte-carlo: fly trial I of --seed again, alone")  # fmt: skip
     p.add_argument("--on-escape", default="widen", metavar="|".join(ESCAPE_REACTIONS),
                    help="tracking error outside E: widen, land, none [widen]")  # fmt: skip
+    p.add_argument("--nearfield", metavar="T_S[,A_MPS2[,N_SIGMA]]",
+                   help="companion option: the kinematic near-field over the first T_S seconds "
+                   "(acceleration bound A, N_SIGMA tracker sigmas; companion/nearfield.py) "
+                   "[off; e.g. 1,1,1]")  # fmt: skip
     add_fault_arguments(p)
+
+
+def nearfield_settings(text: str | None) -> dict[str, float]:
+    """``--nearfield T_S[,A_MPS2[,N_SIGMA]]`` as ``PipelineSettings`` keywords (validated there)."""
+    if text is None:
+        return {}
+    names = ("nearfield_horizon_s", "nearfield_accel_mps2", "nearfield_n_sigma")
+    parts = [x.strip() for x in text.split(",")]
+    if not 1 <= len(parts) <= 3:
+        raise InputError(f"--nearfield {text!r}: expected T_S[,A_MPS2[,N_SIGMA]]")
+    out: dict[str, float] = {}
+    for name, part in zip(names, parts, strict=False):
+        try:
+            out[name] = float(part)
+        except ValueError:
+            raise InputError(f"--nearfield {text!r}: {part!r} is not a number") from None
+    return out
 
 
 def _methods(text: str) -> list[str]:
@@ -80,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
     settings = EvalSettings(
         disturbance=args.disturbance,
         seed=args.seed,
-        pipeline=PipelineSettings(**reaction_settings(args)),
+        pipeline=PipelineSettings(
+            **reaction_settings(args), **nearfield_settings(getattr(args, "nearfield", None))
+        ),
         faults=faults_from_args(args),
     )
     from sitl.disturbance import make_disturbance

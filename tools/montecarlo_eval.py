@@ -569,12 +569,15 @@ def replay(
     method: str = "infer",
     mc: MonteCarloSettings | None = None,
     record: bool = True,
+    settings: EvalSettings | None = None,
 ) -> dict[str, Any]:
-    """Trial ``index`` of ``seed`` again, alone (with its traces if ``record``)."""
+    """Trial ``index`` of ``seed`` again, alone (with its traces if ``record``), with the same
+    evaluation settings (faults, companion options) as the run it came from."""
     from sitl.factory import load_vehicle_and_certificate
 
     _, cert = load_vehicle_and_certificate()
-    return run_trial(draw_trial(seed, index, base, cert.bound_m, mc, method), base, record=record)
+    trial = draw_trial(seed, index, base, cert.bound_m, mc, method)
+    return run_trial(trial, base, settings, record=record)
 
 
 # ------------------------------------------------------------------------------------ the command
@@ -615,7 +618,14 @@ def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
     base = load_scenario(args.scenario)
     quiet = bool(getattr(args, "quiet", False))
     if replay_index is not None:
-        res = replay(args.seed, replay_index, base, args.method, record=args.json is not None)
+        res = replay(
+            args.seed,
+            replay_index,
+            base,
+            args.method,
+            record=args.json is not None,
+            settings=settings,
+        )
         if args.json:
             args.json.write_text(json.dumps(res, indent=1))
         if not quiet:
