@@ -241,12 +241,12 @@ def test_nearfield_flag_sets_the_pipeline_and_reaches_a_monte_carlo_replay() -> 
     kw = nearfield_settings("1, 0.5")
     assert kw == {"nearfield_horizon_s": 1.0, "nearfield_accel_mps2": 0.5}
     assert nearfield_settings(None) == {}
-    # the same trial with and without the near-field differs only if the option reaches the
-    # flight: with it the robot keeps further from her (trial 1 of seed 0 passes close to her)
+    # trial 0 of seed 0 flies 0.425 m from her at its closest without the near-field; with it
+    # (1 s, 1 m/s^2, 1 sigma) the robot keeps its distance (0.616 m measured): the option must
+    # reach the replayed flight, not only the settings object
     base = load_scenario("paper-room")
     on = EvalSettings(pipeline=PipelineSettings(**nearfield_settings("1,1,1")))
-    r_off = replay(0, 1, base, record=False)
-    r_on = replay(0, 1, base, record=False, settings=on)
-    assert (
-        r_on["fallbacks"] != r_off["fallbacks"] or r_on["min_distance_m"] != r_off["min_distance_m"]
-    )
+    r_off = replay(0, 0, base, record=False)
+    r_on = replay(0, 0, base, record=False, settings=on)
+    assert r_off["violations"] == 0 and r_on["violations"] == 0
+    assert r_on["min_distance_m"] > r_off["min_distance_m"] + 0.1
