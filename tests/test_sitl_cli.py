@@ -86,3 +86,40 @@ def test_sitl_cli_refuses_calibration_for_other_limits(capsys, tmp_path):
         capsys, "--mavlink", f"udpin:127.0.0.1:{free_udp_port()}", "--calibration", str(bad)
     )
     assert rc == 2 and err.startswith("wary sitl: error:") and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.network
+def test_sigint_stops_cleanly_even_when_started_with_sigint_ignored():
+    """A process started in the background of a non-interactive shell (``cmd &``, some CI
+    runners) inherits SIGINT ignored; the documented clean stop must still work."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    url = f"udpin:127.0.0.1:{free_udp_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "sitl", "--mavlink", url],
+        env=dict(os.environ, PYTHONPATH=str(repo)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()  # the banner: it is up (and past the CLI's setup)
+        assert first.strip(), proc.stderr.read() if proc.stderr else ""
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    counters = json.loads(out.strip().splitlines()[-1].split("counters ", 1)[1])
+    assert counters["bound_violations"] == 0

@@ -12,6 +12,7 @@ import argparse
 import importlib
 import importlib.util
 import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -72,6 +73,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     module.add_arguments(parser)
     args = parser.parse_args(rest)
     args.command_line = "wary " + " ".join([name, *rest])  # for reports that quote the command
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # started in the background of a non-interactive shell (`cmd &`, nohup, some CI runners)
+        # a process inherits SIGINT ignored; SIGINT is our documented clean stop (the SITL prints
+        # its counters, the companion lands), so take it back
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
