@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.grid import Grid, Room
-from companion.nearfield import nearfield_sat
+from companion.nearfield import nearfield_grids, nearfield_sat
 from companion.occupancy import Occupancy, summed_area
 from companion.planner import Plan, Planner, PlannerSettings
 from companion.predictor import Predictor
@@ -623,8 +623,8 @@ def lost_person_occupancy(
 ) -> Occupancy:
     """Everywhere a lost person could have walked: every cell within speed * (unseen + k dt) of
     her last position (plus a cell) holds mass 1, so any rectangle touching it is rejected."""
-    xc, yc = grid.centers_m()
-    d = np.hypot(xc - last_xy_m[0], yc - last_xy_m[1])
-    radii = speed_mps * (unseen_s + dt_s * np.arange(n_steps + 1)) + grid.cell_m
-    occ = (d[None, :, :] <= radii[:, None, None]).astype(np.float64)
+    radii = np.asarray(
+        speed_mps * (unseen_s + dt_s * np.arange(n_steps + 1)) + grid.cell_m, dtype=np.float64
+    )
+    occ = nearfield_grids(grid, last_xy_m, np.zeros(2), radii, dt_s)  # discs round her last fix
     return Occupancy(grid, now_s, dt_s, summed_area(occ), np.zeros(n_steps + 1))
