@@ -743,13 +743,14 @@ class Daemon:
             self.say(f"note: vehicle at {np.round(here, 2).tolist()}, scenario start "
                      f"{sc_start.tolist()}: flying from where the vehicle is")  # fmt: skip
         self.start_enu_m = start
-        taken_over = airborne and self._take_over_in_hold()
+        if airborne:
+            self._take_over_in_hold()  # raises if the vehicle is already landing
         self._start_core(start)
-        if not taken_over:
+        if not airborne:
             self._hold_here()
             self._streaming_enabled = True
 
-    def _take_over_in_hold(self) -> bool:
+    def _take_over_in_hold(self) -> None:
         """A restarted daemon and a flying vehicle (its offboard-loss failsafe holding): stream
         a hold at where it is and switch to offboard *before* the core's slow start (seconds),
         because the autopilot's clock towards its failsafe landing is running.  A vehicle already
@@ -764,7 +765,6 @@ class Daemon:
                    "setpoints did not stream for 1 s")  # fmt: skip
         self.action.start_offboard()
         self.say("took over in offboard, holding")
-        return True
 
     def _airborne(self) -> bool:
         """Armed and in the air (EXTENDED_SYS_STATE, or above 0.2 m when it is not sent)."""
