@@ -126,6 +126,9 @@ def test_zenoh_goal_then_sitl_killed_and_restarted_companion_resumes_in_hold(tmp
     assert counters["setpoints_accepted"] > 20  # the restarted SITL got our setpoints
     assert counters.get("bound_violations", 0) == 0
     tel = np.asarray([r.data["p"] for r in read_log(rig.log_path) if r.topic == "/telemetry"])
-    # it turned to the Zenoh goal (north) instead of the config's (east) before the SITL died
+    # it turned to the Zenoh goal (north) instead of the config's (east) before the SITL died.
+    # It flies east at once from `ready` until the first put arrives (0.25 m/s: 0.1 m was seen on
+    # a loaded machine); had it kept the config's goal it would be ~0.65 m east after the 2.6 s.
+    assert any("goal from zenoh" in line for line in rig.companion.lines)
     assert tel[:, 1].max() > sc.robot_start_m[1] + 0.2
-    assert np.abs(tel[:, 0] - sc.robot_start_m[0]).max() < 0.1
+    assert np.abs(tel[:, 0] - sc.robot_start_m[0]).max() < 0.3
