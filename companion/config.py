@@ -13,7 +13,8 @@
     [mavlink]
     url = "udpin:127.0.0.1:14540"   # pymavlink URL
     setpoint_rate_hz = 50.0
-    heartbeat_timeout_s = 1.5
+    heartbeat_timeout_s = 3.0       # no autopilot heartbeat this long = link lost (3 missed at
+                                    # 1 Hz; MAVSDK 3 s, QGroundControl 3.5 s)
     autopilot_timeout_s = 60.0      # wait this long for the first autopilot heartbeat
     telemetry_rate_hz = 50.0        # LOCAL_POSITION_NED rate asked of the autopilot
     signing_key_file = "wary.key"   # MAVLink 2 signing (docs/signing.md); relative to this file
@@ -57,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.errors import InputError
+from companion.mavlink.heartbeat import HEARTBEAT_TIMEOUT_S
 from companion.mavlink.link import LinkSettings
 from companion.messages import check_id
 from companion.scenario import Scenario, is_finite_number, load_scenario, parse_scenario
@@ -73,7 +75,7 @@ _TOP = {"drone_id", "scenario", "zenoh", "mavlink", "flight", "failsafe", "pipel
 class MavlinkConfig:
     url: str = "udpin:127.0.0.1:14540"
     setpoint_rate_hz: float = 50.0
-    heartbeat_timeout_s: float = 1.5
+    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S  # companion.mavlink.heartbeat
     autopilot_timeout_s: float = 60.0
     telemetry_rate_hz: float = 50.0
     system_id: int = 1
@@ -215,7 +217,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     mav = MavlinkConfig(
         url=url,
         setpoint_rate_hz=_pos(mt, "setpoint_rate_hz", 50.0, w, 1.0 - 1e-9, 1000.0),
-        heartbeat_timeout_s=_pos(mt, "heartbeat_timeout_s", 1.5, w, 0.0, 60.0),
+        heartbeat_timeout_s=_pos(mt, "heartbeat_timeout_s", HEARTBEAT_TIMEOUT_S, w, 0.0, 60.0),
         autopilot_timeout_s=_pos(mt, "autopilot_timeout_s", 60.0, w, 0.0, 3600.0),
         telemetry_rate_hz=_pos(mt, "telemetry_rate_hz", 50.0, w, 0.0, 1000.0),
         system_id=sysid,

@@ -32,6 +32,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
+from companion.config import load_config  # noqa: E402
 from companion.flightlog import read_log, recover_log  # noqa: E402
 from companion.scenario import load_scenario  # noqa: E402
 from tests.mavpeer import AutopilotPeer  # noqa: E402
@@ -45,6 +46,9 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 # within it.  The daemon's start-up on this loaded 2-core machine: 6-19 s (docs/crash-restart.md)
 SITL_HOLD_S = 25.0  # PX4's largest COM_FAIL_ACT_T
 OFFBOARD_LOSS_S = 1.0  # the SITL's COM_OF_LOSS_T (default)
+# the daemon's link-loss timeout in the shipped config the tests run (3 s: three missed 1 Hz
+# heartbeats, companion.mavlink.heartbeat)
+HEARTBEAT_TIMEOUT_S = load_config("demo").mavlink.heartbeat_timeout_s
 
 
 @dataclass
@@ -163,7 +167,7 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
         assert rig.sitl is not None
         rig.sitl.proc.send_signal(signal.SIGSTOP)
         stop_s = time.time()
-        assert rig.wait_phase("link_lost", 10.0), rig.companion.lines
+        assert rig.wait_phase("link_lost", HEARTBEAT_TIMEOUT_S + 7.0), rig.companion.lines
         time.sleep(1.0)
         rig.sitl.proc.send_signal(signal.SIGCONT)
         cont_s = time.time()
@@ -177,12 +181,17 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
         rig.close()
         obs.close()
     summary = rig.companion_summary()
+    recs2 = list(read_log(rig.log_path))
+    ev = [(r.log_time_ns * 1e-9, r.data.get("text", "")) for r in recs2 if r.topic == "/events"]
+    lost_s = next(t for t, e in ev if e == "autopilot heartbeat lost")
+    back_s = next(t for t, e in ev if e == "autopilot heartbeat regained")
     offboard_s = next(s.t_wall_s for s in obs.between(restart_s) if s.mode == "OFFBOARD")
     held = obs.positions(hold_s, min(hold_s + 2.0, offboard_s - 0.1))  # the SITL's own hold
     assert len(held) > 20
     print(f"\nkill -> hold {hold_s - kill_s:.2f} s; restart {restart_s - kill_s:.2f} s after "
           f"the kill; offboard again {offboard_s - restart_s:.2f} s, mission "
-          f"{took_over_s - restart_s:.2f} s after the restart; outage {cont_s - stop_s:.2f} s; "
+          f"{took_over_s - restart_s:.2f} s after the restart; outage {cont_s - stop_s:.2f} s "
+          f"(lost {lost_s - stop_s:.2f} s after the freeze); "
           f"reached {summary.get('reached_goal')}; "
           f"losses {summary.get('heartbeat_losses')}")  # fmt: skip
 
@@ -217,8 +226,6 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
         assert sum(1 for _ in reader.iter_messages()) == len(recs)
 
     # -- 2. the restart took over in hold: never disarmed, no second takeoff, from where it was
-    recs2 = list(read_log(rig.log_path))
-    ev = [(r.log_time_ns * 1e-9, r.data.get("text", "")) for r in recs2 if r.topic == "/events"]
     texts = [e for _, e in ev]
     assert any(t.startswith("vehicle already flying") for t in texts), texts
     assert "phase takeoff" not in texts and "phase arming" not in texts
@@ -238,9 +245,11 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
     sp0 = next(r for r in recs2 if r.topic == "/setpoint")  # its first setpoint: the hold point
     assert np.linalg.norm(np.asarray(sp0.data["p"]) - held[-1]) < 0.1
 
-    # -- 3. the outage: streaming stopped while the autopilot was silent, then the mission resumed
-    lost_s = next(t for t, e in ev if e == "autopilot heartbeat lost")
-    back_s = next(t for t, e in ev if e == "autopilot heartbeat regained")
+    # -- 3. the outage: the loss declared heartbeat_timeout_s after the SITL's last heartbeat
+    # (1 Hz: 0-1 s before the freeze; checked every 0.1 s), streaming stopped while the autopilot
+    # was silent, then the mission resumed
+    lost_after_s = lost_s - stop_s
+    assert HEARTBEAT_TIMEOUT_S - 1.1 <= lost_after_s <= HEARTBEAT_TIMEOUT_S + 1.0, lost_after_s
     sp_t = np.asarray([r.log_time_ns * 1e-9 for r in recs2 if r.topic == "/setpoint"])
     assert not np.any((sp_t > lost_s + 0.1) & (sp_t < back_s))
     assert np.sum(sp_t > back_s) > 100
@@ -337,8 +346,12 @@ def test_link_blip_at_the_goal_is_recovered_and_streaming_goes_on(tmp_path):
     reader.start()
     try:
         assert wait_until(lambda: "wary companion: phase at_goal" in lines, 90.0), lines
-        peer.beating = False  # the autopilot goes silent for 2.5 s (heartbeat timeout 1.5 s)
-        assert wait_until(lambda: "wary companion: phase link_lost" in lines, 5.0), lines
+        peer.beating = False  # the autopilot goes silent: the heartbeat timeout, then 1 s more
+        quiet_s = time.monotonic()
+        assert wait_until(
+            lambda: "wary companion: phase link_lost" in lines, HEARTBEAT_TIMEOUT_S + 5.0
+        ), lines
+        lost_after_s = time.monotonic() - quiet_s
         time.sleep(1.0)
         silent_s = time.monotonic()
         peer.beating = True
@@ -356,6 +369,9 @@ def test_link_blip_at_the_goal_is_recovered_and_streaming_goes_on(tmp_path):
         done.set()
         peer.close()
         reader.join(timeout=5.0)
+    # the peer beats at 5 Hz: lost within 0.2 s + the timeout (+ the 0.1 s check, the pipe)
+    print(f"\nsilent -> link_lost {lost_after_s:.2f} s (timeout {HEARTBEAT_TIMEOUT_S:g} s)")
+    assert HEARTBEAT_TIMEOUT_S - 0.3 <= lost_after_s <= HEARTBEAT_TIMEOUT_S + 1.5, lost_after_s
     assert len(recent) > 30  # streaming again at ~50 Hz, at the goal
     assert not paused  # nothing was streamed while the autopilot was silent
     assert np.allclose([recent[-1].msg.x, recent[-1].msg.y, recent[-1].msg.z], [0.8, -1.2, -1.5],

@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from companion.config import load_config
 from companion.flightlog import read_log
 from companion.messages import GoalMessage, encode_goal
 from companion.scenario import load_scenario
@@ -91,6 +92,7 @@ def test_bridge_killed_mid_flight_drone_holds_then_lands_on_sigterm(tmp_path):
 def test_zenoh_goal_then_sitl_killed_and_restarted_companion_resumes_in_hold(tmp_path):
     sc = load_scenario("demo-crossing")
     rig = Rig(sc, tmp_path)
+    timeout_s = load_config(rig.config).mavlink.heartbeat_timeout_s  # 3 s, the shipped default
     new_goal = [sc.robot_start_m[0], sc.robot_start_m[1] + 0.8, sc.robot_start_m[2]]
     try:
         rig.start_sitl()
@@ -106,7 +108,8 @@ def test_zenoh_goal_then_sitl_killed_and_restarted_companion_resumes_in_hold(tmp
             session.close()
         time.sleep(1.0)  # on its way to the new goal
         rig.sitl.kill()
-        assert rig.wait_phase("link_lost", 10.0), rig.companion.lines
+        kill_s = time.time()
+        assert rig.wait_phase("link_lost", timeout_s + 7.0), rig.companion.lines
         time.sleep(1.0)
         assert rig.companion.alive()
         rig.start_sitl()  # a fresh autopilot on the same port (on the ground, disarmed)
@@ -123,6 +126,16 @@ def test_zenoh_goal_then_sitl_killed_and_restarted_companion_resumes_in_hold(tmp
     summary = rig.companion_summary()
     print("\nsitl restart:", summary["heartbeat_losses"], summary["setpoint_gaps"], counters)
     assert summary["heartbeat_losses"] == 1
+    # the loss was declared heartbeat_timeout_s after the SITL's last heartbeat (1 Hz: 0-1 s
+    # before the kill; the watch checks every 0.1 s), and nothing was streamed while it was lost
+    ev = _events(rig.log_path)
+    lost_s = next(t for t, e in ev if e == "autopilot heartbeat lost")
+    back_s = next(t for t, e in ev if e == "autopilot heartbeat regained")
+    print(f"kill -> heartbeat lost {lost_s - kill_s:.2f} s (timeout {timeout_s:g} s)")
+    assert timeout_s - 1.1 <= lost_s - kill_s <= timeout_s + 1.0, lost_s - kill_s
+    sp_t = np.asarray([r.log_time_ns * 1e-9 for r in read_log(rig.log_path)
+                       if r.topic == "/setpoint"])  # fmt: skip
+    assert not np.any((sp_t > lost_s + 0.1) & (sp_t < back_s))
     assert counters["setpoints_accepted"] > 20  # the restarted SITL got our setpoints
     assert counters.get("bound_violations", 0) == 0
     tel = np.asarray([r.data["p"] for r in read_log(rig.log_path) if r.topic == "/telemetry"])

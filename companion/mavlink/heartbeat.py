@@ -3,6 +3,17 @@
 :class:`HeartbeatWatch` is the pure part (time passed in): it says whether the autopilot is
 alive, and reports the moments it was lost and regained.  :class:`Heartbeat` is the shell: it
 sends our heartbeat on its own thread and feeds the watch from the link.
+
+The loss timeout, :data:`HEARTBEAT_TIMEOUT_S` = 3.0 s: autopilots (PX4, ArduPilot, ``wary sitl``)
+send HEARTBEAT at 1 Hz, so 3 s is three missed heartbeats, where 1.5 s (the default before) was a
+single one more than 0.5 s late, which a loaded companion computer produced in the soak
+(docs/bench.md) at the price of a stopped setpoint stream and a resume.  The common clients
+agree: MAVSDK's ``SystemImpl::HEARTBEAT_TIMEOUT_S = 3.0`` (src/mavsdk/core/system_impl.h, the
+connection's timeout), QGroundControl's ``_heartbeatMaxElpasedMSecs = 3500`` checked once a
+second (src/Vehicle/VehicleLinkManager.h), and the MAVLink heartbeat protocol says links at 1 Hz
+typically count a system lost after four or five missed heartbeats
+(https://mavlink.io/en/services/heartbeat.html).  The outage the daemon notices later is covered
+by the autopilot's own offboard-loss failsafe (PX4 ``COM_OF_LOSS_T``, 1 s): it holds without us.
 """
 
 from __future__ import annotations
@@ -14,6 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from companion.mavlink.link import Link, Message, mavlink2
+
+HEARTBEAT_TIMEOUT_S = 3.0  # no autopilot heartbeat this long = link lost (module docstring)
 
 
 class AutopilotKind(enum.Enum):
@@ -90,7 +103,7 @@ class HeartbeatWatch:
     :meth:`beat` returns FIRST/REGAINED on the first heartbeat / the first after a loss.
     """
 
-    timeout_s: float = 1.5
+    timeout_s: float = HEARTBEAT_TIMEOUT_S
     last_beat_s: float | None = None
     alive: bool = False
     losses: int = 0
@@ -132,7 +145,7 @@ class Heartbeat:
     def __init__(
         self,
         link: Link,
-        timeout_s: float = 1.5,
+        timeout_s: float = HEARTBEAT_TIMEOUT_S,
         rate_hz: float = 1.0,
         on_event: Callable[[LinkEvent, AutopilotInfo | None], None] | None = None,
         system_status: int = mavlink2.MAV_STATE_ACTIVE,

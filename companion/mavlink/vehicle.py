@@ -3,8 +3,9 @@
 :class:`Vehicle` owns a link, the heartbeat, telemetry, actions and the setpoint streamer, and
 applies one policy to the autopilot's heartbeat:
 
-- lost (no heartbeat for ``heartbeat_timeout_s``): stop streaming, record the event, keep
-  listening (a UDP link needs no reconnect: a restarted autopilot is heard again);
+- lost (no heartbeat for ``heartbeat_timeout_s``: 3 s by default, MAVSDK's connection timeout;
+  QGroundControl's is 3.5 s; see :mod:`companion.mavlink.heartbeat`): stop streaming, record the
+  event, keep listening (a UDP link needs no reconnect: a restarted autopilot is heard again);
 - regained: ask the autopilot to hold (the vehicle resumes *in hold*, not in offboard), then resume
   streaming, so the daemon may re-enter offboard once setpoints have flowed for a second.
 
@@ -22,7 +23,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from companion.mavlink.action import Action, CommandError, offboard_flight
-from companion.mavlink.heartbeat import AutopilotInfo, Heartbeat, LinkEvent
+from companion.mavlink.heartbeat import HEARTBEAT_TIMEOUT_S, AutopilotInfo, Heartbeat, LinkEvent
 from companion.mavlink.link import Link, LinkSettings
 from companion.mavlink.offboard import SetpointSource, SetpointStreamer
 from companion.mavlink.telemetry import Telemetry
@@ -31,7 +32,7 @@ from companion.mavlink.telemetry import Telemetry
 @dataclass(frozen=True)
 class VehicleSettings:
     link: LinkSettings = field(default_factory=LinkSettings)
-    heartbeat_timeout_s: float = 1.5
+    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S  # 3 s: three missed 1 Hz heartbeats
     heartbeat_rate_hz: float = 1.0
     setpoint_rate_hz: float = 50.0
     yaw_ned_rad: float | None = 0.0
