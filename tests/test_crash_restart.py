@@ -22,23 +22,19 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-
-from pymavlink import mavutil  # noqa: E402
-
-from companion.config import load_config  # noqa: E402
-from companion.flightlog import read_log, recover_log  # noqa: E402
-from companion.scenario import load_scenario  # noqa: E402
-from tests.mavpeer import AutopilotPeer  # noqa: E402
-from tests.netutil import free_port, wait_until  # noqa: E402
-from tools.demo import Rig, demo_walk, with_standing_tail  # noqa: E402
-from tools.walkio import save_walk_csv  # noqa: E402
+from companion.config import load_config
+from companion.flightlog import read_log, recover_log
+from companion.scenario import load_scenario
+from tests.gcs_observer import GcsObserver
+from tests.mavpeer import AutopilotPeer
+from tests.netutil import free_port, wait_until
+from tools.demo import Rig, demo_walk, with_standing_tail
+from tools.walkio import save_walk_csv
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
@@ -49,64 +45,6 @@ OFFBOARD_LOSS_S = 1.0  # the SITL's COM_OF_LOSS_T (default)
 # the daemon's link-loss timeout in the shipped config the tests run (3 s: three missed 1 Hz
 # heartbeats, companion.mavlink.heartbeat)
 HEARTBEAT_TIMEOUT_S = load_config("demo").mavlink.heartbeat_timeout_s
-
-
-@dataclass
-class Sample:
-    t_wall_s: float
-    mode: str
-    armed: bool
-    pos_enu_m: tuple[float, float, float] | None
-
-
-class Observer:
-    """An independent pymavlink ground station of the SITL: its mode, arming and position."""
-
-    def __init__(self, port: int) -> None:
-        self.conn = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{port}", source_system=250, source_component=190
-        )
-        self.samples: list[Sample] = []
-        self._mode, self._armed = "?", False
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        next_hb = 0.0
-        while not self._stop.is_set():
-            if time.monotonic() >= next_hb:  # so that the SITL adds us as a client
-                next_hb = time.monotonic() + 0.5
-                self.conn.mav.heartbeat_send(6, 8, 0, 0, 0)  # GCS, MAV_AUTOPILOT_INVALID
-            msg = self.conn.recv_match(blocking=True, timeout=0.05)
-            if msg is None or msg.get_srcSystem() != 1:
-                continue
-            t = msg.get_type()
-            with self._lock:
-                if t == "HEARTBEAT" and msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4:
-                    self._mode = mavutil.mode_string_v10(msg)
-                    self._armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                    self.samples.append(Sample(time.time(), self._mode, self._armed, None))
-                elif t == "LOCAL_POSITION_NED":  # NED -> ENU: (east, north, up)
-                    pos = (float(msg.y), float(msg.x), -float(msg.z))
-                    self.samples.append(Sample(time.time(), self._mode, self._armed, pos))
-
-    def between(self, t0_s: float, t1_s: float = float("inf")) -> list[Sample]:
-        with self._lock:
-            return [s for s in self.samples if t0_s <= s.t_wall_s <= t1_s]
-
-    def positions(self, t0_s: float, t1_s: float = float("inf")) -> np.ndarray:
-        return np.asarray([s.pos_enu_m for s in self.between(t0_s, t1_s) if s.pos_enu_m])
-
-    def last(self) -> Sample:
-        with self._lock:
-            return self.samples[-1]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.conn.close()
 
 
 def _rig(tmp_path: Path, tail_s: float) -> tuple[Rig, Path, int]:
@@ -134,7 +72,7 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
     """One flight, three faults in turn (one flight keeps the suite short): the daemon SIGKILLed,
     a restarted daemon, then a link outage under the restarted daemon."""
     rig, walk_csv, port = _rig(tmp_path, tail_s=80.0)
-    obs = Observer(port)
+    obs = GcsObserver(port, system_id=250)
     sc = rig.scenario
     goal = np.asarray(sc.robot_goal_m)
     first_log = rig.log_path  # (the restarted daemon writes the same path)

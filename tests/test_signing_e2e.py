@@ -12,7 +12,6 @@ import collections
 import math
 import os
 import stat
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from frames import enu_to_ned
 from sitl import signing as ssigning
 from sitl.mavlink_endpoint import mavutil_v2
 from sitl.px4_modes import MAIN_AUTO, SUB_AUTO_LAND, SUB_AUTO_LOITER, FlightMode, encode
+from tests.gcs_observer import GcsObserver
 from tests.netutil import wait_until
 from tools.cli import main
 from tools.demo import Rig
@@ -58,7 +58,7 @@ def _config(tmp_path: Path, key_name: str, autopilot_timeout_s: float = 60.0) ->
     return cfg
 
 
-# -- the forger and the observer ---------------------------------------------------------------
+# -- the forger ----------------------------------------------------------------------------------
 
 
 def _forged_messages(mav: Any) -> list[tuple[str, Any]]:
@@ -90,50 +90,6 @@ def _sender(port: int, src: tuple[int, int], key: bytes | None = None, link_id: 
         conn.setup_signing(key, sign_outgoing=True, link_id=link_id,
                            initial_timestamp=timestamp_10us)  # fmt: skip
     return conn
-
-
-class Observer:
-    """An unsigned listener, as a ground station without the key: it may watch (heartbeats,
-    positions, parameter reads are answered unsigned-readable) but not command."""
-
-    def __init__(self, port: int) -> None:
-        self.conn = _sender(port, (255, 190))
-        self.heartbeats: list[tuple[float, bool, int]] = []  # (wall s, armed, custom_mode)
-        self.params: dict[str, list[float]] = collections.defaultdict(list)
-        self.acks: list[int] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        next_hb = 0.0
-        while not self._stop.is_set():
-            if time.monotonic() >= next_hb:
-                self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
-                next_hb = time.monotonic() + 0.5
-            m = self.conn.recv_match(blocking=True, timeout=0.05)
-            if m is None or m.get_srcSystem() != 1 or m.get_srcComponent() != 1:
-                continue
-            t = m.get_type()
-            if t == "HEARTBEAT":
-                self.heartbeats.append((time.time(), bool(m.base_mode & 128), int(m.custom_mode)))
-            elif t == "PARAM_VALUE":
-                self.params[m.param_id].append(float(m.param_value))
-            elif t == "COMMAND_ACK" and m.target_system == 255:
-                self.acks.append(int(m.command))
-
-    def read_param(self, name: str, timeout_s: float = 3.0) -> float | None:
-        n = len(self.params[name])
-        self.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and len(self.params[name]) == n:
-            time.sleep(0.02)
-        return self.params[name][-1] if len(self.params[name]) > n else None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
-        self.conn.close()
 
 
 def _forge(port: int, key: bytes) -> tuple[collections.Counter[str], dict[str, int]]:
@@ -202,7 +158,7 @@ def test_signed_flight_refuses_forged_unsigned_wrong_key_and_replayed_messages(t
     try:
         rig.start_sitl("--mavlink", f"udpin:127.0.0.1:{port}", "--sign-key", str(key_file))
         rig.start_companion("--mavlink", f"udpout:127.0.0.1:{port}")
-        observer = Observer(port)
+        observer = GcsObserver(port)  # unsigned, as a ground station without the key
         assert rig.wait_phase("mission", 120.0), rig.companion.lines  # type: ignore[union-attr]
         seen["param_before"] = observer.read_param("COM_OF_LOSS_T")
         seen["t0"] = time.time()
@@ -231,7 +187,7 @@ def test_signed_flight_refuses_forged_unsigned_wrong_key_and_replayed_messages(t
     assert reasons.get("replayed", 0) == 1 and reasons.get("stale_stream", 0) == 1
     assert observer.acks.count(512) == 1  # the first (genuine) copy of the replayed frame
     # state unchanged: armed and in offboard throughout the attack and a second after it
-    during = [(a, m) for t, a, m in observer.heartbeats if seen["t0"] <= t <= seen["t1"]]
+    during = [(h.armed, h.custom_mode) for h in observer.heartbeats(seen["t0"], seen["t1"])]
     assert len(during) >= 2 and all(a and m == FlightMode.OFFBOARD.custom_mode for a, m in during)
     assert seen["param_before"] is not None and seen["param_after"] == seen["param_before"]
     # the position followed the companion's setpoints within the tracking bound E, nowhere near
