@@ -48,6 +48,7 @@ TrackItem = tuple[float, tuple[float, float, float], tuple[float, float, float]]
 GRID_DT_S = 0.02  # tools.evaluate.EvalSettings.control_dt_s
 MAX_CATCH_UP = 25  # grid points (0.5 s)
 STAMP_TOL_S = 1e-6  # wall-clock stamps carry ~2e-7 s of rounding
+ERRORS_KEPT = 20  # the latest core error reports (tracebacks) kept by CoreProcess
 
 
 @dataclass
@@ -120,6 +121,7 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
         warm.set_goal(init["warm_goal_enu_m"])
         warm.on_pose("warm", 0.0, init["warm_person_xy_m"])
         warm.step(0.0)
+        del warm  # else it lives as long as the worker: its planner's search buffers (~16 MB)
         conn.send(("ready", None))
     except Exception:  # noqa: BLE001 - reported to the daemon, which stops cleanly
         conn.send(("error", traceback.format_exc()))
@@ -245,7 +247,8 @@ class CoreProcess:
         self.proc.start()
         child.close()
         self.in_flight = False
-        self.errors: list[str] = []
+        self.errors: list[str] = []  # the latest ERRORS_KEPT reports (one can come every tick)
+        self.error_count = 0
         if not self._conn.poll(ready_timeout_s):
             self.close()
             raise TimeoutError(f"pipeline core process not ready within {ready_timeout_s:g} s")
@@ -286,7 +289,9 @@ class CoreProcess:
         kind, obj = self._conn.recv()
         self.in_flight = False
         if kind == "error":
+            self.error_count += 1
             self.errors.append(str(obj))
+            del self.errors[:-ERRORS_KEPT]
             return None
         assert kind == "tick"
         res: TickResult = obj
