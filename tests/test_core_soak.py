@@ -2,28 +2,33 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 
 import pytest
 
+from companion.pipeline import Pipeline
 from tools.core_soak import main
 
 
 def test_core_soak_rows_are_meaningful(tmp_path):
     out = tmp_path / "core.json"
+    gc.collect()
+    others = sum(isinstance(o, Pipeline) for o in gc.get_objects())  # other tests' pipelines
     assert main(["--sim-s", "12", "--every-s", "6", "--trace", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["core_soak"]
     assert [r["sim_min"] for r in rows] == [0.0, 0.1, 0.2]
     last = rows[-1]
     assert last["plans"] == 61  # a replan every replan_period_s = 0.2 s: at 0, 0.2, ..., 12 s
-    assert last["pipelines"] == 1  # the warm-up pipeline is gone
+    assert last["pipelines"] == others + 1  # the flight's; the warm-up pipeline is gone
     # the goals' stencil set and at least one heading's (~2 MB each in the demo room)
     assert last["stencil_sets"] >= 2 and 1.5 * last["stencil_sets"] < last["stencil_mb"]
     assert last["largest_memo"] <= last["stencil_sets"]
     assert last["numba_signatures"] >= 1
     assert math.isfinite(last["rss_mb"]) and last["rss_mb"] > 0
-    assert last["traced_mb"] >= last["stencil_mb"]
+    # the sets built during the run are traced (sets shared from earlier tests are not)
+    assert last["traced_mb"] - rows[0]["traced_mb"] >= last["stencil_mb"] - rows[0]["stencil_mb"]
     assert "top_growth" in last and "top_growth" not in rows[0]
 
 
