@@ -10,7 +10,7 @@ child process (``spawn``) and talks to it over a pipe:
   that its belief ticks fall where the lockstep evaluation's do;
 - the daemon sends ``("tick", k_to, poses, goal_enu_m | None, goal_at_tau_s)`` when the previous
   tick was answered; poses are ``(person_id, tau_s, x_m, y_m, t_wall_s, rx_wall_s)``;
-- the core keeps the poses not yet due and runs the **lockstep grid**: for each
+- the core keeps the poses not yet due (in stamp order) and runs the **lockstep grid**: for each
   ``tau = k * GRID_DT_S`` up to ``k_to`` it feeds the poses with stamps <= tau, sets the goal when
   ``tau >= goal_at``, then calls ``step(tau)`` -- exactly the sequence of calls
   ``tools.evaluate.run_one`` makes, so the same walk gives the same plans.  After a stall it
@@ -159,6 +159,9 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
             assert p is not None, "tick before reset"
             _, k_to, poses, new_goal, new_goal_at_s, track = msg
             queue.extend(poses)
+            # stamp order: a person whose clock runs ahead (the validator allows seconds) must not
+            # hold back the others' poses that arrived after hers (each person's stamps increase)
+            queue.sort(key=lambda item: item[1])
             tq.extend(track)
             if new_goal is not None:
                 goal, goal_at_s = new_goal, new_goal_at_s

@@ -68,6 +68,34 @@ def test_worker_does_not_keep_its_warm_up_pipeline():
     assert not th.is_alive()
 
 
+def test_a_person_stamped_ahead_does_not_hold_back_the_others():
+    """Two people, h1's clock 1 s ahead (the validator allows 2 s): her poses wait until core time
+    reaches their stamps, but h0's, which arrived after them, are fed when they are due."""
+    sc, bound_m = _demo()
+    conn, child = mp.Pipe()
+    th = threading.Thread(target=_worker, args=(child, _init(sc, bound_m)), daemon=True)
+    th.start()
+    try:
+        assert conn.poll(180.0) and conn.recv() == ("ready", None)
+        conn.send(("reset", np.asarray(sc.robot_start_m, dtype=np.float64), 0.0))
+        fed = []
+        for k in range(0, 50, 5):  # 0.1 s ticks over the first second
+            t_s = k * 0.02
+            poses = [  # arrival order: h1's pose (stamped t + 1 s), then h0's (stamped t)
+                ("h1", round(t_s + 1.0, 6), 0.5, 1.5 + 0.1 * t_s, 0.0, 0.0),
+                ("h0", round(t_s, 6), -0.5, 0.0 + 0.1 * t_s, 0.0, 0.0),
+            ]
+            conn.send(("tick", k, poses, None, math.inf, []))
+            kind, res = conn.recv()
+            assert kind == "tick", res
+            fed.append(sum(res.verdicts.values()))
+        # each tick feeds h0's pose of that tick (at tau = t); none of h1's is due within 1 s
+        assert fed == [1] * 10
+    finally:
+        conn.send(("exit",))
+        th.join(10.0)
+
+
 @pytest.mark.slow
 def test_core_process_keeps_only_the_latest_errors():
     """A core that fails every tick (here: ticks before the reset) sends a traceback every tick;
