@@ -29,7 +29,9 @@ from companion.settings import PredictorSettings
 # Stencils depend only on (grid, room, goals, betas, step, headings): share them between predictors
 # of one process (several people, or many evaluation flights), least recently used first out.
 _SHARED_STENCILS: OrderedDict[tuple[object, ...], Stencils] = OrderedDict()
-_SHARED_MAX = 16
+_SHARED_MAX = 16  # the cap is at least heading_quanta + 2: every heading set and the goals stay
+_SHARED_EVICTIONS = [0]  # bumped on each eviction: memos then forget (they must not keep alive
+# what the shared cache let go, or each person holds her own copies)
 
 
 class SpeedEstimator:
@@ -91,6 +93,7 @@ class Predictor:
         # the heading hypothesis: an exponential average of her unit steps (None: not walked yet)
         self._heading_vec: NDArray[np.float64] | None = None
         self._memo: dict[tuple[bytes, int], Stencils] = {}  # this predictor's stencil lookups
+        self._memo_evictions = _SHARED_EVICTIONS[0]
         self.speed = SpeedEstimator(settings)
         self._dirs = action_directions(settings.n_headings)
         self._last_t_s: float | None = None
@@ -226,6 +229,9 @@ class Predictor:
     def _stencils_for(self, goals_m: NDArray[np.float64]) -> Stencils:
         _, _, q, step_m = self.forecast_clock()
         memo_key = (goals_m.tobytes(), q)
+        if self._memo_evictions != _SHARED_EVICTIONS[0]:
+            self._memo.clear()
+            self._memo_evictions = _SHARED_EVICTIONS[0]
         memo = self._memo.get(memo_key)
         if memo is not None:
             return memo
@@ -244,13 +250,13 @@ class Predictor:
                 self.grid, self.room, goals_m, self.betas, step_m, self.settings.n_headings
             )
             _SHARED_STENCILS[key] = st
-            while len(_SHARED_STENCILS) > max(_SHARED_MAX, self._max_cached):
+            cap = max(_SHARED_MAX, self._max_cached, self.settings.heading_quanta + 2)
+            while len(_SHARED_STENCILS) > cap:
                 _SHARED_STENCILS.popitem(last=False)
+                _SHARED_EVICTIONS[0] += 1
         else:
             _SHARED_STENCILS.move_to_end(key)
-        if len(self._memo) > 64:
-            self._memo.clear()
-        self._memo[memo_key] = st
+        self._memo[memo_key] = st  # a subset of the shared cache: at most cap entries
         return st
 
     def forecast(

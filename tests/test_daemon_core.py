@@ -14,9 +14,9 @@ import threading
 import numpy as np
 import pytest
 
+import companion.predictor as predictor_mod
 from calibration.artifact import load_certificate
 from companion.daemon_core import ERRORS_KEPT, CoreProcess, _worker
-from companion.forecast import Stencils
 from companion.pipeline import Pipeline, PipelineSettings
 from companion.scenario import load_scenario
 
@@ -152,10 +152,11 @@ def test_heading_stencils_level_off_once_every_heading_is_seen():
         return k
 
     def kept() -> tuple[int, float]:
+        """(sets this person uses, their MB); each one is the shared cache's own copy."""
         gc.collect()
+        shared = {id(s) for s in predictor_mod._SHARED_STENCILS.values()}
         sets = {id(s): s for s in p.persons["h0"].predictor._memo.values()}
-        live = [o for o in gc.get_objects() if isinstance(o, Stencils)]
-        assert len(live) >= len(sets)
+        assert set(sets) <= shared  # the memo never keeps alive what the cache let go
         return len(sets), sum(s.gather.nbytes for s in sets.values()) / 2**20
 
     k = walk_to(2 * lap_s, 0)
@@ -164,8 +165,10 @@ def test_heading_stencils_level_off_once_every_heading_is_seen():
     n6, mb6 = kept()
     quanta = st.predictor.heading_quanta
     one_mb = mb6 / n6
-    # every heading seen in two laps: 32 heading sets + the goals' (~2 MB each, demo room)
+    # every heading seen in two laps: 32 heading sets + the goals' (~2 MB each, demo room); the
+    # shared cache holds them all (cap heading_quanta + 2), so nothing is rebuilt or copied
     assert n2 >= quanta - 2
     assert n6 <= quanta + 1
+    assert len(predictor_mod._SHARED_STENCILS) <= quanta + 2
     assert n6 - n2 <= 2 and mb6 - mb2 <= 2 * one_mb + 1e-9
     assert p.plans > 0
