@@ -79,8 +79,10 @@ class PipelineSettings:
     reinit_ghost_s: float = 2.0  # after a track restart the old track stays a lost person this long
     # kinematic near-field (companion/nearfield.py): over the first nearfield_horizon_s she is
     # within a_max t^2/2 (+ n_sigma tracker std + a cell) of p + v t, mass 1; 0 disables it.
-    # Off by default: at 1 s / 1 m/s^2 it removes 11 of the 13 Monte-Carlo violators but costs
-    # reached goals (124 vs 144 of 150) and breaks two of the paper study's comparisons
+    # Off by default (docs/montecarlo.md): at 1 s / 1 m/s^2 / 1 sigma it halves the Monte-Carlo
+    # violation runs but costs 62 of 1000 reached goals; tuned with the forecast margin and heading
+    # time constant (1 s / 0.5 m/s^2 / 1 sigma, 2.0, 0.2 s) it gave 4 of the 1000 trials it was
+    # tuned on and 10 of 1000 it never saw - no better than the defaults there
     nearfield_horizon_s: float = 0.0
     nearfield_accel_mps2: float = 1.0
     nearfield_n_sigma: float = 3.0

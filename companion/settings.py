@@ -77,7 +77,14 @@ class PredictorSettings:
                 raise ValueError("beta_prior must have one non-negative weight per beta")
         if not 0.0 <= self.epsilon < 1.0:
             raise ValueError(f"epsilon must be in [0, 1), got {self.epsilon}")
-        for name in ("dt_s", "horizon_s", "cell_m", "speed_prior_mps", "speed_tau_s"):
+        for name in (
+            "dt_s",
+            "horizon_s",
+            "cell_m",
+            "speed_prior_mps",
+            "speed_tau_s",
+            "heading_tau_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")

@@ -139,6 +139,12 @@ def test_cli_bad_inputs_are_one_clear_line_and_exit_2(
         (["--walk", "generate:straight", "--nearfield", "soon"], "'soon' is not a number"),
         (["--walk", "generate:straight", "--nearfield", "1,1,1,1"], "expected T_S[,A_MPS2"),
         (["--walk", "generate:straight", "--nearfield", "-1"], "nearfield_horizon_s"),
+        (["--walk", "generate:straight", "--forecast-margin", "0.5"],
+         "forecast_speed_margin must be at least 1"),
+        (["--walk", "generate:straight", "--forecast-margin", "nan"],
+         "forecast_speed_margin must be at least 1"),
+        (["--walk", "generate:straight", "--heading-tau", "0"], "heading_tau_s must be positive"),
+        (["--walk", "generate:straight", "--heading-tau", "inf"], "heading_tau_s must be positive"),
     ]  # fmt: skip
     for args, needle in cases:
         code, out, err = _cli(args, capsys)

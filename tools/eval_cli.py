@@ -12,6 +12,7 @@ from pathlib import Path
 from companion.errors import InputError
 from companion.pipeline import ESCAPE_REACTIONS, PipelineSettings, parse_method
 from companion.scenario import builtin_names, load_scenario
+from companion.settings import PredictorSettings
 from tools.evaluate import EvalSettings, run_one
 from tools.faults import add_arguments as add_fault_arguments
 from tools.faults import from_args as faults_from_args
@@ -53,8 +54,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nearfield", metavar="T_S[,A_MPS2[,N_SIGMA]]",
                    help="companion option: the kinematic near-field over the first T_S seconds "
                    "(acceleration bound A, N_SIGMA tracker sigmas; companion/nearfield.py) "
-                   "[off; e.g. 1,1,1]")  # fmt: skip
+                   "[off; e.g. 1,0.5,1]")  # fmt: skip
+    p.add_argument("--forecast-margin", type=float, metavar="M",
+                   help="companion option: the forecast walks at M times her estimated speed "
+                   "(PredictorSettings.forecast_speed_margin, >= 1) [1.1]")  # fmt: skip
+    p.add_argument("--heading-tau", type=float, metavar="S",
+                   help="companion option: time constant of her heading estimate, seconds "
+                   "(PredictorSettings.heading_tau_s) [0.7]")  # fmt: skip
     add_fault_arguments(p)
+
+
+def predictor_settings(args: argparse.Namespace) -> PredictorSettings:
+    """The shipped predictor with ``--forecast-margin`` / ``--heading-tau`` if given."""
+    kw: dict[str, float] = {}
+    for flag, name in (("forecast_margin", "forecast_speed_margin"),
+                       ("heading_tau", "heading_tau_s")):  # fmt: skip
+        v = getattr(args, flag, None)
+        if v is not None:
+            kw[name] = v
+    try:
+        return PredictorSettings.paper().with_(**kw)
+    except ValueError as exc:
+        raise InputError(f"--forecast-margin / --heading-tau: {exc}") from None
 
 
 def nearfield_settings(text: str | None) -> dict[str, float]:
@@ -102,7 +123,9 @@ def run(args: argparse.Namespace) -> int:
         disturbance=args.disturbance,
         seed=args.seed,
         pipeline=PipelineSettings(
-            **reaction_settings(args), **nearfield_settings(getattr(args, "nearfield", None))
+            predictor=predictor_settings(args),
+            **reaction_settings(args),
+            **nearfield_settings(getattr(args, "nearfield", None)),
         ),
         faults=faults_from_args(args),
     )

@@ -583,6 +583,18 @@ def replay(
 # ------------------------------------------------------------------------------------ the command
 
 
+def companion_options(settings: EvalSettings) -> dict[str, float]:
+    """The companion settings a Monte-Carlo claim depends on (recorded in ``--json``)."""
+    ps = settings.pipeline
+    return {
+        "forecast_speed_margin": ps.predictor.forecast_speed_margin,
+        "heading_tau_s": ps.predictor.heading_tau_s,
+        "nearfield_horizon_s": ps.nearfield_horizon_s,
+        "nearfield_accel_mps2": ps.nearfield_accel_mps2,
+        "nearfield_n_sigma": ps.nearfield_n_sigma,
+    }
+
+
 def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
     """``wary eval --monte-carlo N [--seed S] [--workers W] [--json OUT] [--mc-replay I]``.
 
@@ -642,6 +654,7 @@ def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
         progress=not quiet, settings=settings,
     )  # fmt: skip
     out["command"] = command
+    out["companion"] = companion_options(settings)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     if not quiet:
