@@ -59,17 +59,35 @@ class BootClock:
     """``time_boot_ms`` -> receiver monotonic seconds: ``t = boot_s + min(rx_s - boot_s)`` over
     the last ``window`` samples (see the module docstring)."""
 
-    def __init__(self, window: int = 250, reboot_back_s: float = 1.0) -> None:
-        if window < 1:
-            raise ValueError(f"window must be >= 1, got {window}")
+    def __init__(
+        self,
+        window: int = 250,
+        reboot_back_s: float = 1.0,
+        max_lag_s: float = 0.5,
+        step_after: int = 10,
+    ) -> None:
+        if window < 1 or step_after < 1:
+            raise ValueError(f"window and step_after must be >= 1, got {window}, {step_after}")
+        if not (math.isfinite(max_lag_s) and max_lag_s > 0):
+            raise ValueError(f"max_lag_s must be positive, got {max_lag_s}")
         self._diffs: deque[float] = deque(maxlen=window)
         self._last_boot_s: float | None = None
         self.reboot_back_s = reboot_back_s
+        self.max_lag_s = max_lag_s
+        self.step_after = step_after
+        self._late = 0
         self.reboots = 0
+        self.steps = 0
 
     def sample_time(self, time_boot_ms: int, rx_s: float) -> float | None:
         """The sample's time on the receiver's clock; None for a stamp that makes no sense
-        (negative, not finite)."""
+        (negative, not finite) or one that arrives more than ``max_lag_s`` after its mapped time.
+
+        Such a sample is either very late or the autopilot's boot clock stood still while ours
+        ran (a frozen autopilot, a paused simulator): the offset then grew, and the window's
+        minimum would map every new sample into the past, to references it never flew.  After
+        ``step_after`` such samples in a row the clock is taken to have stepped: the window
+        restarts from them (``steps`` counts it), as after a reboot."""
         if not (math.isfinite(rx_s) and isinstance(time_boot_ms, int) and time_boot_ms >= 0):
             return None
         boot_s = time_boot_ms * 1e-3
@@ -77,7 +95,15 @@ class BootClock:
             self._diffs.clear()  # the autopilot restarted: a new boot clock
             self.reboots += 1
         self._last_boot_s = boot_s
-        self._diffs.append(rx_s - boot_s)
+        diff_s = rx_s - boot_s
+        if self._diffs and diff_s - min(self._diffs) > self.max_lag_s:
+            self._late += 1
+            if self._late < self.step_after:
+                return None
+            self._diffs.clear()  # the boot clock stepped back against ours: a new offset
+            self.steps += 1
+        self._late = 0
+        self._diffs.append(diff_s)
         t_s = boot_s + min(self._diffs)
         assert t_s <= rx_s + 1e-9  # never after its arrival
         return t_s

@@ -138,6 +138,30 @@ def test_autopilot_reboot_restarts_the_boot_clock():
     assert c.sample_time(520, 1010.03) == pytest.approx(1010.02)
 
 
+def test_a_boot_clock_that_stood_still_is_not_mapped_into_the_past():
+    """The autopilot froze 3 s (its boot clock too) while the reference streamed on; after it, the
+    vehicle is where the reference is *now*.  Mapped with the old offset its samples would land
+    3 s in the past, 1.5 m behind on the reference: a false 'guarantee lost' (seen in a
+    crash-restart test).  The late samples are refused until the clock is re-based."""
+    t0 = 100.0
+    m = TrackingMatcher(_streamed(t0, n=int(8 * RATE_HZ)))
+    for k in range(50):  # 1 s on time, 5 ms transit
+        t = t0 + k / RATE_HZ
+        assert m.match(60_000 + 20 * k, t + 0.005, _ref(t - t0)) is not None
+    errors, refused_before = [], m.refused["bad_stamp"]
+    for k in range(100):  # resumed 3 s later: boot time goes on from where it stood
+        t = t0 + 4.0 + k / RATE_HZ
+        smp = m.match(61_000 + 20 * k, t + 0.005, _ref(t - t0))
+        if smp is not None:
+            errors.append(float(smp.error_m.max()))
+    assert m.refused["bad_stamp"] - refused_before == m.clock.step_after - 1
+    assert m.clock.steps == 1
+    assert len(errors) == 100 - (m.clock.step_after - 1)
+    assert max(errors) < 0.01  # against the reference it was flying, not one 3 s old
+    with pytest.raises(ValueError):
+        BootClock(max_lag_s=0.0)
+
+
 def test_history_refuses_non_finite_setpoints_and_time_going_back():
     h = ReferenceHistory()
     with pytest.raises(ValueError, match="non-finite"):
