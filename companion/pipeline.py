@@ -82,7 +82,7 @@ class PipelineSettings:
     # Off by default (docs/montecarlo.md): at 1 s / 1 m/s^2 / 1 sigma it halves the Monte-Carlo
     # violation runs but costs 62 of 1000 reached goals; tuned with the forecast margin and heading
     # time constant (1 s / 0.5 m/s^2 / 1 sigma, 2.0, 0.2 s) it gave 4 of the 1000 trials it was
-    # tuned on and 10 of 1000 it never saw - no better than the defaults there
+    # tuned on and 10 of 1000 it never saw (the defaults: 19 there), still above P_th
     nearfield_horizon_s: float = 0.0
     nearfield_accel_mps2: float = 1.0
     nearfield_n_sigma: float = 3.0

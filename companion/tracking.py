@@ -96,15 +96,17 @@ class BootClock:
             self.reboots += 1
         self._last_boot_s = boot_s
         diff_s = rx_s - boot_s
-        if self._diffs and diff_s - min(self._diffs) > self.max_lag_s:
+        offset_s = min(self._diffs) if self._diffs else diff_s
+        if diff_s - offset_s > self.max_lag_s:
             self._late += 1
             if self._late < self.step_after:
                 return None
             self._diffs.clear()  # the boot clock stepped back against ours: a new offset
             self.steps += 1
+            offset_s = diff_s
         self._late = 0
         self._diffs.append(diff_s)
-        t_s = boot_s + min(self._diffs)
+        t_s = boot_s + min(offset_s, diff_s)
         assert t_s <= rx_s + 1e-9  # never after its arrival
         return t_s
 
