@@ -145,6 +145,9 @@ def test_cli_bad_inputs_are_one_clear_line_and_exit_2(
          "forecast_speed_margin must be at least 1"),
         (["--walk", "generate:straight", "--heading-tau", "0"], "heading_tau_s must be positive"),
         (["--walk", "generate:straight", "--heading-tau", "inf"], "heading_tau_s must be positive"),
+        (["--walk", "generate:straight", "--oracle", "soon"], "--oracle 'soon': expected a number"),
+        (["--walk", "generate:straight", "--oracle", "-2"], "must be a positive number"),
+        (["--walk", "generate:straight", "--oracle", "nan"], "must be a positive number"),
     ]  # fmt: skip
     for args, needle in cases:
         code, out, err = _cli(args, capsys)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import math
 import shlex
 import sys
 from pathlib import Path
@@ -61,6 +62,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heading-tau", type=float, metavar="S",
                    help="companion option: time constant of her heading estimate, seconds "
                    "(PredictorSettings.heading_tau_s) [0.7]")  # fmt: skip
+    p.add_argument("--oracle", nargs="?", const="all", metavar="H_S",
+                   help="evaluation floor, never flown: the planner gets her true future as its "
+                   "forecast (no H_S), or its own forecast plus her truth over the first H_S "
+                   "seconds (tools/oracle.py, docs/montecarlo.md) [off]")  # fmt: skip
     add_fault_arguments(p)
 
 
@@ -76,6 +81,21 @@ def predictor_settings(args: argparse.Namespace) -> PredictorSettings:
         return PredictorSettings.paper().with_(**kw)
     except ValueError as exc:
         raise InputError(f"--forecast-margin / --heading-tau: {exc}") from None
+
+
+def oracle_forecast(text: str | None) -> str:
+    """``--oracle [H_S]`` as ``EvalSettings.forecast`` ("model" when the flag is absent)."""
+    if text is None:
+        return "model"
+    if text == "all":
+        return "oracle"
+    try:
+        h = float(text)
+    except ValueError:
+        raise InputError(f"--oracle {text!r}: expected a number of seconds (or no value)") from None
+    if not (math.isfinite(h) and h > 0):
+        raise InputError(f"--oracle {text!r}: the horizon must be a positive number of seconds")
+    return f"oracle:{h:g}"
 
 
 def nearfield_settings(text: str | None) -> dict[str, float]:
@@ -128,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
             **nearfield_settings(getattr(args, "nearfield", None)),
         ),
         faults=faults_from_args(args),
+        forecast=oracle_forecast(getattr(args, "oracle", None)),
     )
     from sitl.disturbance import make_disturbance
     from sitl.factory import load_vehicle_and_certificate

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.errors import InputError
 from companion.pipeline import Pipeline, PipelineSettings, parse_method
 from companion.scenario import Scenario
 from tools.faults import FaultSettings, deliver_poses, plan_latency_s
@@ -42,6 +43,17 @@ class EvalSettings:
     seed: int = 0
     pipeline: PipelineSettings = field(default_factory=PipelineSettings)
     faults: FaultSettings = field(default_factory=FaultSettings)  # docs/faults.md
+    # "model": the companion's own forecast; "oracle": her true future instead; "oracle:H": the
+    # model plus her truth over the first H s (tools/oracle.py: evaluation floors, never flown)
+    forecast: str = "model"
+
+    def __post_init__(self) -> None:
+        from tools.oracle import parse_forecast
+
+        try:
+            parse_forecast(self.forecast)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
 
 
 def _truth(walk: Walk):  # type: ignore[no-untyped-def]
@@ -84,8 +96,17 @@ def run_one(
     goal = np.asarray(scenario.robot_goal_m, dtype=np.float64)
     sim.reset(start)
     delay_s = scenario.robot_start_delay_s
-    core = Pipeline(ps, scenario.room, scenario.goals_m, cert.bound_m, start, None, t0_s=0.0)
     truth, walk_end_s = _truth(walk)
+    from tools.oracle import OraclePipeline, parse_forecast
+
+    oracle_s = parse_forecast(es.forecast)
+    if oracle_s is not None:
+        core: Pipeline = OraclePipeline(
+            ps, scenario.room, scenario.goals_m, cert.bound_m, start, None, t0_s=0.0,
+            truth=truth, horizon_s=None if math.isinf(oracle_s) else oracle_s,
+        )  # fmt: skip
+    else:
+        core = Pipeline(ps, scenario.room, scenario.goals_m, cert.bound_m, start, None, t0_s=0.0)
     t_samples = walk.t_s - walk.t_s[0]
     xy_samples = walk.xy_m
     # after the recording ends the person stays where she stopped, and the tracker keeps seeing

@@ -583,10 +583,12 @@ def replay(
 # ------------------------------------------------------------------------------------ the command
 
 
-def companion_options(settings: EvalSettings) -> dict[str, float]:
-    """The companion settings a Monte-Carlo claim depends on (recorded in ``--json``)."""
+def companion_options(settings: EvalSettings) -> dict[str, float | str]:
+    """The companion settings a Monte-Carlo claim depends on (recorded in ``--json``); with an
+    oracle the flights are an evaluation floor, not the companion's claim (tools/oracle.py)."""
     ps = settings.pipeline
     return {
+        "forecast": settings.forecast,
         "forecast_speed_margin": ps.predictor.forecast_speed_margin,
         "heading_tau_s": ps.predictor.heading_tau_s,
         "nearfield_horizon_s": ps.nearfield_horizon_s,
@@ -660,5 +662,9 @@ def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
     if not quiet:
         print(f"wary eval --monte-carlo: {n} flights in {out['scenario']}'s room, seed "
               f"{out['seed']}, method {out['method']}, {out['wall_s']:.0f} s wall")  # fmt: skip
+        if settings.forecast != "model":
+            print(f"forecast {settings.forecast}: her true future was given to the planner; "
+                  "this is an evaluation floor (tools/oracle.py), not the companion's "
+                  "claim")  # fmt: skip
         print(table(out))
     return 0 if out["claim_holds"] else 1
