@@ -271,7 +271,8 @@ class ValidatorSettings:
     ``max_speed_mps * dt + jump_allowance_m`` from the person's last accepted pose (the allowance
     absorbs mocap noise on tiny dt).  ``max_rate_hz``/``burst``: per-person token bucket on the
     receiver's clock.  ``max_people``: distinct ids tracked (a flood of fresh ids cannot grow
-    memory).
+    memory); when the table is full, ids with no message for ``forget_after_s`` (receiver clock)
+    are forgotten to make room, so people who left long ago do not lock out new ones.
     """
 
     room_margin_m: float = 1.0
@@ -281,9 +282,11 @@ class ValidatorSettings:
     max_rate_hz: float = 400.0
     burst: float = 40.0
     max_people: int = 32
+    forget_after_s: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("room_margin_m", "max_time_offset_s", "max_speed_mps", "jump_allowance_m"):
+        for name in ("room_margin_m", "max_time_offset_s", "max_speed_mps", "jump_allowance_m",
+                     "forget_after_s"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise InputError(f"validator {name} must be finite and >= 0, got {v}")
@@ -373,6 +376,7 @@ class PoseValidator:
     people: dict[str, PersonState] = field(default_factory=dict)
     dropped: Counter[str] = field(default_factory=Counter)
     accepted: int = 0
+    forgotten: int = 0  # ids forgotten after forget_after_s of silence (to admit new ones)
 
     def validate(self, data: bytes, now_s: float, key: str | None = None) -> PoseMessage | Drop:
         """One payload -> the accepted pose, or a :class:`Drop` (also counted in ``dropped``)."""
@@ -388,6 +392,8 @@ class PoseValidator:
             )
         state = self.people.get(msg.person_id)
         if state is None:
+            if len(self.people) >= self.settings.max_people:
+                self._forget_silent(now_s)
             if len(self.people) >= self.settings.max_people:
                 return self._drop(
                     Drop(
@@ -416,6 +422,18 @@ class PoseValidator:
     def _drop(self, drop: Drop) -> Drop:
         self.dropped[drop.reason.value] += 1
         return drop
+
+    def _forget_silent(self, now_s: float) -> None:
+        """Forget the ids with no message (accepted or not) for ``forget_after_s``."""
+        horizon_s = now_s - self.settings.forget_after_s
+        silent = [
+            pid
+            for pid, st in self.people.items()
+            if st.bucket_now_s is None or st.bucket_now_s < horizon_s
+        ]
+        for pid in silent:
+            del self.people[pid]
+        self.forgotten += len(silent)
 
     def counters(self) -> dict[str, int]:
         """Accepted count and every reason's count (zeros included), for logs and summaries."""

@@ -8,6 +8,7 @@ import random
 
 import pytest
 
+from companion.errors import InputError
 from companion.grid import Room
 from companion.messages import (
     Drop,
@@ -191,6 +192,27 @@ def test_validator_too_many_people_and_key_mismatch():
     assert v.counters()["too_many_people"] == 2
     out = v.validate(raw(id="p0", t=NOW_S + 0.1), NOW_S + 0.1, key="wary/humans/p1/pose")
     assert isinstance(out, Drop) and out.reason is DropReason.BAD_SCHEMA
+
+
+def test_ids_silent_for_forget_after_s_make_room_for_new_people():
+    """A full table does not lock out new people for good: ids that sent nothing for
+    forget_after_s are forgotten when a new one arrives; within that time a flood is refused."""
+    v = PoseValidator(ROOM, ValidatorSettings(max_people=3, forget_after_s=10.0))
+    for i in range(3):
+        assert not isinstance(v.validate(raw(id=f"p{i}"), NOW_S), Drop)
+    # p2 keeps talking; 5 s later the table is still full and nobody has been silent 10 s
+    assert not isinstance(v.validate(raw(id="p2", t=NOW_S + 5.0), NOW_S + 5.0), Drop)
+    out = v.validate(raw(id="new1", t=NOW_S + 5.0), NOW_S + 5.0)
+    assert isinstance(out, Drop) and out.reason is DropReason.TOO_MANY_PEOPLE
+    # 10.5 s after their last message p0 and p1 are forgotten; p2 (5.5 s silent) stays
+    t = NOW_S + 10.5
+    assert not isinstance(v.validate(raw(id="new1", t=t), t), Drop)
+    assert set(v.people) == {"p2", "new1"} and v.forgotten == 2
+    assert v.counters()["too_many_people"] == 1
+    with pytest.raises(InputError, match="forget_after_s must be finite and >= 0"):
+        ValidatorSettings(forget_after_s=float("nan"))
+    with pytest.raises(InputError, match="forget_after_s must be finite and >= 0"):
+        ValidatorSettings(forget_after_s=-1.0)
 
 
 def test_dropped_message_does_not_move_the_person():
