@@ -40,6 +40,8 @@
     [pipeline]
     method = "infer"                # or fixed:BETA
     replan_period_s = 0.2
+    preset = "paper"                # or "cautious": meets the Monte-Carlo claim, reaches
+                                    # fewer goals (docs/montecarlo.md)
 
     [log]
     path = "wary-flight.mcap"       # "" for no flight log
@@ -115,6 +117,7 @@ class DaemonConfig:
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     method: str = "infer"
     replan_period_s: float = 0.2
+    preset: str = "paper"  # companion.pipeline.PipelineSettings.preset
     log_path: str | None = "wary-flight.mcap"
     foxglove_port: int | None = None
     source: str = "<config>"
@@ -280,7 +283,12 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
 
     pt = _table(data, "pipeline", source)
     w = f"{source} [pipeline]"
-    _only(pt, {"method", "replan_period_s"}, w)
+    _only(pt, {"method", "replan_period_s", "preset"}, w)
+    from companion.pipeline import PRESETS
+
+    preset = pt.get("preset", "paper")
+    if preset not in PRESETS:
+        raise InputError(f"{w} preset: expected one of {', '.join(PRESETS)}, got {preset!r}")
     method = pt.get("method", "infer")
     if not isinstance(method, str):
         raise InputError(f"{w} method: expected infer or fixed:BETA, got {method!r}")
@@ -315,6 +323,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         failsafe=fs,
         method=method,
         replan_period_s=replan,
+        preset=preset,
         log_path=log_path or None,
         foxglove_port=port,
         source=source,

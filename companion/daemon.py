@@ -1068,7 +1068,7 @@ def _pipeline_settings(cfg: DaemonConfig) -> PipelineSettings:
     """The same settings ``tools.evaluate.run_one`` derives from a scenario (so both paths agree),
     plus the daemon's failsafe and pipeline tables."""
     sc = cfg.scenario
-    base = PipelineSettings()
+    base = PipelineSettings.preset(cfg.preset)
     return replace(
         base,
         method=cfg.method,

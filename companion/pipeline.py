@@ -53,6 +53,7 @@ def parse_method(method: str) -> float | None:
 
 
 ESCAPE_REACTIONS = ("widen", "land", "none")
+PRESETS = ("paper", "cautious")  # PipelineSettings.preset(name)
 REACTION_KEYS = (
     "lost_person_forecasts", "lost_episodes", "overruns", "replans_skipped",
     "late_plans_adopted", "late_plans_discarded", "tracking_escapes", "widenings", "landings",
@@ -62,6 +63,17 @@ REACTION_KEYS = (
 
 @dataclass(frozen=True)
 class PipelineSettings:
+    """The companion's settings; two named presets (``PRESETS``, ``preset = NAME`` in the
+    daemon's ``[pipeline]`` table, ``wary eval --preset NAME``):
+
+    * :meth:`paper` (the defaults): the paper's system with our predictor additions, no
+      near-field;
+    * :meth:`cautious`: the predictor's ``cautious`` preset and the kinematic near-field over
+      2 s (0.3 m/s^2, 1 sigma).  It meets the Monte-Carlo claim (upper 95 % limit <= P_th on
+      held-out trials) where the defaults do not, and it costs reached goals: the robot keeps
+      about 0.9 m from a standing person, so a goal that close to where she stands is not reached
+      while she stands there (docs/montecarlo.md)."""
+
     predictor: PredictorSettings = field(default_factory=PredictorSettings.paper)
     planner: PlannerSettings = field(default_factory=PlannerSettings.paper)
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
@@ -79,10 +91,8 @@ class PipelineSettings:
     reinit_ghost_s: float = 2.0  # after a track restart the old track stays a lost person this long
     # kinematic near-field (companion/nearfield.py): over the first nearfield_horizon_s she is
     # within a_max t^2/2 (+ n_sigma tracker std + a cell) of p + v t, mass 1; 0 disables it.
-    # Off by default (docs/montecarlo.md): at 1 s / 1 m/s^2 / 1 sigma it halves the Monte-Carlo
-    # violation runs but costs 62 of 1000 reached goals; tuned with the forecast margin and heading
-    # time constant (1 s / 0.5 m/s^2 / 1 sigma, 2.0, 0.2 s) it gave 4 of the 1000 trials it was
-    # tuned on and 10 of 1000 it never saw (the defaults: 19 there), still above P_th
+    # Off in the defaults; on in the cautious preset (2 s, 0.3 m/s^2, 1 sigma), where a_max is a
+    # tuned margin, not her physical limit (people accelerate faster than that)
     nearfield_horizon_s: float = 0.0
     nearfield_accel_mps2: float = 1.0
     nearfield_n_sigma: float = 3.0
@@ -105,6 +115,28 @@ class PipelineSettings:
             raise ValueError(f"escape_widen_factor must be >= 1, got {self.escape_widen_factor}")
         if not (math.isfinite(self.escape_land_factor) and self.escape_land_factor >= 1):
             raise ValueError(f"escape_land_factor must be >= 1, got {self.escape_land_factor}")
+
+    @staticmethod
+    def paper() -> PipelineSettings:
+        """The defaults: the paper predictor preset, no near-field (``--reproduce-paper``)."""
+        return PipelineSettings()
+
+    @staticmethod
+    def cautious() -> PipelineSettings:
+        """The preset that meets the Monte-Carlo claim (class docstring, docs/montecarlo.md)."""
+        return PipelineSettings(
+            predictor=PredictorSettings.cautious(),
+            nearfield_horizon_s=2.0,
+            nearfield_accel_mps2=0.3,
+            nearfield_n_sigma=1.0,
+        )
+
+    @staticmethod
+    def preset(name: str) -> PipelineSettings:
+        """``paper`` or ``cautious``; anything else is an error naming both."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown pipeline preset {name!r} (one of {', '.join(PRESETS)})")
+        return PipelineSettings.paper() if name == "paper" else PipelineSettings.cautious()
 
     def predictor_for_method(self) -> PredictorSettings:
         beta = parse_method(self.method)

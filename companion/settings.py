@@ -112,6 +112,13 @@ class PredictorSettings:
         return PredictorSettings()
 
     @staticmethod
+    def cautious() -> PredictorSettings:
+        """The predictor of ``PipelineSettings.cautious()`` (docs/montecarlo.md): the paper preset
+        with the forecast walking at twice her estimated speed and a 0.2 s heading time constant,
+        so that the forecast is not a second late after a stand, a turn or a detour."""
+        return PredictorSettings(forecast_speed_margin=2.0, heading_tau_s=0.2)
+
+    @staticmethod
     def reference() -> PredictorSettings:
         """Bench problem (a): the authors' implementation's size: 10 steps of 0.21 s, 5 betas."""
         return PredictorSettings(

@@ -85,6 +85,8 @@ def test_inline_scenario_tables_and_passthrough():
         ({"flight": {"arm": False, "takeoff": True}}, "needs arm"),
         ({"failsafe": {"person_lost_after_s": 0}}, "person_lost_after_s"),
         ({"pipeline": {"method": "fixed:-1"}}, "unknown method"),
+        ({"pipeline": {"preset": "brave"}}, "preset: expected one of paper, cautious, got 'brave'"),
+        ({"pipeline": {"preset": 1}}, "preset: expected one of paper, cautious, got 1"),
         ({"zenoh": {"mode": "mesh"}}, "zenoh mode"),
         ({"zenoh": {"tls": "yes"}}, "must be a table"),
         ({"log": {"path": 5}}, "path"),
@@ -101,6 +103,23 @@ def test_bad_config_is_one_clear_error(patch, message):
             data[k] = v
     with pytest.raises(InputError, match=message):
         parse_config(data, "demo.toml")
+
+
+def test_config_pipeline_preset_reaches_the_daemons_pipeline_settings():
+    from companion.daemon import _pipeline_settings
+
+    data = _demo_data()
+    default = _pipeline_settings(parse_config(data))
+    assert default.nearfield_horizon_s == 0.0 and default.predictor.forecast_speed_margin == 1.1
+    data["pipeline"] = {**data.get("pipeline", {}), "preset": "cautious"}
+    cfg = parse_config(data)
+    ps = _pipeline_settings(cfg)
+    assert cfg.preset == "cautious"
+    nf = (ps.nearfield_horizon_s, ps.nearfield_accel_mps2, ps.nearfield_n_sigma)
+    assert nf == (2.0, 0.3, 1.0)
+    assert (ps.predictor.forecast_speed_margin, ps.predictor.heading_tau_s) == (2.0, 0.2)
+    # the scenario's safety numbers still override the preset's planner
+    assert ps.planner.p_th == cfg.scenario.p_th and ps.method == cfg.method
 
 
 def test_config_without_a_scenario_is_refused():

@@ -42,7 +42,12 @@ def paper_room():  # type: ignore[no-untyped-def]
 @pytest.mark.slow
 def test_a_flight_across_a_crossing_person_is_safe_and_arrives(paper_room) -> None:  # type: ignore[no-untyped-def]
     walk = crossing_walk()
-    res = run_one(paper_room, walk, "infer", record=True)
+    # the paper's system, the defaults (the cautious preset gives way further: 0.79 m here)
+    from companion.pipeline import PipelineSettings
+
+    res = run_one(
+        paper_room, walk, "infer", EvalSettings(pipeline=PipelineSettings.paper()), record=True
+    )
     tr = res["trace"]
     robot, human = np.array(tr["robot"]), np.array(tr["human"])
     d = np.hypot(*(robot[:, :2] - human).T)
@@ -259,3 +264,14 @@ def test_nearfield_flag_sets_the_pipeline_and_reaches_a_monte_carlo_replay() -> 
     r_on = replay(0, 0, base, record=False, settings=on)
     assert r_off["violations"] == 0 and r_on["violations"] == 0
     assert r_on["min_distance_m"] > r_off["min_distance_m"] + 0.1
+
+
+def test_preset_flag_reaches_the_flight(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--preset cautious`` flies the cautious companion: trial 43 of seed 0 (the defaults'
+    first Monte-Carlo violator: 58 violating steps, 0.048 m) is clean with it (0.570 m)."""
+    replay = ["--monte-carlo", "1000", "--mc-replay", "43"]
+    assert _cli(replay, capsys)[0] == 1  # the replayed flight violated
+    assert _cli([*replay, "--preset", "cautious"], capsys)[0] == 0
+    with pytest.raises(SystemExit) as exc:
+        _cli([*replay, "--preset", "brave"], capsys)
+    assert exc.value.code == 2 and "invalid choice: 'brave'" in capsys.readouterr().err

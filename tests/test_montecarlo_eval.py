@@ -223,7 +223,7 @@ def test_a_small_run_through_the_command(tmp_path: Path, room_scenario) -> None:
     assert d["violation_rate_upper95"] == pytest.approx(clopper_pearson(d["violation_runs"], 4)[1])
     assert d["p_th"] == room_scenario.p_th and d["seed"] == 11
     # the companion settings the claim is about are recorded: the shipped defaults here
-    assert d["companion"] == {"forecast": "model",
+    assert d["companion"] == {"preset": "paper", "forecast": "model",
                               "forecast_speed_margin": 1.1, "heading_tau_s": 0.7,
                               "nearfield_horizon_s": 0.0, "nearfield_accel_mps2": 1.0,
                               "nearfield_n_sigma": 3.0}  # fmt: skip

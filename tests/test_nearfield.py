@@ -13,6 +13,7 @@ from companion.nearfield import nearfield_grids, nearfield_radii_m, nearfield_sa
 from companion.occupancy import Occupancy
 from companion.pipeline import Pipeline, PipelineSettings
 from companion.planner import PAPER_ROBOT_GOAL_ENU_M, PAPER_ROBOT_START_ENU_M, PAPER_ROOM
+from companion.settings import PredictorSettings
 
 CELL_M = 0.05
 
@@ -88,7 +89,10 @@ def _standing(core: Pipeline, xy: tuple[float, float], t_end_s: float = 2.0) -> 
 
 
 def test_pipeline_forecast_is_the_predictor_forecast_plus_the_near_field() -> None:
-    on, off = _pipeline(nearfield_horizon_s=1.0), _pipeline(nearfield_horizon_s=0.0)
+    # the paper predictor (its 0.1 s steps put one on t = 1 s), 1 m/s^2, 3 sigma
+    nf = {"predictor": PredictorSettings.paper(), "nearfield_accel_mps2": 1.0,
+          "nearfield_n_sigma": 3.0}  # fmt: skip
+    on, off = _pipeline(nearfield_horizon_s=1.0, **nf), _pipeline(nearfield_horizon_s=0.0, **nf)
     xy = (0.5, 0.5)
     _standing(on, xy)
     _standing(off, xy)
@@ -142,9 +146,10 @@ def test_a_person_walking_straight_at_a_hovering_robot_is_avoided() -> None:
     walk = Walk("h0", t, np.stack([x, np.full_like(t, 0.8)], axis=1), None, "straight-at")
     res = {}
     for horizon_s in (1.0, 0.0):
-        es = EvalSettings(
-            extra_time_s=1.0, pipeline=PipelineSettings(nearfield_horizon_s=horizon_s)
-        )
+        # the paper's system with and without a near-field of 1 s, 1 m/s^2, 3 sigma
+        pl = replace(PipelineSettings.paper(), nearfield_horizon_s=horizon_s,
+                     nearfield_accel_mps2=1.0, nearfield_n_sigma=3.0)  # fmt: skip
+        es = EvalSettings(extra_time_s=1.0, pipeline=pl)
         res[horizon_s] = run_one(sc, walk, "infer", es)
     on, off = res[1.0], res[0.0]
     assert on["violations"] == 0

@@ -13,6 +13,7 @@ import pytest
 
 from companion.errors import InputError
 from companion.grid import Grid
+from companion.pipeline import PipelineSettings
 from companion.planner import PAPER_ROOM
 from companion.scenario import load_scenario
 from tools.evaluate import EvalSettings
@@ -60,15 +61,17 @@ def test_oracle_refuses_a_truth_outside_the_grid_and_bad_specs() -> None:
 
 @pytest.mark.slow
 def test_a_flight_the_model_loses_is_clean_with_her_true_future() -> None:
-    """Trial 43 of seed 0: the shipped companion enters her keep-out (the Monte-Carlo's first
-    violator); with her true 4 s future as its forecast the same robot, planner and certificate
-    keep clear.  The decomposition: her truth over the first 1 s on top of the model changes
-    nothing here (the model's first second is right), over the first 2 s it is enough.
+    """Trial 43 of seed 0 with the paper's system (``PipelineSettings.paper()``, the companion's
+    defaults before issue 7): it enters her keep-out (the Monte-Carlo's first violator); with her
+    true 4 s future as its forecast the same robot, planner and certificate keep clear.  The
+    decomposition: her truth over the first 1 s on top of the model changes nothing here (the
+    model's first second is right), over the first 2 s it is enough.
     Measured: 58 violating steps, min 0.048 m with the model; 0 and 0.289 m with the oracle;
     oracle:1 58 and 0.048 m; oracle:2 0 and 0.21 m."""
     base = load_scenario("paper-room")
+    paper = PipelineSettings.paper()
     runs = {
-        f: replay(0, 43, base, record=False, settings=EvalSettings(forecast=f))
+        f: replay(0, 43, base, record=False, settings=EvalSettings(pipeline=paper, forecast=f))
         for f in ("model", "oracle", "oracle:1", "oracle:2")
     }
     model, oracle = runs["model"], runs["oracle"]

@@ -8,10 +8,11 @@ import json
 import math
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from companion.errors import InputError
-from companion.pipeline import ESCAPE_REACTIONS, PipelineSettings, parse_method
+from companion.pipeline import ESCAPE_REACTIONS, PRESETS, PipelineSettings, parse_method
 from companion.scenario import builtin_names, load_scenario
 from companion.settings import PredictorSettings
 from tools.evaluate import EvalSettings, run_one
@@ -52,16 +53,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --monte-carlo: fly trial I of --seed again, alone")  # fmt: skip
     p.add_argument("--on-escape", default="widen", metavar="|".join(ESCAPE_REACTIONS),
                    help="tracking error outside E: widen, land, none [widen]")  # fmt: skip
+    p.add_argument("--preset", default="paper", choices=PRESETS,
+                   help="the companion's settings: paper (the defaults) or cautious (meets "
+                   "the Monte-Carlo claim, reaches fewer goals; docs/montecarlo.md) "
+                   "[paper]")  # fmt: skip
     p.add_argument("--nearfield", metavar="T_S[,A_MPS2[,N_SIGMA]]",
                    help="companion option: the kinematic near-field over the first T_S seconds "
                    "(acceleration bound A, N_SIGMA tracker sigmas; companion/nearfield.py) "
-                   "[off; e.g. 1,0.5,1]")  # fmt: skip
+                   "[the preset's: off; cautious 2,0.3,1]")  # fmt: skip
     p.add_argument("--forecast-margin", type=float, metavar="M",
                    help="companion option: the forecast walks at M times her estimated speed "
-                   "(PredictorSettings.forecast_speed_margin, >= 1) [1.1]")  # fmt: skip
+                   "(PredictorSettings.forecast_speed_margin, >= 1) "
+                   "[the preset's: 1.1; cautious 2.0]")  # fmt: skip
     p.add_argument("--heading-tau", type=float, metavar="S",
                    help="companion option: time constant of her heading estimate, seconds "
-                   "(PredictorSettings.heading_tau_s) [0.7]")  # fmt: skip
+                   "(PredictorSettings.heading_tau_s) "
+                   "[the preset's: 0.7; cautious 0.2]")  # fmt: skip
     p.add_argument("--oracle", nargs="?", const="all", metavar="H_S",
                    help="evaluation floor, never flown: the planner gets her true future as its "
                    "forecast (no H_S), or its own forecast plus her truth over the first H_S "
@@ -69,8 +76,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_fault_arguments(p)
 
 
-def predictor_settings(args: argparse.Namespace) -> PredictorSettings:
-    """The shipped predictor with ``--forecast-margin`` / ``--heading-tau`` if given."""
+def predictor_settings(
+    args: argparse.Namespace, base: PredictorSettings | None = None
+) -> PredictorSettings:
+    """``base`` (the companion's predictor) with ``--forecast-margin`` / ``--heading-tau``."""
     kw: dict[str, float] = {}
     for flag, name in (("forecast_margin", "forecast_speed_margin"),
                        ("heading_tau", "heading_tau_s")):  # fmt: skip
@@ -78,7 +87,7 @@ def predictor_settings(args: argparse.Namespace) -> PredictorSettings:
         if v is not None:
             kw[name] = v
     try:
-        return PredictorSettings.paper().with_(**kw)
+        return (base or PredictorSettings.paper()).with_(**kw)
     except ValueError as exc:
         raise InputError(f"--forecast-margin / --heading-tau: {exc}") from None
 
@@ -139,11 +148,13 @@ def _walk_files(spec: str) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     from tools.study import Job, paper_jobs, run_jobs, write_report
 
+    base = PipelineSettings.preset(getattr(args, "preset", "paper"))
     settings = EvalSettings(
         disturbance=args.disturbance,
         seed=args.seed,
-        pipeline=PipelineSettings(
-            predictor=predictor_settings(args),
+        pipeline=replace(
+            base,
+            predictor=predictor_settings(args, base.predictor),
             **reaction_settings(args),
             **nearfield_settings(getattr(args, "nearfield", None)),
         ),

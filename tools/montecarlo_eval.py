@@ -656,7 +656,7 @@ def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
         progress=not quiet, settings=settings,
     )  # fmt: skip
     out["command"] = command
-    out["companion"] = companion_options(settings)
+    out["companion"] = {"preset": getattr(args, "preset", "paper"), **companion_options(settings)}
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     if not quiet:
