@@ -136,9 +136,14 @@ def test_garbage_and_flood_on_the_pose_keys_are_dropped_and_counted(flight):
     assert c["non_finite"] >= sent["nan"]
     assert c["wrong_version"] >= sent["version"]
     assert c["outside_room"] >= sent["teleport_10m"]
-    assert c["teleport"] >= sent["teleport_2m"]
+    # a 2 m jump stamped with this process's clock is a teleport, unless a real pose stamped later
+    # was accepted before it arrived: then it is older than that one and dropped as time_backwards
+    # (checked first; seen once in CI: 2 teleports and one extra time_backwards of 3 sent)
+    assert c["teleport"] >= 1
     # a re-sent latest pose is a duplicate, or older than one accepted since
-    assert c["time_backwards"] + c["duplicate"] >= sent["backwards"] + sent["duplicate"]
+    assert c["time_backwards"] + c["duplicate"] + c["teleport"] >= (
+        sent["backwards"] + sent["duplicate"] + sent["teleport_2m"]
+    )
     flood = sent["flood_bytes"] + sent["flood_schema"]
     assert flood > 1500
     dropped = sum(v for k, v in c.items() if k not in ("accepted", "received"))
