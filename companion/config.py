@@ -40,8 +40,8 @@
     [pipeline]
     method = "infer"                # or fixed:BETA
     replan_period_s = 0.2
-    preset = "paper"                # or "cautious": meets the Monte-Carlo claim, reaches
-                                    # fewer goals (docs/montecarlo.md)
+    preset = "paper"                # or "cautious": the Monte-Carlo claim holds for it at
+                                    # N = 2000, it reaches fewer goals (docs/montecarlo.md)
 
     [log]
     path = "wary-flight.mcap"       # "" for no flight log

@@ -69,10 +69,11 @@ class PipelineSettings:
     * :meth:`paper` (the defaults): the paper's system with our predictor additions, no
       near-field;
     * :meth:`cautious`: the predictor's ``cautious`` preset and the kinematic near-field over
-      2 s (0.3 m/s^2, 1 sigma).  It meets the Monte-Carlo claim (upper 95 % limit <= P_th on
-      held-out trials) where the defaults do not, and it costs reached goals: the robot keeps
-      about 0.9 m from a standing person, so a goal that close to where she stands is not reached
-      while she stands there (docs/montecarlo.md)."""
+      2 s (0.3 m/s^2, 1 sigma).  The Monte-Carlo claim holds for it on 2000 pooled held-out
+      trials (upper 95 % limit <= P_th; one set of 1000 alone fails), not for the defaults.
+      It costs reached goals: the robot keeps about 0.9 m from a standing person, so a goal
+      that close to where she stands is not reached while she stands there
+      (docs/montecarlo.md)."""
 
     predictor: PredictorSettings = field(default_factory=PredictorSettings.paper)
     planner: PlannerSettings = field(default_factory=PlannerSettings.paper)
@@ -118,12 +119,12 @@ class PipelineSettings:
 
     @staticmethod
     def paper() -> PipelineSettings:
-        """The defaults: the paper predictor preset, no near-field (``--reproduce-paper``)."""
+        """The defaults: the paper predictor preset, no near-field (``--preset paper``)."""
         return PipelineSettings()
 
     @staticmethod
     def cautious() -> PipelineSettings:
-        """The preset that meets the Monte-Carlo claim (class docstring, docs/montecarlo.md)."""
+        """The preset the Monte-Carlo claim holds for at N = 2000 (class docstring)."""
         return PipelineSettings(
             predictor=PredictorSettings.cautious(),
             nearfield_horizon_s=2.0,
