@@ -127,6 +127,7 @@ class PipelineSettings:
         """The preset the Monte-Carlo claim holds for at N = 2000 (class docstring)."""
         return PipelineSettings(
             predictor=PredictorSettings.cautious(),
+            planner=replace(PlannerSettings.paper(), fallback="escape"),
             nearfield_horizon_s=2.0,
             nearfield_accel_mps2=0.3,
             nearfield_n_sigma=1.0,

@@ -118,6 +118,7 @@ def test_config_pipeline_preset_reaches_the_daemons_pipeline_settings():
     nf = (ps.nearfield_horizon_s, ps.nearfield_accel_mps2, ps.nearfield_n_sigma)
     assert nf == (2.0, 0.3, 1.0)
     assert (ps.predictor.forecast_speed_margin, ps.predictor.heading_tau_s) == (2.0, 0.2)
+    assert ps.planner.fallback == "escape" and default.planner.fallback == "minimax"
     # the scenario's safety numbers still override the preset's planner
     assert ps.planner.p_th == cfg.scenario.p_th and ps.method == cfg.method
 

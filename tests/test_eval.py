@@ -275,3 +275,23 @@ def test_preset_flag_reaches_the_flight(capsys: pytest.CaptureFixture[str]) -> N
     with pytest.raises(SystemExit) as exc:
         _cli([*replay, "--preset", "brave"], capsys)
     assert exc.value.code == 2 and "invalid choice: 'brave'" in capsys.readouterr().err
+
+
+def test_cautious_preset_escapes_instead_of_dithering() -> None:
+    """The cautious preset's fallback is ``escape`` (keep every marginal <= P_th for as long as
+    possible), not ``minimax``.  Trial 586 of seed 1, a held-out violator of the cautious preset
+    with minimax: she sets off towards the robot and minimax turns its dodge back into her path
+    after 1.2 s of fallback (17 violating steps, closest 0.005 m); escape keeps dodging (0.64 m)."""
+    from dataclasses import replace
+
+    from companion.pipeline import PipelineSettings
+    from tools.montecarlo_eval import replay
+
+    cautious = PipelineSettings.cautious()
+    assert cautious.planner.fallback == "escape"
+    minimax = replace(cautious, planner=replace(cautious.planner, fallback="minimax"))
+    base = load_scenario("paper-room")
+    r_mm = replay(1, 586, base, record=False, settings=EvalSettings(pipeline=minimax))
+    r_esc = replay(1, 586, base, record=False, settings=EvalSettings(pipeline=cautious))
+    assert r_mm["violations"] >= 10 and r_mm["min_distance_m"] < 0.15
+    assert r_esc["violations"] == 0 and r_esc["min_distance_m"] > 0.15

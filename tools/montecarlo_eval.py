@@ -594,6 +594,7 @@ def companion_options(settings: EvalSettings) -> dict[str, float | str]:
         "nearfield_horizon_s": ps.nearfield_horizon_s,
         "nearfield_accel_mps2": ps.nearfield_accel_mps2,
         "nearfield_n_sigma": ps.nearfield_n_sigma,
+        "fallback": ps.planner.fallback,
     }
 
 

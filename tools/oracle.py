@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.grid import Grid
 from companion.occupancy import Occupancy
 from companion.pipeline import Pipeline
 
@@ -41,7 +42,7 @@ Truth = Callable[[float], np.ndarray]  # t_s -> her true (x, y) in the room fram
 
 
 def oracle_occupancy(
-    truth: Truth, grid: Any, t0_s: float, dt_s: float, n_steps: int, horizon_s: float = math.inf
+    truth: Truth, grid: Grid, t0_s: float, dt_s: float, n_steps: int, horizon_s: float = math.inf
 ) -> Occupancy:
     """The one-hot forecast of her true positions at t0_s + k dt_s, k = 0..n_steps (steps after
     ``horizon_s`` are empty)."""
