@@ -68,12 +68,12 @@ class PipelineSettings:
 
     * :meth:`paper` (the defaults): the paper's system with our predictor additions, no
       near-field;
-    * :meth:`cautious`: the predictor's ``cautious`` preset and the kinematic near-field over
-      2 s (0.3 m/s^2, 1 sigma).  The Monte-Carlo claim holds for it on 2000 pooled held-out
-      trials (upper 95 % limit <= P_th; one set of 1000 alone fails), not for the defaults.
-      It costs reached goals: the robot keeps about 0.9 m from a standing person, so a goal
-      that close to where she stands is not reached while she stands there
-      (docs/montecarlo.md)."""
+    * :meth:`cautious`: the predictor's ``cautious`` preset, the kinematic near-field over
+      2 s (0.3 m/s^2, 1 sigma) and the planner's ``escape`` fallback.  The Monte-Carlo claim
+      holds for it on 1000 held-out trials (seed 2: 1 violation run, upper 95 % limit 0.56 %
+      <= P_th), not for the defaults.  It costs reached goals: the robot keeps about 0.9 m
+      from a standing person, so a goal that close to where she stands is not reached while
+      she stands there (docs/montecarlo.md)."""
 
     predictor: PredictorSettings = field(default_factory=PredictorSettings.paper)
     planner: PlannerSettings = field(default_factory=PlannerSettings.paper)
@@ -124,7 +124,11 @@ class PipelineSettings:
 
     @staticmethod
     def cautious() -> PipelineSettings:
-        """The preset the Monte-Carlo claim holds for at N = 2000 (class docstring)."""
+        """The preset the Monte-Carlo claim holds for at N = 1000 held out (class docstring).
+
+        The escape fallback ranks the first second of the fallback window first; with the
+        near-field's mass-1 cells filling the window's end, minimax flipped its dodge's side
+        as her velocity estimate turned (docs/montecarlo.md)."""
         return PipelineSettings(
             predictor=PredictorSettings.cautious(),
             planner=replace(PlannerSettings.paper(), fallback="escape"),

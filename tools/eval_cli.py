@@ -55,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tracking error outside E: widen, land, none [widen]")  # fmt: skip
     p.add_argument("--preset", default="paper", choices=PRESETS,
                    help="the companion's settings: paper (the defaults) or cautious (the "
-                   "Monte-Carlo claim holds for it at N = 2000 held out; reaches fewer goals; "
+                   "Monte-Carlo claim holds for it at N = 1000 held out; reaches fewer goals; "
                    "docs/montecarlo.md) [paper]")  # fmt: skip
     p.add_argument("--nearfield", metavar="T_S[,A_MPS2[,N_SIGMA]]",
                    help="companion option: the kinematic near-field over the first T_S seconds "
