@@ -70,10 +70,11 @@ class PipelineSettings:
       near-field;
     * :meth:`cautious`: the predictor's ``cautious`` preset, the kinematic near-field over
       2 s (0.3 m/s^2, 1 sigma) and the planner's ``escape`` fallback.  The Monte-Carlo claim
-      holds for it on 1000 held-out trials (seed 2: 1 violation run, upper 95 % limit 0.56 %
-      <= P_th), not for the defaults.  It costs reached goals: the robot keeps about 0.9 m
-      from a standing person, so a goal that close to where she stands is not reached while
-      she stands there (docs/montecarlo.md)."""
+      holds for it on each of two held-out sets of 1000 trials (seeds 2 and 3: 1 and 3
+      violation runs, upper 95 % limits 0.56 % and 0.87 % <= P_th), not for the defaults.
+      It costs reached goals: the robot keeps about 0.9 m from a standing person, so a goal
+      that close to where she stands is not reached while she stands there
+      (docs/montecarlo.md)."""
 
     predictor: PredictorSettings = field(default_factory=PredictorSettings.paper)
     planner: PlannerSettings = field(default_factory=PlannerSettings.paper)
