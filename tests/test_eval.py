@@ -285,10 +285,12 @@ def test_cautious_preset_escapes_instead_of_dithering() -> None:
     from dataclasses import replace
 
     from companion.pipeline import PipelineSettings
-    from tools.montecarlo_eval import replay
+    from tools.montecarlo_eval import companion_options, replay
 
     cautious = PipelineSettings.cautious()
     assert cautious.planner.fallback == "escape"
+    # the Monte-Carlo JSON records it with the claim
+    assert companion_options(EvalSettings(pipeline=cautious))["fallback"] == "escape"
     minimax = replace(cautious, planner=replace(cautious.planner, fallback="minimax"))
     base = load_scenario("paper-room")
     r_mm = replay(1, 586, base, record=False, settings=EvalSettings(pipeline=minimax))
