@@ -326,8 +326,13 @@ class Pipeline:
         adopted = False
         period = self.settings.replan_period_s
         if self.pending is not None:
-            if now_s < self.pending[1] - 1e-9:
-                while now_s >= self.next_replan_s - 1e-9:  # the planner is still busy
+            if now_s < self.pending[1] - 1e-9:  # the planner is still busy
+                if not math.isfinite(self.next_replan_s):
+                    # a replan at once was asked for (a new goal, a widening): -inf stays, so it
+                    # starts as soon as the late plan is in (adding periods to -inf never ends)
+                    assert self.next_replan_s == -math.inf
+                    self._overdue = True
+                while now_s >= self.next_replan_s - 1e-9 and math.isfinite(self.next_replan_s):
                     self.reactions["replans_skipped"] += 1
                     self.next_replan_s += period
                     self._overdue = True

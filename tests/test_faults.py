@@ -240,6 +240,24 @@ def test_a_late_plan_planned_ahead_splices_without_a_jump() -> None:
     assert splice_plans(cur, new, 0.6) is new
 
 
+def test_a_widening_while_a_late_plan_is_pending_replans_once_it_is_in() -> None:
+    """A replan asked for at once (next replan at -inf: a widening, a new goal) while the planner
+    is busy with a late plan.  The busy loop used to add replan periods to -inf for ever (a
+    Monte-Carlo run with --overrun-s hung on it); now the replan starts when the late plan is in."""
+    core = make()
+    core.step(0.0, plan_latency_s=0.3)
+    assert core.pending is not None
+    ref, _ = core.setpoint(0.02)
+    assert core.observe_tracking(0.02, ref + [0.16, 0.0, 0.0], ref) == "widen"
+    assert core.reactions["widenings"] == 1 and core.next_replan_s == -math.inf
+    for n in range(2, 15):  # 0.04-0.28 s: busy, nothing adopted, the request kept
+        assert core.step(0.02 * n, plan_latency_s=0.3) is False
+    assert core.next_replan_s == -math.inf and core.pending is not None
+    core.step(0.30, plan_latency_s=0.3)  # the late plan is in: the asked-for replan starts now
+    assert core.pending is not None and core.pending[1] == pytest.approx(0.60)
+    assert core.next_replan_s == pytest.approx(0.30 + core.settings.replan_period_s)
+
+
 # -- each fault in a closed-loop flight ---------------------------------------------------------
 
 
