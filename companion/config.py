@@ -41,7 +41,7 @@
     method = "infer"                # or fixed:BETA
     replan_period_s = 0.2
     preset = "paper"                # or "cautious": the Monte-Carlo claim holds for it at
-                                    # N = 2000, it reaches fewer goals (docs/montecarlo.md)
+                                    # N = 1000 held out, it reaches fewer goals (docs/montecarlo.md)
 
     [log]
     path = "wary-flight.mcap"       # "" for no flight log

@@ -127,9 +127,9 @@ class PipelineSettings:
     def cautious() -> PipelineSettings:
         """The preset the Monte-Carlo claim holds for at N = 1000 held out (class docstring).
 
-        The escape fallback ranks the first second of the fallback window first; with the
-        near-field's mass-1 cells filling the window's end, minimax flipped its dodge's side
-        as her velocity estimate turned (docs/montecarlo.md)."""
+        The escape fallback ranks motions first by how long they keep every marginal under
+        P_th; with the near-field's mass-1 cells filling the window's end, minimax flipped its
+        dodge's side as her velocity estimate turned (docs/montecarlo.md)."""
         return PipelineSettings(
             predictor=PredictorSettings.cautious(),
             planner=replace(PlannerSettings.paper(), fallback="escape"),
@@ -327,15 +327,15 @@ class Pipeline:
         period = self.settings.replan_period_s
         if self.pending is not None:
             if now_s < self.pending[1] - 1e-9:  # the planner is still busy
-                if not math.isfinite(self.next_replan_s):
-                    # a replan at once was asked for (a new goal, a widening): -inf stays, so it
-                    # starts as soon as the late plan is in (adding periods to -inf never ends)
-                    assert self.next_replan_s == -math.inf
+                if self.next_replan_s == -math.inf:
+                    # a replan at once was asked for (a new goal, a widening): it stays asked
+                    # for and starts as soon as the late plan is in (-inf + period is -inf)
                     self._overdue = True
-                while now_s >= self.next_replan_s - 1e-9 and math.isfinite(self.next_replan_s):
-                    self.reactions["replans_skipped"] += 1
-                    self.next_replan_s += period
-                    self._overdue = True
+                else:
+                    while now_s >= self.next_replan_s - 1e-9:
+                        self.reactions["replans_skipped"] += 1
+                        self.next_replan_s += period
+                        self._overdue = True
                 return False
             adopted = self._adopt_late(now_s)
             if self._overdue:

@@ -62,7 +62,7 @@ def test_oracle_refuses_a_truth_outside_the_grid_and_bad_specs() -> None:
 @pytest.mark.slow
 def test_a_flight_the_model_loses_is_clean_with_her_true_future() -> None:
     """Trial 43 of seed 0 with the paper's system (``PipelineSettings.paper()``, the companion's
-    defaults before issue 7): it enters her keep-out (the Monte-Carlo's first violator); with her
+    defaults): it enters her keep-out (the Monte-Carlo's first violator); with her
     true 4 s future as its forecast the same robot, planner and certificate keep clear.  The
     decomposition: her truth over the first 1 s on top of the model changes nothing here (the
     model's first second is right), over the first 2 s it is enough.
