@@ -32,7 +32,11 @@ from numpy.typing import NDArray
 @dataclass(frozen=True)
 class TrackerSettings:
     meas_std_m: float = 0.01
-    accel_var_m2ps4: float = 1.0
+    # white-noise acceleration, (3 m/s^2)^2: people turn and stop that hard.  With 1 (m/s^2)^2
+    # the chi^2 gate refused 1.2 % of the paper study's coffee samples (a person stepping round
+    # the spill) where it should refuse 1e-4, the prediction ran on along her old heading and the
+    # track restarted (docs/recorded.md); at 9 it refuses none of them (and 1 of THÖR's 4777)
+    accel_var_m2ps4: float = 9.0
     init_speed_std_mps: float = 1.0
     gate_chi2: float = 18.4  # 2 dof, P(reject a good sample) = 1e-4
     reinit_after: int = 8

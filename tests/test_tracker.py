@@ -41,15 +41,20 @@ def test_converges_to_a_constant_velocity_walk() -> None:
     assert set(verdicts) == {"accepted"}
     assert tr.counts["accepted"] == 301
     pos, cov = tr.estimate(3.0)
-    # 1 cm measurement noise at 100 Hz: after 3 s position within 1.5 cm, velocity within 6 cm/s
+    # 1 cm measurement noise at 100 Hz: after 3 s position within 1.5 cm; the velocity within
+    # 3 of the filter's own velocity sigmas, which are below 10 cm/s (an agile-person model,
+    # 3 m/s^2 white acceleration, trades velocity smoothing for not gating turns)
     assert np.linalg.norm(pos - truth(3.0)) < 0.015
-    assert np.all(np.abs(tr.velocity() - V_MPS) < 0.06)
+    vel_std = np.sqrt(np.diag(np.asarray(tr.kf.P))[[1, 3]])
+    assert np.all(vel_std < 0.1)
+    assert np.all(np.abs(tr.velocity() - V_MPS) < 3 * vel_std)
     # and the filter's own uncertainty says so: position std below the measurement noise
     assert np.all(np.sqrt(np.diag(cov)) < 0.01)
     assert cov[0, 1] == pytest.approx(0.0, abs=1e-12)  # x and y are independent
-    # prediction extrapolates the velocity: 1 s ahead within 10 cm
-    ahead, _ = tr.estimate(4.0)
-    assert np.linalg.norm(ahead - truth(4.0)) < 0.1
+    # prediction extrapolates the velocity: 1 s ahead within 3 of its own sigmas (and 30 cm)
+    ahead, cov_ahead = tr.estimate(4.0)
+    err = np.abs(ahead - truth(4.0))
+    assert np.all(err < 3 * np.sqrt(np.diag(cov_ahead))) and np.all(err < 0.3)
 
 
 def test_first_sample_starts_at_rest_with_wide_speed_uncertainty() -> None:
@@ -229,3 +234,47 @@ def test_wrong_shape_and_unseen_person_are_clear_errors() -> None:
 def test_bad_settings_are_clear_errors(change: dict[str, float]) -> None:
     with pytest.raises(ValueError, match="must be positive"):
         TrackerSettings(**change)  # type: ignore[arg-type]
+
+
+def _turn_walk(speed_mps: float, turn_s: float, rate_dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """West at speed_mps for 2 s, then a 90 degree turn to the north over turn_s (a constant
+    turn rate), then north for 2 s: a person stepping round a spill."""
+    t = np.arange(0.0, 4.0 + turn_s, rate_dt_s)
+    heading = np.pi - np.clip((t - 2.0) / turn_s, 0.0, 1.0) * (np.pi / 2)  # west -> north
+    v = speed_mps * np.column_stack([np.cos(heading), np.sin(heading)])
+    xy = np.vstack([[0.0, 0.0], np.cumsum(v[:-1] * rate_dt_s, axis=0)])
+    return t, xy
+
+
+def test_a_person_turning_round_a_spill_is_tracked_not_gated() -> None:
+    # 1 m/s, a right angle in 0.3 s (a centripetal acceleration of about 5 m/s^2), 10 Hz as
+    # the paper study's logger: every sample is hers and none may be refused
+    t, xy = _turn_walk(1.0, 0.3, 0.1)
+    tr = PersonTracker()
+    verdicts = [tr.update(float(a), b) for a, b in zip(t, xy, strict=True)]
+    assert verdicts.count("accepted") == len(t)
+    pos, _ = tr.estimate(float(t[-1]))
+    assert np.linalg.norm(pos - xy[-1]) < 0.02
+    # the filter of the first version (1 (m/s^2)^2) refused the turn: one refused sample let
+    # the prediction run on along the old heading, so the next ones were refused too, until the
+    # track restarted 0.8 s later
+    old = PersonTracker(TrackerSettings(accel_var_m2ps4=1.0))
+    old_verdicts = [old.update(float(a), b) for a, b in zip(t, xy, strict=True)]
+    assert old_verdicts.count("gated") >= 5 and old_verdicts.count("reinit") == 1
+
+
+def test_the_paper_studys_coffee_walks_are_tracked_without_refusals(shared_data) -> None:
+    from tools.walkio import load_walk
+
+    refused = 0
+    for f in sorted((shared_data / "paper_study_dev" / "coffee").glob("*_positions.pkl")):
+        w = load_walk(f)
+        tr = PersonTracker()
+        for a, b in zip(w.t_s, w.xy_m, strict=True):
+            tr.update(float(a), b)
+        refused += tr.counts["gated"] + tr.counts["too_fast"]
+        assert tr.counts["reinit"] == 0, f.name
+    # one: a 14 cm jump in 0.1 s in p3_coffee_irrational at 8.9 s, just after she had slowed to
+    # 0.15 m/s (the mocap's, not hers); the first version refused 26 of these 2132 samples and
+    # restarted 3 tracks
+    assert refused <= 1

@@ -134,12 +134,15 @@ def _methods(text: str) -> list[str]:
 
 
 def _walk_files(spec: str) -> list[Path]:
+    """The walk files of ``--walks`` (a directory or a glob), without the paper study's
+    ``*_metrics.txt`` (the paper's drone's results beside each ``*_positions.pkl``)."""
     p = Path(spec)
     files = (
         sorted(x for x in p.iterdir() if x.is_file())
         if p.is_dir()
         else [Path(x) for x in sorted(glob.glob(spec))]
     )
+    files = [f for f in files if not f.name.endswith("_metrics.txt")]
     if not files:
         raise InputError(f"--walks {spec!r}: no files")
     return files

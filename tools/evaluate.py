@@ -95,7 +95,8 @@ def run_one(
     start = np.asarray(scenario.robot_start_m, dtype=np.float64)
     goal = np.asarray(scenario.robot_goal_m, dtype=np.float64)
     sim.reset(start)
-    delay_s = scenario.robot_start_delay_s
+    # a recorded walk that says when its own robot set off (the paper's study) is met as then
+    delay_s = scenario.robot_start_delay_s + (walk.robot_start_s or 0.0)
     truth, walk_end_s = _truth(walk)
     from tools.oracle import OraclePipeline, parse_forecast
 
@@ -124,7 +125,7 @@ def run_one(
     arrival_s, stamp_s, xy_samples = delivered.arrival_s, delivered.stamp_s, delivered.xy_m
     touchdown: float | None = None
     i_sample = 0
-    t_end = min(es.max_time_s, max(walk_end_s, scenario.robot_start_delay_s) + es.extra_time_s)
+    t_end = min(es.max_time_s, max(walk_end_s, delay_s) + es.extra_time_s)
     half_l = 0.5 * scenario.keep_out_side_m
     bound_box_m = np.asarray(cert.bound_m, dtype=np.float64) + 1e-3
     disturbed = es.disturbance.strip().lower() != "none"

@@ -11,6 +11,8 @@ walk CSV into :class:`Walk` objects (room frame, ENU, metres, seconds):
 ``eth``   ETH/EWAP ``obsmat.txt``: frame, id, pos_x, pos_z, pos_y, v_x, v_z, v_y (uses 0, 1, 2, 4)
 ``ucy``   tab/space separated ``frame id x y`` (UCY and the 2.5 Hz ETH-hotel copy)
 ``thor``  THÖR CSV without header: time_s, person_id, x, y, speed, heading
+``study`` the paper's user-study logs, ``pN_<cond>_<model>_positions.pkl`` (a Python 2 pickle
+          read by an unpickler that allows numpy's array classes only; ``tools/paper_study.py``)
 ========  =========================================================================================
 
 Time.  ``Walk.t_s`` is seconds since the earliest sample in the *file* (one origin shared by every
@@ -36,15 +38,16 @@ import io
 import math
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from companion.errors import InputError
+from tools.paper_study import StudyFormatError, looks_like_pickle, read_study_run, robot_start_s
 
-FORMATS = ("csv", "bag", "eth", "ucy", "thor")
+FORMATS = ("csv", "bag", "eth", "ucy", "thor", "study")
 
 #: Seconds per annotated ETH/UCY frame (EWAP info.txt: annotation at 2.5 fps).
 ETH_UCY_STEP_S = 0.4
@@ -90,6 +93,9 @@ class Walk:
     z_m: np.ndarray | None
     source: str
     t_origin_s: float = field(default=0.0)
+    #: when another robot set off in the recording, s after the first sample (the paper's study
+    #: logs; None elsewhere): the evaluation starts its robot then, to meet her as that one did
+    robot_start_s: float | None = field(default=None)
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t_s, dtype=np.float64)
@@ -109,6 +115,10 @@ class Walk:
             object.__setattr__(self, "z_m", z)
             if z.shape != (t.size,) or not np.all(np.isfinite(z)):
                 raise ValueError(f"walk {self.person_id!r}: z_m must be finite with shape (N,)")
+        if self.robot_start_s is not None and not (
+            math.isfinite(self.robot_start_s) and self.robot_start_s >= 0
+        ):
+            raise ValueError(f"walk {self.person_id!r}: robot_start_s must be finite and >= 0")
         for a in (self.t_s, self.xy_m, self.z_m):
             if a is not None:
                 a.setflags(write=False)
@@ -150,6 +160,7 @@ def drop_repeats(walk: Walk) -> Walk:
         z_m=None if walk.z_m is None else walk.z_m[keep],
         source=walk.source,
         t_origin_s=walk.t_origin_s,
+        robot_start_s=walk.robot_start_s,
     )
 
 
@@ -180,6 +191,8 @@ def detect_format(path: str | Path) -> str:
         head = fh.read(4096)
     if head.startswith(b"#ROSBAG"):
         return "bag"
+    if p.suffix.lower() == ".pkl" or looks_like_pickle(head):
+        return "study"
     try:
         text = head.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -396,6 +409,18 @@ def _read_thor(p: Path, offset: np.ndarray) -> list[Walk]:
     return _group(p, "thor", ids, a[:, 0], a[:, 2:4], None, lines, offset)
 
 
+def _read_study(p: Path, offset: np.ndarray) -> list[Walk]:
+    """The person of one study run (``tools/paper_study.py``), legs joined, id ``human``."""
+    try:
+        run = read_study_run(p)
+    except StudyFormatError as exc:
+        raise WalkFormatError(str(exc)) from None
+    t = run.t_s
+    w = _walk(p, "human", t - t[0], run.human_enu_m[:, :2] + offset, run.human_enu_m[:, 2],
+              f"study:{p}", float(t[0]))  # fmt: skip
+    return [replace(w, robot_start_s=robot_start_s(run))]
+
+
 # ------------------------------------------------------------------------------------- bag reader
 
 
@@ -531,6 +556,8 @@ def load_walks(
         return _read_eth_ucy(p, fmt, off)
     if fmt == "thor":
         return _read_thor(p, off)
+    if fmt == "study":
+        return _read_study(p, off)
     return _read_bag(p, topic, off)
 
 
