@@ -27,3 +27,43 @@ def test_stepping_round_the_spill_is_tracked_and_flown_round(shared_data: Path) 
     assert res["violations"] == 0
     assert res["min_distance_m"] > 0.3  # the keep-out square's half-diagonal is 0.21 m
     assert res["reached_goal"] and res["travel_time_s"] < 20.0
+
+
+def test_human_model_flag_chooses_the_paper_model_or_ours() -> None:
+    import argparse
+
+    from tools.eval_cli import add_arguments, predictor_settings
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert predictor_settings(p.parse_args([])).heading_goal is True  # ours: the defaults
+    assert predictor_settings(p.parse_args(["--human-model", "paper"])).heading_goal is False
+    with pytest.raises(SystemExit):
+        p.parse_args(["--human-model", "oracle"])
+
+
+@pytest.mark.slow
+def test_a_study_of_the_paper_runs_reports_the_paper_drone_beside_ours(
+    shared_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from tools.cli import main as wary_main
+
+    src = shared_data / "paper_study_dev" / "nocoffee"
+    out = tmp_path / "study"
+    # a directory of the study holds metrics.txt files beside the pickles: they are not walks
+    code = wary_main(
+        ["eval", "--scenario", "paper-room", "--walks", str(src / "p0_nocoffee_a*"),
+         "--methods", "infer", "--workers", "1", "--quiet", "--out", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    rows = json.loads((out / "metrics.json").read_text())
+    assert [r["walk"] for r in rows] == ["p0_nocoffee_adaptive_positions.pkl"]
+    r = rows[0]
+    assert r["paper_min_distance_m"] == pytest.approx(0.8809, abs=1e-3)  # its metrics.txt
+    assert 10.0 < r["paper_flight_s"] < 13.0 and r["paper_travel_time_s"] > r["paper_flight_s"]
+    assert r["violations"] == 0 and r["reached_goal"]
+    report = (out / "report.md").read_text()
+    line = next(ln for ln in report.splitlines() if ln.startswith("| p0_nocoffee_adaptive |"))
+    assert "0.88, 13.7" in line

@@ -69,6 +69,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="companion option: time constant of her heading estimate, seconds "
                    "(PredictorSettings.heading_tau_s) "
                    "[the preset's: 0.7; cautious 0.2]")  # fmt: skip
+    p.add_argument("--human-model", default="wary", choices=HUMAN_MODELS,
+                   help="companion option: wary (the known goals and a heading goal, a goal at "
+                   "infinity along her recent heading: the defaults) or paper (the paper's exact "
+                   "model, the known goals only) [wary]")  # fmt: skip
     p.add_argument("--oracle", nargs="?", const="all", metavar="H_S",
                    help="evaluation floor, never flown: the planner gets her true future as its "
                    "forecast (no H_S), or its own forecast plus her truth over the first H_S "
@@ -76,11 +80,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_fault_arguments(p)
 
 
+HUMAN_MODELS = ("wary", "paper")  # --human-model: with or without the heading goal
+
+
 def predictor_settings(
     args: argparse.Namespace, base: PredictorSettings | None = None
 ) -> PredictorSettings:
-    """``base`` (the companion's predictor) with ``--forecast-margin`` / ``--heading-tau``."""
-    kw: dict[str, float] = {}
+    """``base`` (the companion's predictor) with ``--forecast-margin`` / ``--heading-tau`` /
+    ``--human-model``."""
+    kw: dict[str, float | bool] = {}
+    model = getattr(args, "human_model", "wary")
+    if model not in HUMAN_MODELS:
+        raise InputError(f"--human-model {model!r}: one of {', '.join(HUMAN_MODELS)}")
+    if model == "paper":
+        kw["heading_goal"] = False
     for flag, name in (("forecast_margin", "forecast_speed_margin"),
                        ("heading_tau", "heading_tau_s")):  # fmt: skip
         v = getattr(args, flag, None)

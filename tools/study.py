@@ -48,7 +48,25 @@ def _run_job(job: Job) -> dict[str, Any]:
     scenario = load_scenario(job.scenario)
     walk = _load_walk(job, scenario)
     res = run_one(scenario, walk, job.method, job.settings)
-    return {"env": job.env, "walk": job.walk_name, **res}
+    return {"env": job.env, "walk": job.walk_name, **res, **paper_drone(job.walk_spec)}
+
+
+def paper_drone(walk_spec: str) -> dict[str, float]:
+    """What the paper's own drone did on this run (a study log's metrics.txt, first leg), or {}:
+    ``paper_min_distance_m``, ``paper_travel_time_s`` (as its logger wrote it: from the leg's
+    start), ``paper_flight_s`` (from when it set off to the leg's last sample)."""
+    from tools.paper_study import metrics_path, read_leg_metrics, read_study_run, robot_start_s
+
+    if not walk_spec.endswith("_positions.pkl") or not metrics_path(walk_spec).exists():
+        return {}
+    leg = read_leg_metrics(metrics_path(walk_spec))[0]
+    run = read_study_run(walk_spec)
+    end_s = float(run.t_s[run.leg_starts[1] - 1] if len(run.leg_starts) > 1 else run.t_s[-1])
+    return {
+        "paper_min_distance_m": leg.min_distance_m,
+        "paper_travel_time_s": leg.travel_time_s,
+        "paper_flight_s": end_s - float(run.t_s[0]) - robot_start_s(run),
+    }
 
 
 def run_jobs(
@@ -162,9 +180,49 @@ def write_report(results: list[dict[str, Any]], out: Path, command: str) -> list
         v = [r[key] for r in clean if key in r]
         if v:
             lines.append(f"- {key}: median over flights {np.median(v):.2f}")
+    lines += _paper_drone_table(clean)
     (out / "report.md").write_text("\n".join(lines) + "\n")
     _plots(clean, out)
     return rows
+
+
+def _paper_drone_table(results: list[dict[str, Any]]) -> list[str]:
+    """Per run of the paper's study: ours beside what the paper's own drone did on that run."""
+    rs = [r for r in results if "paper_min_distance_m" in r]
+    if not rs:
+        return []
+    methods = [m for m in METHODS if any(r["method"] == m for r in rs)]
+    methods += sorted({r["method"] for r in rs} - set(methods))
+    head = " | ".join(f"{m}: closest (m), time (s), entries" for m in methods)
+    lines = [
+        "",
+        "## Beside the paper's drone, run by run",
+        "",
+        "The paper's drone's closest approach and travel time as its logger wrote them (time from "
+        "the leg's start; in brackets from when it set off); ours from when our drone set off.",
+        "",
+        f"| run | paper: closest (m), time (s) | {head} |",
+        "|---|---|" + "---|" * len(methods),
+    ]
+    by = {(r["walk"], r["method"]): r for r in rs}
+    for w in sorted({r["walk"] for r in rs}):
+        p = next(r for r in rs if r["walk"] == w)
+        cells = []
+        for m in methods:
+            r = by.get((w, m))
+            cells.append(
+                "-"
+                if r is None
+                else f"{_fmt(r['min_distance_m'])}, "
+                f"{_fmt(r['travel_time_s'], 1)}, {r['violations']}"
+            )
+        lines.append(
+            f"| {w.replace('_positions.pkl', '')} | {_fmt(p['paper_min_distance_m'])}, "
+            f"{_fmt(p['paper_travel_time_s'], 1)} ({_fmt(p['paper_flight_s'], 1)}) | "
+            + " | ".join(cells)
+            + " |"
+        )
+    return lines
 
 
 def _plots(results: list[dict[str, Any]], out: Path) -> None:
