@@ -246,6 +246,7 @@ class Daemon:
         self._mission_lock = threading.Lock()  # mission_active + cell writes, core vs main
         self.cell = PlanCell(static_plan(np.zeros(3), time.monotonic()))
         self._streaming_enabled = False  # nothing is sent before the first hold point is known
+        self._setpoint_period_s = 1.0 / cfg.mavlink.setpoint_rate_hz
         self.streamer = SetpointStreamer(
             self.link, self._setpoint_source, rate_hz=cfg.mavlink.setpoint_rate_hz
         )
@@ -306,12 +307,13 @@ class Daemon:
             self.log.log("/events", {"text": f"autopilot heartbeat {event.value}"}, time.time_ns())
 
     def _setpoint_source(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-        """Streamer thread: sample the latest plan at now.  Only reads."""
+        """Streamer thread: the latest plan's setpoint at now (its position then, its mean
+        velocity over the next setpoint period: ``Plan.setpoint``).  Only reads."""
         if not self._streaming_enabled:
             return None
         plan, meta = self.cell.get()
         now_s = time.monotonic()
-        pos, vel = plan.sample(max(now_s, float(plan.times_s[0])))
+        pos, vel = plan.setpoint(max(now_s, float(plan.times_s[0])), self._setpoint_period_s)
         self._ref_q.append((now_s, pos, self.mission_active))
         if meta.plan_id != self._last_used_plan:
             self._last_used_plan = meta.plan_id

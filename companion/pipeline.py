@@ -6,7 +6,7 @@ One object that the evaluation harness (lockstep, faster than real time) and the
     core = Pipeline(settings, room, goals_m, bound_m, robot_start_enu_m, robot_goal_enu_m)
     core.on_pose("h0", t_s, xy_m)      # whenever a pose arrives (validated upstream)
     core.step(now_s)                   # belief updates at a fixed rate, forecast + replan when due
-    pos, vel = core.setpoint(now_s)    # the reference along the current plan, at any time
+    pos, vel = core.setpoint(now_s, 0.02)  # the reference now, its mean velocity over 20 ms
 
 Per person: a constant-velocity Kalman filter (``tracker``), then the confidence-aware predictor
 updated every ``predictor.dt_s`` from the filtered position (a period with no accepted sample only
@@ -53,6 +53,7 @@ def parse_method(method: str) -> float | None:
 
 
 ESCAPE_REACTIONS = ("widen", "land", "none")
+SETPOINT_INTERVAL_S = 0.02  # the setpoint period: 50 Hz, as the daemon streams and wary eval steps
 PRESETS = ("paper", "cautious")  # PipelineSettings.preset(name)
 REACTION_KEYS = (
     "lost_person_forecasts", "lost_episodes", "overruns", "replans_skipped",
@@ -569,9 +570,24 @@ class Pipeline:
         )  # fmt: skip
         return replace(occ, sat=occ.sat + nf)  # union bound: the masses add
 
-    def setpoint(self, now_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Reference (position_enu_m, velocity_enu_mps) along the current plan at now_s."""
-        return self.plan.sample(max(now_s, float(self.plan.times_s[0])))
+    def setpoint(
+        self, now_s: float, interval_s: float = SETPOINT_INTERVAL_S
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The setpoint for the vehicle at now_s: (position_enu_m, velocity_enu_mps), the
+        reference along the current plan at now_s and its mean velocity over the next
+        ``interval_s``, the setpoint period (``Plan.setpoint``: the vehicle's reference, moved on
+        at that velocity, meets the next setpoint whatever the plan's knots).
+
+        The velocity is checked against the planner's per-axis speed, the kinematic model the
+        tracking certificate covers; a plan that breaks it raises (a bug, never clipped)."""
+        pos, vel = self.plan.setpoint(max(now_s, float(self.plan.times_s[0])), interval_s)
+        speed_mps = self.settings.planner.speed_mps
+        if np.any(np.abs(vel) > speed_mps * (1 + 1e-6)):  # the planner's own tolerance
+            raise AssertionError(
+                f"pipeline invariant: setpoint velocity {vel.tolist()} m/s at t = {now_s} s "
+                f"exceeds the planner's {speed_mps} m/s per axis (plan {self.plan.kind!r})"
+            )
+        return pos, vel
 
     def reached_goal(self, now_s: float) -> bool:
         if self.goal_enu_m is None:

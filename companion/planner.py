@@ -190,6 +190,27 @@ class Plan:
         )
         return pos, self.velocities_enu_mps[i].copy()
 
+    def setpoint(self, t_s: float, interval_s: float) -> tuple[FloatArray, FloatArray]:
+        """What a vehicle is handed at t_s for the next ``interval_s`` (the setpoint period):
+        (position_enu_m at t_s, mean velocity_enu_mps over [t_s, t_s + interval_s]).
+
+        The vehicle moves its reference on at the setpoint's velocity until the next setpoint
+        (``sitl.vehicle.SimVehicle``; the SITL autopilot and PX4's feed-forward likewise), so the
+        velocity must be the one that takes it to the next setpoint's position, whatever the
+        plan's knots.  ``sample``'s velocity is the segment's at t_s: at a knot just after t_s
+        (a late plan's start ``now + latency`` can round an ulp past the control step it falls
+        on) it is the segment before the knot, held for the whole period, and the next setpoint
+        is |dv| * interval_s (5 mm at 0.25 m/s and 20 ms) away from where the vehicle put its
+        reference: a jump outside the certificate's kinematic model.  The mean over the interval
+        is a convex combination of the segments' velocities (Delta p / Delta t between knots), so
+        it keeps their per-axis speed limit; with no knot inside the interval it is the
+        segment's velocity (up to rounding)."""
+        if not (math.isfinite(interval_s) and interval_s > 0):
+            raise ValueError(f"setpoint interval must be finite and > 0, got {interval_s}")
+        pos, _ = self.sample(t_s)
+        nxt, _ = self.sample(t_s + interval_s)
+        return pos, (nxt - pos) / interval_s
+
 
 def _vec3(value: ArrayLike, what: str) -> FloatArray:
     try:

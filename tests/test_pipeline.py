@@ -10,12 +10,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from companion.pipeline import Pipeline, PipelineSettings, lost_person_occupancy, parse_method
-from companion.planner import PAPER_ROBOT_GOAL_ENU_M, PAPER_ROBOT_START_ENU_M, PAPER_ROOM
+from companion.pipeline import (
+    Pipeline,
+    PipelineSettings,
+    hold_plan,
+    lost_person_occupancy,
+    parse_method,
+    splice_plans,
+)
+from companion.planner import PAPER_ROBOT_GOAL_ENU_M, PAPER_ROBOT_START_ENU_M, PAPER_ROOM, Plan
 from companion.settings import PredictorSettings, log_spaced
 
 GOALS_M = [(-0.17, 2.60)]  # the paper room's known goal
@@ -149,6 +157,95 @@ def test_the_setpoint_is_along_the_plan_within_the_speed_limit() -> None:
     assert np.all(step <= speed * CONTROL_DT_S + 1e-9)
     assert np.all(np.abs(np.array(out["vel"])) <= speed + 1e-9)
     assert pos[-1, 1] < START[1] - 1.0  # and it did fly
+
+
+def line_plan(
+    t0_s: float, p0_m: np.ndarray, vels_mps: list[list[float]], dt_s: float = 0.2
+) -> Plan:
+    """A plan from p0_m at t0_s, one segment of dt_s per velocity, then hold (as the planner's:
+    knots at t0_s + k dt_s, each velocity its segment's)."""
+    vel = np.array([*vels_mps, [0.0, 0.0, 0.0]])
+    times = t0_s + dt_s * np.arange(len(vel))
+    pos = p0_m + np.concatenate([np.zeros((1, 3)), np.cumsum(vel[:-1] * dt_s, axis=0)])
+    return replace(hold_plan(p0_m, t0_s), times_s=times, positions_enu_m=pos,
+                   velocities_enu_mps=vel, kind="progress")  # fmt: skip
+
+
+def vehicle_reference_jumps_m(setpoints: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The reference jump the vehicle sees at each control step: ``SimVehicle`` moves its
+    reference on at the setpoint's velocity until the next setpoint; the jump is how far the next
+    setpoint's position is from where it got to (per control step, largest axis)."""
+    from sitl.factory import load_vehicle_and_certificate
+    from sitl.vehicle import SimVehicle
+
+    params, cert = load_vehicle_and_certificate()
+    sim = SimVehicle(params, cert, ground_z_m=None)
+    sim.reset(setpoints[0][0])
+    jumps = []
+    for n, (pos, vel) in enumerate(setpoints):
+        if n > 0:
+            sim.advance_to(n * CONTROL_DT_S)
+            jumps.append(float(np.max(np.abs(sim.reference_enu_m - pos))))
+        sim.set_reference(pos, vel)
+    return np.array(jumps)
+
+
+def test_setpoints_meet_at_a_spliced_knot_an_ulp_after_a_control_step() -> None:
+    """Trial 94 of docs/faults.md's overrun row, reduced: a late plan planned ahead by 0.5 s at
+    0.7 s starts at 0.7000000000000001 + 0.5 = 1.2000000000000002, one ulp after the control
+    step 60 * 0.02 = 1.2.  The plan's own sample there is the segment's before the knot, so a
+    vehicle handed that velocity for 20 ms ended 5 mm (0.25 m/s x 20 ms on x and z) from the next
+    setpoint.  The setpoint's mean velocity over the control interval meets it."""
+    t_plan_s = 0.7000000000000001  # 35 * 0.02 as the lockstep's grid has it
+    t_new_s = t_plan_s + 0.5
+    assert t_new_s > 60 * CONTROL_DT_S  # the knot is just after a control step
+    current = line_plan(0.0, START, [[0.0, -0.25, 0.0]] * 20)  # along y, x and z still
+    new = line_plan(t_new_s, current.sample(t_new_s)[0], [[0.25, -0.25, -0.25]] * 10)
+    core = make()
+    core.plan = splice_plans(current, new, t_plan_s)
+    ts = [n * CONTROL_DT_S for n in range(35, 100)]
+    setpoints = [core.setpoint(t, CONTROL_DT_S) for t in ts]
+    jumps = vehicle_reference_jumps_m(setpoints)
+    assert jumps.max() < 1e-9, jumps.max()  # was 5 mm
+    speed = core.settings.planner.speed_mps
+    assert np.all(np.abs([v for _, v in setpoints]) <= speed * (1 + 1e-9))
+    # the old sampler (the plan's velocity at t) on the same plan: the 5 mm jump at the knot
+    old = vehicle_reference_jumps_m([core.plan.sample(t) for t in ts])
+    assert old.max() == pytest.approx(0.25 * CONTROL_DT_S, rel=1e-6)
+    assert ts[int(np.argmax(old)) + 1] == pytest.approx(1.22)  # seen at the step after the knot
+
+
+@pytest.mark.parametrize("knot_s", [1.19, 1.1999, 1.2000000000000002, 1.2])
+def test_setpoints_meet_across_a_knot_anywhere_between_control_steps(knot_s: float) -> None:
+    """A knot off the control grid (as the daemon's streamer always has: it samples at its own
+    clock), where the velocity turns round on y and the plan then ends between two steps: the
+    vehicle's reference never jumps, and the mean velocity keeps the per-axis speed limit."""
+    a = line_plan(0.0, START, [[0.25, -0.25, 0.0]])
+    plan = replace(
+        a,
+        times_s=np.array([0.0, knot_s, knot_s + 0.31]),
+        positions_enu_m=START + np.array([[0, 0, 0], [0.25 * knot_s, -0.25 * knot_s, 0],
+                                          [0.25 * knot_s, -0.25 * knot_s + 0.25 * 0.31, 0]]),
+        velocities_enu_mps=np.array([[0.25, -0.25, 0.0], [0.0, 0.25, 0.0], [0.0, 0.0, 0.0]]),
+    )  # fmt: skip
+    setpoints = [plan.setpoint(n * CONTROL_DT_S, CONTROL_DT_S) for n in range(100)]
+    assert vehicle_reference_jumps_m(setpoints).max() < 1e-9
+    vel = np.array([v for _, v in setpoints])
+    assert np.all(np.abs(vel) <= 0.25 * (1 + 1e-9))
+    np.testing.assert_allclose(vel[-1], 0.0, atol=1e-12)  # held at the end, no overshoot
+    old = vehicle_reference_jumps_m([plan.sample(n * CONTROL_DT_S) for n in range(100)])
+    assert old.max() > 1e-3  # the instantaneous velocity did jump (2.5 to 10 mm)
+
+
+def test_setpoint_and_splice_invariants_raise() -> None:
+    core = make()
+    for bad in (0.0, -0.02, math.nan, math.inf):
+        with pytest.raises(ValueError, match="setpoint interval"):
+            core.setpoint(0.0, bad)
+    # a plan faster than the planner's per-axis speed is refused, never streamed or clipped
+    core.plan = line_plan(0.0, START, [[0.0, -0.3, 0.0]])
+    with pytest.raises(AssertionError, match="pipeline invariant: setpoint velocity"):
+        core.setpoint(0.1)
 
 
 def test_plans_start_from_the_reference_state() -> None:

@@ -142,7 +142,7 @@ def run_one(
         if core.goal_enu_m is None and t >= delay_s - 1e-9:
             core.set_goal(goal)  # the robot sets off (after the scenario's start delay)
         core.step(t, plan_latency_s(fs, fault_rng))
-        ref_pos, ref_vel = core.setpoint(t)
+        ref_pos, ref_vel = core.setpoint(t, es.control_dt_s)
         sim.set_reference(ref_pos, ref_vel)
         if n > 0:
             sim.advance_to(t)
