@@ -53,6 +53,7 @@ def parse_method(method: str) -> float | None:
 
 
 ESCAPE_REACTIONS = ("widen", "land", "none")
+SPLICE_CONTINUITY_M = 1e-6  # splice_plans: the new plan starts this close to the current one
 SETPOINT_INTERVAL_S = 0.02  # the setpoint period: 50 Hz, as the daemon streams and wary eval steps
 PRESETS = ("paper", "cautious")  # PipelineSettings.preset(name)
 REACTION_KEYS = (
@@ -635,7 +636,13 @@ def hold_plan(pos: NDArray[np.float64], t_s: float) -> Plan:
 def splice_plans(current: Plan, new: Plan, now_s: float) -> Plan:
     """``new`` as it takes over from ``current`` at now_s: if it starts later (planned ahead, from
     where ``current`` is at its start), ``current`` from now_s to that start, then ``new``; the
-    reference stays continuous.  A plan starting by now_s is returned as it is."""
+    reference stays continuous.  A plan starting by now_s is returned as it is.
+
+    Each spliced segment's velocity is its own (Delta p / Delta t to the next knot), as the
+    planner's: ``current``'s velocity sampled at a knot would be the segment's before a knot of
+    ``current`` that lies within 1 ns after it (dropped as a duplicate).  ``new`` must start where
+    ``current`` is then (within ``SPLICE_CONTINUITY_M``), else ValueError: a jump there would be
+    outside the planner's kinematic model."""
     t_new = float(new.times_s[0])
     if t_new <= now_s + 1e-9:
         return new
@@ -643,7 +650,15 @@ def splice_plans(current: Plan, new: Plan, now_s: float) -> Plan:
     inner = ts[(ts > now_s + 1e-9) & (ts < t_new - 1e-9)]
     knots = np.concatenate([[now_s], inner])
     pos = np.array([current.sample(max(t, float(ts[0])))[0] for t in knots])
-    vel = np.array([current.sample(max(t, float(ts[0])))[1] for t in knots])
+    gap_m = float(np.max(np.abs(current.sample(t_new)[0] - new.positions_enu_m[0])))
+    if gap_m > SPLICE_CONTINUITY_M:
+        raise ValueError(
+            f"splice at {now_s} s: the new plan starts {gap_m} m from where the current one is at "
+            f"its start ({t_new} s)"
+        )
+    ends_m = np.concatenate([pos[1:], new.positions_enu_m[:1]])
+    ends_s = np.concatenate([knots[1:], [t_new]])
+    vel = (ends_m - pos) / (ends_s - knots)[:, None]
     return replace(
         new,
         times_s=np.concatenate([knots, new.times_s]),

@@ -215,6 +215,25 @@ def test_setpoints_meet_at_a_spliced_knot_an_ulp_after_a_control_step() -> None:
     assert ts[int(np.argmax(old)) + 1] == pytest.approx(1.22)  # seen at the step after the knot
 
 
+def test_a_splice_s_velocities_are_its_segments_at_a_knot_an_ulp_after_now() -> None:
+    """The current plan turns at 3 * 0.2 = 0.6000000000000001, one ulp after the control step
+    30 * 0.02 = 0.6 where the late plan is spliced in.  That knot is dropped as a duplicate of
+    now; the spliced segment from now is the turned one, and its velocity must say so (it was
+    the velocity before the turn: Plan.velocities_enu_mps no longer matched the positions)."""
+    now_s = 30 * CONTROL_DT_S
+    current = line_plan(0.0, START, [[0.0, -0.25, 0.0]] * 3 + [[0.25, 0.0, 0.0]] * 10)
+    assert current.times_s[3] > now_s
+    new = line_plan(1.4, current.sample(1.4)[0], [[0.0, 0.0, -0.25]] * 3)
+    sp = splice_plans(current, new, now_s)
+    assert sp.times_s[0] == now_s and sp.times_s[1] == pytest.approx(0.8)
+    np.testing.assert_allclose(sp.velocities_enu_mps[0], [0.25, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(
+        sp.velocities_enu_mps[:-1] * np.diff(sp.times_s)[:, None],
+        np.diff(sp.positions_enu_m, axis=0),
+        atol=1e-12,
+    )
+
+
 @pytest.mark.parametrize("knot_s", [1.19, 1.1999, 1.2000000000000002, 1.2])
 def test_setpoints_meet_across_a_knot_anywhere_between_control_steps(knot_s: float) -> None:
     """A knot off the control grid (as the daemon's streamer always has: it samples at its own
@@ -246,6 +265,11 @@ def test_setpoint_and_splice_invariants_raise() -> None:
     core.plan = line_plan(0.0, START, [[0.0, -0.3, 0.0]])
     with pytest.raises(AssertionError, match="pipeline invariant: setpoint velocity"):
         core.setpoint(0.1)
+    # a late plan must start where the current one is at its start
+    current = line_plan(0.0, START, [[0.0, -0.25, 0.0]] * 10)
+    away = line_plan(1.0, current.sample(1.0)[0] + [0.0, 0.0, 0.01], [[0.25, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="starts 0.01"):
+        splice_plans(current, away, 0.5)
 
 
 def test_plans_start_from_the_reference_state() -> None:
