@@ -84,6 +84,10 @@ def test_tracking_error_stays_within_the_certificate_under_the_worst_disturbance
     err, bound = np.array(res["max_tracking_error_m"]), np.array(res["bound_m"])
     assert np.all(err <= bound), (err, bound)
     assert err[0] > 0.9 * bound[0]  # the adversary really pushed to the edge of the box
+    # and from telemetry: no escape, the guarantee kept (docs/faults.md)
+    assert res["reactions"]["tracking_escapes"] == 0 and res["guarantee_holds"]
+    assert res["true_bound_violation_steps"] == 0
+    assert np.all(np.array(res["max_observed_error_m"]) <= bound)
     assert res["violations"] == 0
     assert res["min_distance_m"] >= paper_room.keep_out_side_m / 2
 

@@ -220,13 +220,19 @@ def test_a_widened_box_that_does_not_fit_the_room_lands() -> None:
 
 def test_a_late_plan_planned_ahead_splices_without_a_jump() -> None:
     core = make()
-    ref = []
+    ref, vel = [], []
     for n in range(200):  # 4 s, every plan 0.3 s late (later than the 0.2 s period)
         t = 0.02 * n
         core.step(t, plan_latency_s=0.3)
-        ref.append(core.setpoint(t)[0])
+        pos, v = core.setpoint(t, 0.02)
+        ref.append(pos)
+        vel.append(v)
     jumps = np.max(np.abs(np.diff(np.array(ref), axis=0)), axis=1)
     assert jumps.max() <= 0.25 * 0.02 + 1e-9  # never faster than the speed limit: no jump
+    # and each setpoint's velocity takes the vehicle's reference to the next one: no jump as the
+    # vehicle sees it at a spliced knot either (test_pipeline.py has one an ulp off the grid)
+    seen = np.max(np.abs(np.diff(np.array(ref), axis=0) - 0.02 * np.array(vel[:-1])), axis=1)
+    assert seen.max() < 1e-9
     r = core.reactions
     assert r["overruns"] >= 12 and r["replans_skipped"] >= 12
     assert r["late_plans_discarded"] == 1  # the first (not planned ahead: no latency seen yet)
@@ -364,6 +370,51 @@ def test_flight_with_a_planner_that_overruns_every_period(paper_room, crossing) 
     assert r["late_plans_adopted"] == res["plans"] > 30
     assert r["late_plans_discarded"] <= 2
     assert res["violations"] == 0 and res["reached_goal"]
+
+
+def assert_inside_the_box(res: dict) -> None:  # type: ignore[type-arg]
+    """No tracking escape: the observed error (telemetry vs the reference the vehicle tracked)
+    and the simulator's own within E, the guarantee kept, no reaction to an escape."""
+    bound = np.array(res["bound_m"])
+    r = res["reactions"]
+    assert r["tracking_escapes"] == 0 and r["widenings"] == 0 and r["landings"] == 0, r
+    assert res["guarantee_holds"] and res["true_bound_violation_steps"] == 0
+    observed = np.array(res["max_observed_error_m"])
+    assert np.all(observed <= bound), (observed, bound)
+    assert np.all(np.array(res["max_tracking_error_m"]) <= bound)
+    assert res["effective_bound_m"] == res["bound_m"]
+
+
+@pytest.mark.slow
+def test_late_plans_under_the_worst_case_adversary_stay_in_the_box(paper_room, crossing) -> None:  # type: ignore[no-untyped-def]
+    """Every plan 0.3 s late, spliced ahead, under the worst-case disturbance: before the
+    setpoint's velocity was the mean over the control interval, a spliced knot an ulp after a
+    control step made the vehicle's reference jump 5 mm and the error left E (2 escapes, 1.017 x
+    the bound on this flight)."""
+    res = flight(paper_room, crossing, disturbance="worst", extra_time_s=2.0,
+                 faults=FaultSettings(overrun_s=0.3))  # fmt: skip
+    assert res["reactions"]["late_plans_adopted"] > 30
+    assert_inside_the_box(res)
+    assert res["max_observed_error_m"][0] > 0.9 * res["bound_m"][0]  # pushed to the edge
+    assert res["violations"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", [94, 11])
+def test_the_overrun_flights_that_left_the_box_stay_inside_it(index: int) -> None:
+    """docs/faults.md's row "30 % of replans 0.5 s late" (seed 4, N = 100, the cautious preset):
+    trials 94 and 11 are worst-case-adversary flights that left E by 3.5 % and 3.4 % (a 5 mm and
+    a 10 mm reference jump at a spliced knot); replayed, they stay inside."""
+    from tools.montecarlo_eval import replay
+
+    es = EvalSettings(pipeline=PipelineSettings.cautious(),
+                      faults=FaultSettings(overrun_s=0.5, overrun_prob=0.3))  # fmt: skip
+    res = replay(4, index, load_scenario("paper-room"), record=False, settings=es)
+    assert res["trial"]["disturbance"] == "worst"
+    assert res["reactions"]["late_plans_adopted"] >= 3
+    assert_inside_the_box(res)
+    assert not res["tracking_escape"] and not res["violated"]
+    assert res["tracking_ratio"] > 0.99  # the adversary still pushed to the edge of the box
 
 
 # -- the flags ----------------------------------------------------------------------------------
