@@ -195,8 +195,8 @@ class Plan:
         (position_enu_m at t_s, mean velocity_enu_mps over [t_s, t_s + interval_s]).
 
         The vehicle moves its reference on at the setpoint's velocity until the next setpoint
-        (``sitl.vehicle.SimVehicle``; the SITL autopilot and PX4's feed-forward likewise), so the
-        velocity must be the one that takes it to the next setpoint's position, whatever the
+        (``sitl.vehicle.SimVehicle`` and the SITL autopilot; PX4 takes it as feed-forward), so
+        the velocity must be the one that takes it to the next setpoint's position, whatever the
         plan's knots.  ``sample``'s velocity is the segment's at t_s: at a knot just after t_s
         (a late plan's start ``now + latency`` can round an ulp past the control step it falls
         on) it is the segment before the knot, held for the whole period, and the next setpoint
