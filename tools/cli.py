@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sitl": ("sitl.cli", "run the software-in-the-loop MAVLink quadrotor"),
     "companion": ("companion.cli", "the companion daemon: Zenoh poses in, MAVLink setpoints out"),
     "mocap-bridge": ("tools.bridge_cli", "publish poses on Zenoh from recordings or mocap"),
+    "walkstats": ("tools.walkstats_cli", "recorded people vs the Monte-Carlo walkers: a table"),
 }
 
 
