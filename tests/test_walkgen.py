@@ -146,6 +146,19 @@ def test_detour_leaves_the_line_as_recorded_detours_do(crowd):
     assert np.linalg.norm(w2.xy_m - c, axis=1).min() > 0.2 + 0.25
 
 
+def test_a_trip_speed_the_bends_cap_does_not_leave_her_crawling():
+    """Monte-Carlo trial 102 of seed 0 (paper-room): the drawn 0.63 m/s is more than this
+    detour's bends allow (about 0.52 m/s).  The cruise-speed secant used to step to its
+    0.05 m/s floor there, and she walked 4 m in 75 s; now the closest reachable trip speed."""
+    w = detour(
+        (-0.97887, 1.60540), (1.01692, 0.17970), (0.04217, 0.84231), 0.25011,
+        seed=2020827230, speed_mps=0.62810, dwell_goal_s=0.33,
+    )  # fmt: skip
+    trip = walk_stats(w)["trip_speed_mps"]
+    assert 0.4 < trip < 0.63, trip
+    assert w.duration_s < 15.0
+
+
 def test_detour_errors():
     with pytest.raises(ValueError, match="does not block the straight walk"):
         detour(START, GOAL, (1.5, 2.5), 0.2, seed=0)

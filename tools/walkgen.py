@@ -284,6 +284,7 @@ def _leg(
     cruise = 1.25 * target
     t, s, _v, lat = _integrate_leg(path, style, cruise, seed)
     avg = _trip_speed(path.length_m, t, s)
+    tried = [(cruise, avg, t, s, lat)]
     prev: tuple[float, float] | None = None
     for _ in range(8):  # secant on cruise -> trip speed (increasing, near-proportional)
         if abs(avg - target) < 1e-3 or cruise >= 2.5:
@@ -292,10 +293,21 @@ def _leg(
             nxt = cruise * target / avg
         else:
             nxt = cruise + (target - avg) * (cruise - prev[0]) / (avg - prev[1])
+        # At most a factor 2 per step: where the bends' speed cap binds all along the leg the
+        # trip speed saturates, the secant's slope goes to 0 and its step is wild (it once sent
+        # cruise to its 0.05 m/s floor and left a walker crawling 4 m in 75 s).
+        nxt = min(2.0 * cruise, max(0.5 * cruise, nxt))
         prev = (cruise, avg)
         cruise = float(min(2.5, max(0.05, nxt)))
         t, s, _v, lat = _integrate_leg(path, style, cruise, seed)
         avg = _trip_speed(path.length_m, t, s)
+        tried.append((cruise, avg, t, s, lat))
+    if abs(avg - target) >= 1e-3:  # not converged: the trip speed saturates below the target
+        # the closest trip speed; of those within 0.5 % of it, the lowest cruise (a saturated
+        # leg gains nothing from a faster cruise but a sprint on its straight bits)
+        err = min(abs(x[1] - target) for x in tried)
+        ok = [x for x in tried if abs(x[1] - target) <= err + 0.005 * target]
+        cruise, avg, t, s, lat = min(ok, key=lambda x: x[0])
     i = np.clip(np.searchsorted(path.s, s), 0, len(path.s) - 1)
     base = np.column_stack(
         [np.interp(s, path.s, path.pts[:, 0]), np.interp(s, path.s, path.pts[:, 1])]
