@@ -267,9 +267,10 @@ def test_nearfield_flag_sets_the_pipeline_and_reaches_a_monte_carlo_replay() -> 
 
 
 def test_preset_flag_reaches_the_flight(capsys: pytest.CaptureFixture[str]) -> None:
-    """``--preset cautious`` flies the cautious companion: trial 43 of seed 0 (the defaults'
-    first Monte-Carlo violator: 58 violating steps, 0.048 m) is clean with it (0.570 m)."""
-    replay = ["--monte-carlo", "1000", "--mc-replay", "43"]
+    """``--preset cautious`` flies the cautious companion: trial 33 of seed 0 (the defaults'
+    first Monte-Carlo violator with the issue-13 walkers: 40 violating steps, 0.054 m) is clean
+    with it (0.254 m).  (With the old walkers this was trial 43: 58 steps, 0.048 m; 0.570 m.)"""
+    replay = ["--monte-carlo", "1000", "--mc-replay", "33"]
     assert _cli(replay, capsys)[0] == 1  # the replayed flight violated
     assert _cli([*replay, "--preset", "cautious"], capsys)[0] == 0
     with pytest.raises(SystemExit) as exc:
@@ -277,15 +278,34 @@ def test_preset_flag_reaches_the_flight(capsys: pytest.CaptureFixture[str]) -> N
     assert exc.value.code == 2 and "invalid choice: 'brave'" in capsys.readouterr().err
 
 
+def _pinned_trial_586():  # type: ignore[no-untyped-def]
+    """Trial 586 of seed 1 as it was drawn before the issue-13 walkers, with its walk, from
+    tests/data (every trial's walk changed with the walkers; this flight is about the planner's
+    fallback, so its walk is kept as recorded: ``Trial`` JSON and the walk's CSV)."""
+    from tools.montecarlo_eval import Trial
+    from tools.walkio import load_walk
+
+    data = Path(__file__).parent / "data"
+    d = json.loads((data / "mc-seed1-trial586-old-walkers.json").read_text())
+    for k in ("points_m", "known_goals_m"):
+        d[k] = tuple(tuple(p) for p in d[k])
+    for k in ("robot_start_m", "robot_goal_m"):
+        d[k] = tuple(d[k])
+    return Trial(**d), load_walk(data / "mc-seed1-trial586-old-walkers-walk.csv")
+
+
 def test_cautious_preset_escapes_instead_of_dithering() -> None:
     """The cautious preset's fallback is ``escape`` (keep every marginal <= P_th for as long as
     possible), not ``minimax``.  Trial 586 of seed 1, a held-out violator of the cautious preset
     with minimax: she sets off towards the robot and minimax turns its dodge back into her path
-    after 1.2 s of fallback (17 violating steps, closest 0.005 m); escape keeps dodging (0.64 m)."""
+    after 1.2 s of fallback (17 violating steps, closest 0.005 m); escape keeps dodging (0.64 m).
+    Flown on the trial's pinned walk (``_pinned_trial_586``); with the issue-13 walkers trial 586
+    is clean with both (0.88 m) and trials 0-99 of seed 1 have no minimax violator."""
     from dataclasses import replace
 
     from companion.pipeline import PipelineSettings
-    from tools.montecarlo_eval import companion_options, replay
+    from tools.evaluate import run_one
+    from tools.montecarlo_eval import companion_options, scenario_for
 
     cautious = PipelineSettings.cautious()
     assert cautious.planner.fallback == "escape"
@@ -293,7 +313,13 @@ def test_cautious_preset_escapes_instead_of_dithering() -> None:
     assert companion_options(EvalSettings(pipeline=cautious))["fallback"] == "escape"
     minimax = replace(cautious, planner=replace(cautious.planner, fallback="minimax"))
     base = load_scenario("paper-room")
-    r_mm = replay(1, 586, base, record=False, settings=EvalSettings(pipeline=minimax))
-    r_esc = replay(1, 586, base, record=False, settings=EvalSettings(pipeline=cautious))
+    trial, walk = _pinned_trial_586()
+    sc = scenario_for(trial, base)
+
+    def fly(pipeline: PipelineSettings) -> dict:
+        es = EvalSettings(pipeline=pipeline, disturbance=trial.disturbance, seed=trial.sim_seed)
+        return run_one(sc, walk, trial.method, es)
+
+    r_mm, r_esc = fly(minimax), fly(cautious)
     assert r_mm["violations"] >= 10 and r_mm["min_distance_m"] < 0.15
     assert r_esc["violations"] == 0 and r_esc["min_distance_m"] > 0.15

@@ -269,8 +269,11 @@ def paper_room():  # type: ignore[no-untyped-def]
 @pytest.fixture(scope="module")
 def crossing():  # type: ignore[no-untyped-def]
     """She walks east to west at y = 0.9 m and crosses the robot's line x = -0.27 at about
-    5.3 s, when the robot (2.24 -> -0.80 at 0.25 m/s) is there too (tests/test_eval.py)."""
-    return walkgen.straight((1.55, 0.9), (-1.9, 0.9), seed=1, speed_mps=0.35, dwell_goal_s=1.0)
+    6.0 s, when the robot (2.24 -> -0.80 at 0.25 m/s) is near there too (tests/test_eval.py).
+    Seed 2: with the issue-13 walkers (more sway and wander, a slower start) seed 1's walk no
+    longer brings the ghost-less drone into her under the identity swap below (0 violating
+    steps at swap times 4.5-6 s); seed 2's does (31), as seed 1's did before."""
+    return walkgen.straight((1.55, 0.9), (-1.9, 0.9), seed=2, speed_mps=0.35, dwell_goal_s=1.0)
 
 
 def flight(paper_room, crossing, method: str = "infer", **kw: object) -> dict:  # type: ignore[no-untyped-def]

@@ -61,24 +61,25 @@ def test_oracle_refuses_a_truth_outside_the_grid_and_bad_specs() -> None:
 
 @pytest.mark.slow
 def test_a_flight_the_model_loses_is_clean_with_her_true_future() -> None:
-    """Trial 43 of seed 0 with the paper's system (``PipelineSettings.paper()``, the companion's
-    defaults): it enters her keep-out (the Monte-Carlo's first violator); with her
-    true 4 s future as its forecast the same robot, planner and certificate keep clear.  The
-    decomposition: her truth over the first 1 s on top of the model changes nothing here (the
-    model's first second is right), over the first 2 s it is enough.
-    Measured: 58 violating steps, min 0.048 m with the model; 0 and 0.289 m with the oracle;
-    oracle:1 58 and 0.048 m; oracle:2 0 and 0.21 m."""
+    """Trial 35 of seed 0 with the paper's system (``PipelineSettings.paper()``, the companion's
+    defaults): it enters her keep-out (a Monte-Carlo violator with the issue-13 walkers); with
+    her true 4 s future as its forecast the same robot, planner and certificate keep clear.  The
+    decomposition: her truth over the first 1 s on top of the model is already enough here (the
+    model's first second is what it gets wrong), and so is 2 s.
+    Measured: 30 violating steps, min 0.120 m with the model; 0 and 0.338 m with the oracle;
+    oracle:1 0 and 0.228 m; oracle:2 0 and 0.426 m.  (With the old walkers this was trial 43,
+    where oracle:1 still violated: 58 steps, 0.048 m; the walks of every trial changed.)"""
     base = load_scenario("paper-room")
     paper = PipelineSettings.paper()
     runs = {
-        f: replay(0, 43, base, record=False, settings=EvalSettings(pipeline=paper, forecast=f))
+        f: replay(0, 35, base, record=False, settings=EvalSettings(pipeline=paper, forecast=f))
         for f in ("model", "oracle", "oracle:1", "oracle:2")
     }
     model, oracle = runs["model"], runs["oracle"]
     assert model["violations"] > 0 and model["min_distance_m"] < 0.15
     assert oracle["violations"] == 0 and oracle["reached_goal"]
     assert oracle["min_distance_m"] > 0.15 + 0.1  # l/2 and more than a tracking box clear
-    assert runs["oracle:1"]["violations"] > 0  # a perfect first second is not enough here
+    assert runs["oracle:1"]["violations"] == 0  # a perfect first second is enough here
     assert runs["oracle:2"]["violations"] == 0
 
 

@@ -61,11 +61,14 @@ def test_trip_speed_distribution():
 def test_straight_walkers_speed_band(crowd):
     stats = [walk_stats(w) for w in crowd["straight"]]
     trip = np.array([s["trip_speed_mps"] for s in stats])
-    # measured on the walk itself, the same way as on recordings (tools.walkgen.walk_stats)
-    assert trip.min() >= 0.34 and trip.max() <= 0.51
+    # measured on the walk itself, the same way as on recordings (tools.walkgen.walk_stats): the
+    # path on a 0.4 s grid, sway included (1.5-7.5 cm at 0.5-0.7 Hz), so it reads up to ~5 %
+    # above the drawn trip speed, which the generator solves for along the centreline
+    assert trip.min() >= 0.34 and trip.max() <= 0.53
     assert 0.44 <= np.median(trip) <= 0.50
     cruise = np.array([s["median_mps"] for s in stats])
-    assert np.all(np.abs(cruise - trip) < 0.03)  # steady walking: moving speed ~ trip speed
+    # steady walking: moving speed ~ trip speed (within the 8-16 % speed fluctuation)
+    assert np.all(np.abs(cruise - trip) < 0.05)
     assert np.all(cruise < 0.70)
 
 
@@ -79,12 +82,14 @@ def test_straight_endpoints_timing_and_shape():
     assert v[0] < 0.05  # starts from rest
     assert v[-1] < 0.05  # ends at rest (dwelling)
     acc = np.abs(np.diff(v)) / 0.05
-    assert acc.max() < 1.0  # smooth: no jumps in speed (pilot walks: p95 about 0.5 m/s^2)
+    # smooth: no jumps in speed.  Recorded walks (resampled to 10 Hz, repeats dropped) have
+    # |d speed/dt| p95 of 0.8-2.7 m/s^2 (mocap noise and sway); the generated ones about 0.4
+    assert acc.max() < 1.5
     # slows near the goal: the last 8 cm are walked slower than the cruise
     rem = np.linalg.norm(w.xy_m[1:] - GOAL, axis=1)
     assert v[(rem < 0.08) & (rem > 0.02)].max() < 0.8 * np.median(v[v > 0.1])
     lat = _lateral_m(w.xy_m, START, GOAL)
-    assert 0.01 < np.abs(lat).max() < 0.15  # sway and wander (recorded diagonal: 0.07 m)
+    assert 0.01 < np.abs(lat).max() < 0.3  # sway and wander (paper study nocoffee: 0.10-0.23 m)
 
 
 def test_straight_options():
@@ -92,7 +97,7 @@ def test_straight_options():
         START, GOAL, seed=3, speed_mps=0.4, rate_hz=50.0, dwell_start_s=1.0, dwell_goal_s=0
     )
     np.testing.assert_allclose(np.diff(w.t_s), 0.02, atol=1e-12)
-    assert walk_stats(w)["trip_speed_mps"] == pytest.approx(0.4, abs=0.01)
+    assert walk_stats(w)["trip_speed_mps"] == pytest.approx(0.4, abs=0.025)  # sway: see above
     moved = np.linalg.norm(w.xy_m - START, axis=1) > 0.03
     assert w.t_s[np.argmax(moved)] > 1.0  # stood at the start for the first second
     assert np.linalg.norm(w.xy_m[-1] - GOAL) < 1e-3  # no dwell: ends on the goal
@@ -191,12 +196,17 @@ def test_turn_away_back(after_s):
     u = (GOAL - START) / np.linalg.norm(GOAL - START)
     for seed in range(3):
         w = turn_away(START, GOAL, seed=seed, turn_after_s=after_s)
-        v = np.diff(w.xy_m, axis=0)
+        # heading of the track smoothed over 1 s (21 samples): her progress, not her gait sway
+        # (which swings the raw 20 Hz heading by up to 40 deg at a slow start)
+        ker = np.ones(21) / 21
+        sm = np.column_stack([np.convolve(w.xy_m[:, i], ker, mode="valid") for i in range(2)])
+        t_sm = w.t_s[10:-10]
+        v = np.diff(sm, axis=0)
         sp = np.linalg.norm(v, axis=1)
         cos = (v @ u) / np.maximum(sp, 1e-12)
         k = np.flatnonzero((cos < np.cos(np.radians(30))) & (sp / 0.05 > 0.1))[0]
-        assert after_s - 0.3 <= w.t_s[k] <= after_s + 1.2  # the heading leaves the goal line
-        turning = (w.t_s[:-1] >= w.t_s[k]) & (w.t_s[:-1] <= w.t_s[k] + 1.0)
+        assert after_s - 0.3 <= t_sm[k] <= after_s + 1.2  # the heading leaves the goal line
+        turning = (t_sm[:-1] >= t_sm[k]) & (t_sm[:-1] <= t_sm[k] + 1.0)
         assert (sp[turning] / 0.05).min() > 0.1  # turns while walking, without stopping
         assert np.linalg.norm(w.xy_m - GOAL, axis=1).min() > 1.0  # never reaches the goal
         assert np.linalg.norm(w.xy_m[-1] - START) < 0.01  # walked back to where she came from
@@ -236,10 +246,11 @@ def test_room_checks():
 
 def test_generate_specs():
     w = generate("detour:side=left,dev=1.0", seed=2)
-    assert np.abs(_lateral_m(w.xy_m, START, GOAL)).max() == pytest.approx(1.0, abs=0.06)
+    # the centreline's 1.0 m, plus or minus her wander (6-16 cm, squeezed near the ends)
+    assert np.abs(_lateral_m(w.xy_m, START, GOAL)).max() == pytest.approx(1.0, abs=0.15)
     assert generate("turn_away:turn=left,after=3", seed=2).source == "walkgen:turn-away:left"
     assert walk_stats(generate("straight:speed=0.4", seed=2))["trip_speed_mps"] == pytest.approx(
-        0.4, abs=0.01
+        0.4, abs=0.025
     )
     for bad, match in [
         ("run", "unknown walk generator 'run'"),
@@ -260,13 +271,29 @@ def test_generated_walks_look_like_the_recorded_ones(crowd):
     diag = walk_stats(load_walk(DATA / "pilot_walks_same_room" / "sylvia_diagonal.bag"))
     right = walk_stats(load_walk(DATA / "pilot_walks_same_room" / "sylvia_right_angle.bag"))
     gen = [walk_stats(w) for w in crowd["straight"]]
-    # straightness of a goal-directed walk: recorded 0.977, generated similar or straighter
+    from tools.walkio import Walk
+    from tools.walkstats_cli import read_study_pickle
+
+    study = [
+        walk_stats(Walk("p", *read_study_pickle(f), None, "study"))
+        for f in sorted((DATA / "paper_study_dev" / "nocoffee").glob("*_positions.pkl"))
+    ]
+    # straightness of a goal-directed walk: recorded 0.977 (pilot), 0.91-0.99 (the paper study's
+    # straight walks, median 0.934); generated within that range
     assert diag["straightness"] > 0.95
-    assert all(0.97 < g["straightness"] <= 1.0 for g in gen)
-    # sway: the recorded hat sways 0.6-1.3 cm RMS; generated walkers in the same range
+    rec = np.array([r["straightness"] for r in study])
+    assert 0.90 < rec.min() and np.median(rec) < 0.95
+    straight_gen = np.array([g["straightness"] for g in gen])
+    assert np.all((straight_gen > 0.9) & (straight_gen <= 1.0))
+    assert rec.min() < np.median(straight_gen) < rec.max()
+    # sway (RMS from the walk's own 1 s average): the pilot hat 0.6-1.3 cm, the paper study's
+    # walkers 0.7-3.4 cm (median 1.4); generated walkers in the same range
     assert 0.004 < diag["sway_rms_m"] < 0.015 and 0.004 < right["sway_rms_m"] < 0.015
+    rec_sway = np.array([r["sway_rms_m"] for r in study])
+    assert 0.005 < rec_sway.min() and rec_sway.max() < 0.04
     sway = np.array([g["sway_rms_m"] for g in gen])
-    assert 0.004 < np.median(sway) < 0.015
+    assert 0.005 < sway.min() and sway.max() < 0.04
+    assert 0.5 * np.median(rec_sway) < np.median(sway) < 2.0 * np.median(rec_sway)
     # the one pilot walker is faster than the stated indoor band; generated walkers follow the band
     assert diag["trip_speed_mps"] > 0.6
     assert np.median([g["trip_speed_mps"] for g in gen]) < diag["trip_speed_mps"]

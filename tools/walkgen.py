@@ -18,19 +18,26 @@ The walker model (one :class:`WalkerStyle` drawn per walker):
   paper's room), measured as :func:`walk_stats` measures recorded walks: distance / time
   between leaving 0.1 m of the start and arriving within 0.1 m of the goal.  The cruise speed v_c
   is solved for (secant on the simulated walk) so that this equals the drawn trip speed; it comes
-  out at 0.97-1.17 x the trip speed.
+  out at 0.87-1.19 x the trip speed (16 paper-room walkers).
 - Speed along the path.  v(t) = min(v_c * (1 + f * n(t)) * ramp(t), v_cap(s), v(t - dt) + a dt):
-  ``ramp`` is a smoothstep over ``ramp_up_s`` (gait initiation, 1.0-1.8 s), n(t) an Ornstein-
+  ``ramp`` is a smoothstep over ``ramp_up_s`` (gait initiation, 1.2-3.2 s), n(t) an Ornstein-
   Uhlenbeck process (unit variance, 1.5 s, low-passed at 0.5 s so speed stays smooth),
-  f = 6-12 %.  v_cap(s) is the curvature limit sqrt(a_lat / kappa(s)) and the stop at the path's
-  end, propagated backwards with the walker's deceleration a_dec = 0.3-0.5 m/s^2
+  f = 8-16 %.  v_cap(s) is the curvature limit sqrt(a_lat / kappa(s)) and the stop at the path's
+  end, propagated backwards with the walker's deceleration a_dec = 0.15-0.35 m/s^2
   (v_cap = sqrt(v_cap(s + ds)^2 + 2 a_dec ds)), so she slows before corners and stops at the goal.
 - Sway.  A lateral offset along the path's normal, A sin(phi) + w(t): phi advances at the gait's
-  lateral-sway frequency (0.7-0.95 Hz) scaled by v / v_c (no sway when standing), A = 0.8-2 cm
-  (head sway measured on the pilot walks' hat), w(t) a slow OU wander (2.5-5 cm, 2.5 s); both taper
-  to zero within 0.4 m of each end so the walk starts and stops exactly on its points.  Standing
-  (dwells) keeps a postural sway of about 2 mm, so a standing walker never produces the identical
-  consecutive samples that a mocap logger's repeats would.
+  lateral-sway frequency, (0.28 + 0.60 * trip speed) Hz times 0.85-1.15 (0.46-0.70 Hz at
+  0.3-0.7 m/s, +-15 %),
+  scaled by v / v_c (no sway when standing), A = 1.5-7.5 cm; w(t) a slow OU wander (6-16 cm,
+  4 s, low-passed).  Both taper to zero within 0.4 m of each end so the walk starts and stops
+  exactly on its points, and are squeezed smoothly (tanh) so that she keeps 5 cm from the walls.
+  Measured on the paper study's own walks and the pilot walks (docs/walkers.md: heading rate,
+  largest lateral departure and lateral speed).  Standing (dwells) keeps a postural sway of
+  about 2 mm, so a standing walker never produces the identical consecutive samples that a
+  mocap logger's repeats would.
+- Detours leave the line no more steeply than a cos^2 flank 1.5 times as long as the deviation
+  (46 deg at its steepest, as the coffee walkers); a leg too short for the drawn deviation gets
+  a smaller one, never less than the obstacle needs.
 
 Walks must stay inside ``room`` (default: the paper's room); a start or goal outside it, or a walk
 that would leave it, is a ``ValueError``.
@@ -58,10 +65,14 @@ PAPER_GOAL_B_M = (-2.0, 0.78)  # the triangle's second known goal (paper-triangl
 DEFAULT_RATE_HZ = 20.0
 #: Recorded detours leave the straight line by 0.7 to 1.5 m; generated ones draw from this range.
 DETOUR_DEVIATION_RANGE_M = (0.85, 1.35)
+_DETOUR_WIDTH_PER_DEV = 1.5  # a detour's cos^2 flank is this many times its deviation long
 
 _DT_S = 0.01  # integration step, 100 Hz (output is interpolated to rate_hz)
 _DS_M = 0.01  # path discretisation
 _TAPER_M = 0.4  # sway fades in/out over this distance from each end of a leg
+_WANDER_TAU_S = 4.0  # the lateral wander's correlation time (OU)
+#: Sway and wander keep her this far from the walls (squeezed smoothly, never clipped).
+WALL_CLEARANCE_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -98,14 +109,14 @@ def draw_style(rng: np.random.Generator, speed_mps: float | None = None) -> Walk
     trip = 0.35 + 0.15 * u[0] ** (1.0 / 3.0) if speed_mps is None else float(speed_mps)
     return WalkerStyle(
         trip_speed_mps=trip,
-        ramp_up_s=1.0 + 0.8 * u[1],
-        decel_mps2=0.30 + 0.20 * u[2],
+        ramp_up_s=1.2 + 2.0 * u[1],
+        decel_mps2=0.15 + 0.20 * u[2],
         accel_mps2=0.40 + 0.20 * u[3],
         lateral_accel_mps2=0.30 + 0.20 * u[4],
-        speed_fluct_frac=0.06 + 0.06 * u[5],
-        sway_amp_m=0.008 + 0.012 * u[6],
-        sway_freq_hz=0.70 + 0.25 * u[7],
-        wander_sd_m=0.025 + 0.025 * u[8],
+        speed_fluct_frac=0.08 + 0.08 * u[5],
+        sway_amp_m=0.015 + 0.060 * u[6],
+        sway_freq_hz=(0.28 + 0.60 * trip) * (0.85 + 0.30 * u[7]),
+        wander_sd_m=0.06 + 0.10 * u[8],
         dwell_s=0.5 + 1.0 * u[9],
     )
 
@@ -208,14 +219,14 @@ def _integrate_leg(
     dt = _DT_S
     a_ou = math.exp(-dt / 1.5)
     b_ou = math.sqrt(1.0 - a_ou**2)
-    a_w = math.exp(-dt / 2.5)
+    a_w = math.exp(-dt / _WANDER_TAU_S)
     b_w = math.sqrt(1.0 - a_w**2)
     phase = rng.uniform(0.0, 2.0 * math.pi)
     ou = ou_s = rng.standard_normal()
     wander = wander_s = rng.standard_normal()
     c_lp = dt / 0.5
     gain_v = math.sqrt((1.5 + 0.5) / 1.5)  # restores unit variance after the low-pass
-    gain_w = math.sqrt((2.5 + 0.5) / 2.5)
+    gain_w = math.sqrt((_WANDER_TAU_S + 0.5) / _WANDER_TAU_S)
     max_steps = int(200.0 / dt) + int(20.0 * length / max(cruise_mps, 0.05) / dt)
     chunk = 1024
     noise: list[list[float]] = []
@@ -275,10 +286,37 @@ def _trip_speed(length_m: float, t: np.ndarray, s: np.ndarray) -> float:
     return (length_m - 2 * edge) / max(t_arrive - t_leave, 1e-9)
 
 
+def _room_ahead_m(
+    pts: np.ndarray, direction: np.ndarray, room: Room, margin_m: float
+) -> np.ndarray:
+    """How far from each point along its ``direction`` (unit) before the room shrunk by margin_m."""
+    lo = np.array([room.x_min_m + margin_m, room.y_min_m + margin_m])
+    hi = np.array([room.x_max_m - margin_m, room.y_max_m - margin_m])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(
+            direction > 1e-12,
+            (hi - pts) / direction,
+            np.where(direction < -1e-12, (lo - pts) / direction, np.inf),
+        )
+    return np.maximum(0.0, t.min(axis=1))
+
+
+def _soft_limit(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """x squeezed smoothly into (-lo, hi) (lo, hi >= 0): hi tanh(x / hi) above 0, alike below."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up = np.where(hi > 0, hi * np.tanh(x / np.where(hi > 0, hi, 1.0)), 0.0)
+        down = np.where(lo > 0, lo * np.tanh(x / np.where(lo > 0, lo, 1.0)), 0.0)
+    return np.where(x >= 0, up, down)
+
+
 def _leg(
-    path: _Path, style: WalkerStyle, rng: np.random.Generator
+    path: _Path, style: WalkerStyle, rng: np.random.Generator, room: Room | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One leg's (t, xy) at _DT_S, with the cruise speed solved for the walker's trip speed."""
+    """One leg's (t, xy) at _DT_S, with the cruise speed solved for the walker's trip speed.
+
+    With a ``room``, the lateral offset (sway and wander) is squeezed smoothly so that she keeps
+    :data:`WALL_CLEARANCE_M` from the walls (people do not wander into a wall).
+    """
     seed = int(rng.integers(2**63))
     target = style.trip_speed_mps
     cruise = 1.25 * target
@@ -312,7 +350,12 @@ def _leg(
     base = np.column_stack(
         [np.interp(s, path.s, path.pts[:, 0]), np.interp(s, path.s, path.pts[:, 1])]
     )
-    xy = base + path.normal[i] * lat[:, None]
+    nrm = path.normal[i]
+    if room is not None:
+        hi = _room_ahead_m(base, nrm, room, WALL_CLEARANCE_M)
+        lo = _room_ahead_m(base, -nrm, room, WALL_CLEARANCE_M)
+        lat = _soft_limit(lat, lo, hi)
+    xy = base + nrm * lat[:, None]
     xy[-1] = path.pts[-1]
     return t, xy
 
@@ -416,7 +459,7 @@ def straight(
     pieces = []
     if dwell_start_s > 0:
         pieces.append(_dwell(a, dwell_start_s, rng, room))
-    pieces.append(_leg(_make_path(np.array([a, b])), style, rng))
+    pieces.append(_leg(_make_path(np.array([a, b])), style, rng, room))
     g = style.dwell_s if dwell_goal_s is None else dwell_goal_s
     if g > 0:
         pieces.append(_dwell(b, g, rng, room))
@@ -432,7 +475,9 @@ def _detour_points(
     n = np.array([-u[1], u[0]])
     ac = float((c - a) @ u)
     plateau = 0.5 * r
-    width = min(1.5 * dev_m, max(0.3, ac - plateau), max(0.3, length - ac - plateau))
+    width = min(
+        _DETOUR_WIDTH_PER_DEV * dev_m, max(0.3, ac - plateau), max(0.3, length - ac - plateau)
+    )
     along = np.linspace(0.0, length, max(50, int(length / _DS_M)))
     x = (np.abs(along - ac) - plateau) / width
     bump = np.where(x <= 0, 1.0, np.where(x >= 1, 0.0, np.cos(0.5 * np.pi * np.clip(x, 0, 1)) ** 2))
@@ -487,6 +532,12 @@ def detour(
         raise ValueError("the obstacle covers the start or the goal")
     lo, hi = DETOUR_DEVIATION_RANGE_M
     drawn = float(rng.uniform(lo, hi)) if deviation_m is None else float(deviation_m)
+    if deviation_m is None:
+        # no steeper than the bump's width = 1.5 x its deviation (46 deg at its steepest, as the
+        # recorded coffee walkers leave their line): on a leg too short for the drawn deviation
+        # she goes less far out (never less than the obstacle needs, below)
+        along = min(ac, length - ac) - 0.5 * obstacle_radius_m
+        drawn = min(drawn, max(0.3, along) / _DETOUR_WIDTH_PER_DEV)
     if side not in (None, "left", "right"):
         raise ValueError(f"side must be 'left', 'right' or None, got {side!r}")
     away = -1.0 if off > 0 else 1.0
@@ -498,7 +549,8 @@ def detour(
         if np.min(np.linalg.norm(pts - c, axis=1)) < need - 1e-6:
             errors.append(f"side {sign:+.0f}: too close to the obstacle")
             continue
-        margin = style.sway_amp_m + 3 * style.wander_sd_m  # sway is off near the two ends
+        # room for her sway beside the walls (wander is squeezed there); none near the ends
+        margin = WALL_CLEARANCE_M + style.sway_amp_m
         along = np.linalg.norm(pts - a, axis=1)
         mid = (along > _TAPER_M) & (np.linalg.norm(pts - b, axis=1) > _TAPER_M)
         if not all(room.contains_xy(float(x), float(y), -margin) for x, y in pts[mid]) or not all(
@@ -506,7 +558,7 @@ def detour(
         ):
             errors.append(f"{'left' if sign > 0 else 'right'}: leaves the room")
             continue
-        pieces = [_leg(_make_path(pts), style, rng)]
+        pieces = [_leg(_make_path(pts), style, rng, room)]
         g = style.dwell_s if dwell_goal_s is None else dwell_goal_s
         if g > 0:
             pieces.append(_dwell(b, g, rng, room))
@@ -538,7 +590,7 @@ def triangle(
     pause = style.dwell_s if pause_s is None else pause_s
     pieces = []
     for p, q in ((s, ga), (ga, gb), (gb, s)):
-        pieces.append(_leg(_make_path(np.array([p, q])), style, rng))
+        pieces.append(_leg(_make_path(np.array([p, q])), style, rng, room))
         if pause > 0:
             pieces.append(_dwell(q, pause, rng, room))
     return _assemble(pieces, rate_hz, room, person_id, "walkgen:triangle")
@@ -592,7 +644,7 @@ def turn_away(
         q = p + n * (1.5 if away_m is None else float(away_m))
         pts = _fillet(a, p, q, 0.35)
     _point(q, f"the end of the turn-away walk ({turn})", room)
-    pieces = [_leg(_make_path(pts), style, rng), _dwell(q, style.dwell_s, rng, room)]
+    pieces = [_leg(_make_path(pts), style, rng, room), _dwell(q, style.dwell_s, rng, room)]
     return _assemble(pieces, rate_hz, room, person_id, f"walkgen:turn-away:{turn}")
 
 
