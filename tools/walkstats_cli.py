@@ -1,8 +1,9 @@
 """``wary walkstats``: recorded people and generated walkers side by side (issue 13, item 6).
 
-Reads every recorded data set in ``../shared/data`` that holds people walking, draws the Monte-
-Carlo walkers exactly as ``wary eval --monte-carlo`` does (``tools.montecarlo_eval.draw_trial``
-then ``build_walk``, in the scenario's room), computes :func:`tools.walkstats.walk_statistics` on
+Reads every recorded data set in ``../shared/data`` that holds people walking, generates
+``tools.walkgen`` walkers on the paper study's own start and goal, draws the Monte-Carlo walkers
+exactly as ``wary eval --monte-carlo`` does (``tools.montecarlo_eval.draw_trial`` then
+``build_walk``, in the scenario's room), computes :func:`tools.walkstats.walk_statistics` on
 each walk and prints a markdown table: one row per data set, columns the median and 90th
 percentile across its walks of each statistic.  See ``docs/walkers.md``.
 
@@ -221,14 +222,28 @@ def table(groups: Sequence[tuple[str, Sequence[Track]]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def paper_walker_tracks(kind: str, n: int, seed0: int = 0) -> list[Track]:
+    """``tools.walkgen.walkers(kind, n, seed0)``: the paper study's start and goal and room."""
+    from tools.walkgen import walkers
+
+    return [(w.t_s, w.xy_m) for w in walkers(kind, n, seed0)]
+
+
 def comparison(
     data_dir: str | Path = DEFAULT_DATA,
     n: int = 200,
     seed: int = 0,
     by_kind: bool = True,
+    n_paper: int = 24,
 ) -> str:
-    """Recorded data sets, then the Monte-Carlo walkers (all, and per kind if ``by_kind``)."""
+    """Recorded data sets; walkgen walkers on the paper study's start and goal (``n_paper`` of
+    ``straight`` and ``detour``, seed0 0); then the Monte-Carlo walkers (all, and per kind if
+    ``by_kind``)."""
     groups: list[tuple[str, Sequence[Track]]] = list(recorded_sets(data_dir))
+    if n_paper > 0:
+        for kind in ("straight", "detour"):
+            label = f"walkgen {kind}, paper start -> goal (seed0 0)"
+            groups.append((label, paper_walker_tracks(kind, n_paper)))
     mc = montecarlo_tracks(n, seed)
     groups.append((f"Monte-Carlo walkers, all (seed {seed})", [tr for _, tr in mc]))
     if by_kind:
@@ -242,18 +257,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-n", type=int, default=200, help="Monte-Carlo walkers [200]")
     p.add_argument("--seed", type=int, default=0, help="Monte-Carlo root seed [0]")
     p.add_argument("--no-by-kind", action="store_true", help="one row for all walkers")
+    p.add_argument(
+        "--n-paper", type=int, default=24, help="walkgen walkers on the paper's start/goal [24]"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise ValueError(f"-n must be at least 1, got {args.n}")
+    out = comparison(
+        args.data, args.n, args.seed, by_kind=not args.no_by_kind, n_paper=max(0, args.n_paper)
+    )
     print(
         f"<!-- {getattr(args, 'command_line', 'wary walkstats')}: per walk, repeats dropped, "
         f"resampled to {RATE_HZ:g} Hz, smoothed over {SMOOTH_S:g} s, moving = >= {STOP_MPS} m/s; "
         "cells are median / p90 across walks -->"
     )
-    print(comparison(args.data, args.n, args.seed, by_kind=not args.no_by_kind), end="")
+    print(out, end="")
     return 0
 
 
-__all__ = ["comparison", "montecarlo_tracks", "read_study_pickle", "recorded_sets", "table"]
+__all__ = [
+    "comparison",
+    "montecarlo_tracks",
+    "paper_walker_tracks",
+    "read_study_pickle",
+    "recorded_sets",
+    "table",
+]
