@@ -11,9 +11,10 @@ the steps are public so that each can be tested alone:
    first sample (every data set is then compared at one rate; the 2.5 Hz ones, ETH/UCY and THÖR,
    are interpolated up, so they carry no detail faster than 0.4 s).
 3. :func:`smooth`: a centred moving average over :data:`SMOOTH_S` = 1.0 s (11 samples at 10 Hz),
-   ``valid`` part only (0.5 s is trimmed at each end).  One second spans a gait's lateral sway
-   cycle (0.7-1.0 Hz), so the velocity is the walker's progress, not her head bobbing; without it
-   a 1.5 cm, 0.8 Hz sway alone gives heading rates of 50-100 deg/s.
+   ``valid`` part only (0.5 s is trimmed at each end).  One second is about a gait's lateral
+   sway cycle (0.45-1 Hz): it removes a 1 Hz sway and halves a 0.55 Hz one, so the velocity is
+   mostly the walker's progress, not her head's sway (the rest of the sway stays in the heading
+   rate, for recorded and generated walks alike).
 4. :func:`velocity`: central differences of the smoothed track (``numpy.gradient``), m/s.
 
 What each statistic is (names carry the unit):
