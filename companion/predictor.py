@@ -101,6 +101,7 @@ class Predictor:
         self._max_cached = max_cached_stencils
         self.updates = 0
         self.skipped_repeats = 0
+        self.standing_steps = 0
 
     # -- belief -------------------------------------------------------------------------------
     def reset_track(self) -> None:
@@ -129,7 +130,10 @@ class Predictor:
         periods = dt / self.settings.dt_s
         eps = 1.0 - (1.0 - self.settings.epsilon) ** periods
         self.belief.time_update(eps)
-        measured = step_len > 0.0
+        walking = step_len / dt >= self.settings.speed_walking_min_mps
+        measured = step_len > 0.0 and (walking or self.settings.standing_is_evidence)
+        if step_len > 0.0 and not measured:
+            self.standing_steps += 1  # she stands: no evidence of her goal or confidence
         if measured:
             self.speed.update(step_len, dt)
             model_step_m = self.speed.used_mps * dt
@@ -149,7 +153,7 @@ class Predictor:
                 ll = np.vstack([ll, ll_h])
                 self._update_heading(step, step_len, dt)
             self.belief.measurement_update(ll)
-        else:
+        elif step_len == 0.0:
             self.skipped_repeats += 1
         self._last_t_s, self._last_xy_m = t_s, xy
         self.updates += 1

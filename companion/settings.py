@@ -40,6 +40,12 @@ class PredictorSettings:
         Our extension of the paper's goal set (its Sec. IV-C "online model updates"): a person
         walking straight to a goal the robot does not know is then explained, and forecast,
         instead of being read as a random walk round where she stands.
+    standing_is_evidence: whether a step slower than ``speed_walking_min_mps`` (she stands; what
+        moves is sensor jitter and the filter's drift) is scored by the Bayes update.  The paper's
+        Q ties "stay" with the best heading, so scoring a standing person drives the belief to
+        the highest beta within a second: the forecast of someone who has not yet chosen where
+        to go becomes its sharpest.  False (ours): only the HMM time update runs while she
+        stands, so her belief relaxes towards uniform; True: the paper's update of every step.
     drop_weight: total belief weight of (beta, goal) components the forecast may skip for speed;
         the skipped weight is carried as slack, so rectangle masses stay upper bounds.
     trim_line_mass: an edge row/column of a component's window whose mass is below this is
@@ -66,6 +72,7 @@ class PredictorSettings:
     heading_goal: bool = True
     heading_tau_s: float = 0.7
     heading_quanta: int = 32
+    standing_is_evidence: bool = False
 
     def __post_init__(self) -> None:
         b = self.beta_values

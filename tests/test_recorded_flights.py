@@ -36,8 +36,10 @@ def test_human_model_flag_chooses_the_paper_model_or_ours() -> None:
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    assert predictor_settings(p.parse_args([])).heading_goal is True  # ours: the defaults
-    assert predictor_settings(p.parse_args(["--human-model", "paper"])).heading_goal is False
+    ours = predictor_settings(p.parse_args([]))  # the defaults
+    assert ours.heading_goal is True and ours.standing_is_evidence is False
+    paper = predictor_settings(p.parse_args(["--human-model", "paper"]))
+    assert paper.heading_goal is False and paper.standing_is_evidence is True
     with pytest.raises(SystemExit):
         p.parse_args(["--human-model", "oracle"])
 

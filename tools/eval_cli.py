@@ -72,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--human-model", default="wary", choices=HUMAN_MODELS,
                    help="companion option: wary (the known goals and a heading goal, a goal at "
                    "infinity along her recent heading: the defaults) or paper (the paper's exact "
-                   "model, the known goals only) [wary]")  # fmt: skip
+                   "model, the known goals only, every step scored, standing too) [wary]")  # fmt: skip
     p.add_argument("--oracle", nargs="?", const="all", metavar="H_S",
                    help="evaluation floor, never flown: the planner gets her true future as its "
                    "forecast (no H_S), or its own forecast plus her truth over the first H_S "
@@ -92,8 +92,9 @@ def predictor_settings(
     model = getattr(args, "human_model", "wary")
     if model not in HUMAN_MODELS:
         raise InputError(f"--human-model {model!r}: one of {', '.join(HUMAN_MODELS)}")
-    if model == "paper":
+    if model == "paper":  # the paper's goals and its Bayes update of every step, standing too
         kw["heading_goal"] = False
+        kw["standing_is_evidence"] = True
     for flag, name in (("forecast_margin", "forecast_speed_margin"),
                        ("heading_tau", "heading_tau_s")):  # fmt: skip
         v = getattr(args, flag, None)
