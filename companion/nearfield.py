@@ -72,15 +72,21 @@ def nearfield_grids(
     dt_s: float,
 ) -> NDArray[np.float64]:
     """Indicator grids occ[k, iy, ix]: 1 where the cell centre is within radii_m[k] of
-    pos + vel t_k, 0 elsewhere and wherever radii_m[k] is NaN (beyond the horizon)."""
+    pos + vel t_k, 0 elsewhere and wherever radii_m[k] is NaN (beyond the horizon).
+
+    A centre off the grid (a person at or past the room's edge, or her extrapolation) is first
+    moved to the nearest point of the box of cell centres.  That projection is onto a convex set,
+    so it brings no cell centre further away: every cell within r of the true centre is still
+    marked, and the disc is never empty (before, a person 10 cm past the edge had no near-field
+    and a lost one no disc until it grew back onto the grid)."""
     p = np.asarray(pos_xy_m, dtype=np.float64).reshape(2)
     v = np.asarray(vel_xy_mps, dtype=np.float64).reshape(2)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
         raise ValueError("near-field position and velocity must be finite")
     xc, yc = grid.centers_m()
     t_s = dt_s * np.arange(len(radii_m))
-    cx = p[0] + v[0] * t_s
-    cy = p[1] + v[1] * t_s
+    cx = np.clip(p[0] + v[0] * t_s, xc[0, 0], xc[0, -1])
+    cy = np.clip(p[1] + v[1] * t_s, yc[0, 0], yc[-1, 0])
     d_m = np.hypot(xc[None] - cx[:, None, None], yc[None] - cy[:, None, None])
     r = np.nan_to_num(radii_m, nan=-1.0)  # NaN: no cell (distances are >= 0)
     occ = (d_m <= r[:, None, None]).astype(np.float64)

@@ -8,7 +8,9 @@ the person is inside the rectangle:
 
     P(x_H^k in R) <= sum of cell masses over the cells that touch R  +  slack[k].
 
-Cells touching R are found by rounding outwards, so the bound never shrinks the rectangle.
+Cells touching R are found by rounding outwards, so the bound never shrinks the rectangle; a
+rectangle at or past the grid's edge is answered by the nearest edge cells, where the forecast
+holds a person standing off the grid (``Occupancy.cell_range``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,15 @@ def summed_area(occ: NDArray[np.floating]) -> NDArray[np.float64]:
     sat = np.zeros(occ.shape[:-2] + (occ.shape[-2] + 1, occ.shape[-1] + 1), dtype=np.float64)
     sat[..., 1:, 1:] = occ.cumsum(axis=-2).cumsum(axis=-1)
     return sat
+
+
+def _clamped_range(
+    lo_m: float, hi_m: float, origin_m: float, cell_m: float, n: int
+) -> tuple[int, int]:
+    """Cells [i0, i1) of one axis touching [lo_m, hi_m], clamped onto the grid, at least one."""
+    i0 = min(max(0, math.floor((lo_m - origin_m) / cell_m)), n - 1)
+    i1 = max(min(n, math.ceil((hi_m - origin_m) / cell_m)), i0 + 1)
+    return i0, i1
 
 
 @dataclass(frozen=True)
@@ -85,12 +96,29 @@ class Occupancy:
     def cell_range(
         self, x_min_m: float, x_max_m: float, y_min_m: float, y_max_m: float
     ) -> tuple[int, int, int, int]:
-        """Half-open index ranges [ix0, ix1) x [iy0, iy1) of the cells that touch the rectangle."""
+        """Half-open index ranges [ix0, ix1) x [iy0, iy1) of the cells that touch the rectangle,
+        never empty.
+
+        A person off the grid is held in its nearest edge cells (``forecast.start_splat`` clamps
+        her there, and no forecast mass leaves the grid), so a rectangle at or past the grid's
+        edge is answered by the edge cells nearest it (a point on a cell boundary by one cell):
+        her mass is counted wherever she stands, and the answer stays an upper bound.  Before,
+        a rectangle wholly past the edge got an empty range (mass 0: she vanished, and
+        ``wary predict`` crashed on the empty slice)."""
+        for v in (x_min_m, x_max_m, y_min_m, y_max_m):
+            if not math.isfinite(v):
+                raise ValueError(
+                    f"rectangle bounds must be finite, got x [{x_min_m}, {x_max_m}], "
+                    f"y [{y_min_m}, {y_max_m}]"
+                )
+        if x_max_m < x_min_m or y_max_m < y_min_m:
+            raise ValueError(
+                f"rectangle needs min <= max, got x [{x_min_m}, {x_max_m}], "
+                f"y [{y_min_m}, {y_max_m}]"
+            )
         g = self.grid
-        ix0 = max(0, math.floor((x_min_m - g.x0_m) / g.cell_m))
-        ix1 = min(g.nx, math.ceil((x_max_m - g.x0_m) / g.cell_m))
-        iy0 = max(0, math.floor((y_min_m - g.y0_m) / g.cell_m))
-        iy1 = min(g.ny, math.ceil((y_max_m - g.y0_m) / g.cell_m))
+        ix0, ix1 = _clamped_range(x_min_m, x_max_m, g.x0_m, g.cell_m, g.nx)
+        iy0, iy1 = _clamped_range(y_min_m, y_max_m, g.y0_m, g.cell_m, g.ny)
         return ix0, ix1, iy0, iy1
 
     def rect_mass(

@@ -264,11 +264,13 @@ def _axis_lattice(
 def _col_ranges(
     pos: FloatArray, half: float, origin: float, gcell: float, n: int
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
-    """Forecast-grid index ranges touched by [p - half, p + half] (as Occupancy.cell_range)."""
+    """Forecast-grid index ranges touched by [p - half, p + half] (as Occupancy.cell_range:
+    clamped onto the grid, never empty)."""
     lo = np.floor((pos - half - origin) / gcell).astype(np.int64)
     hi = np.ceil((pos + half - origin) / gcell).astype(np.int64)
     out = (lo < 0) | (hi > n)
-    return np.maximum(lo, 0), np.minimum(hi, n), out
+    lo = np.minimum(np.maximum(lo, 0), n - 1)
+    return lo, np.maximum(np.minimum(hi, n), lo + 1), out
 
 
 def _make_problem(

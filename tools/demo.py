@@ -71,7 +71,9 @@ def demo_walk(scenario: Scenario, walk_path: str | None = None, seed: int = 0) -
 
     spec = walk_path or scenario.walk or "generate:straight"
     walk = load_walk_spec(spec, scenario, seed=seed)
-    check_in_room(walk, scenario.room)
+    warning = check_in_room(walk, scenario.room)
+    if warning:
+        print(f"wary demo: warning: {warning}", file=sys.stderr)
     return walk
 
 

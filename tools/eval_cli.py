@@ -184,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
             methods = _methods(args.methods)
             jobs = []
             for f in _walk_files(args.walks):
-                check_in_room(load_walk_spec(str(f), scenario), scenario.room)
+                warning = check_in_room(load_walk_spec(str(f), scenario), scenario.room)
+                if warning and not args.quiet:
+                    print(f"wary eval: warning: {warning}", file=sys.stderr)
                 for m in methods:
                     jobs.append(Job(scenario.name, args.scenario, f.name, str(f), 0, m, settings))
         results = run_jobs(jobs, workers=args.workers, progress=not args.quiet)

@@ -22,8 +22,11 @@ forecast (predictor and near-field, unchanged) *plus* her true cell over the fir
 (the summed-area tables add, as the near-field's do).  What a perfect H-second look-ahead would
 remove from the violation count is what the forecast's first H seconds cost.
 
-Her truth after the walk ends is where she stopped (as the evaluation's truth), and she stays in
-the room: a position outside the forecast grid is a harness error, raised, never clipped.
+Her truth after the walk ends is where she stopped (as the evaluation's truth).  A true position
+past the grid's edge (recorded walks may leave the room by up to ``WALK_ROOM_MARGIN_M``, which
+``wary eval`` accepts with a warning) lights the nearest edge cell, where the model's forecast
+holds her too (``Occupancy.cell_range``); one further out than that margin is a harness error,
+raised.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import numpy as np
 from companion.grid import Grid
 from companion.occupancy import Occupancy
 from companion.pipeline import Pipeline
+from tools.replay import WALK_ROOM_MARGIN_M
 
 Truth = Callable[[float], np.ndarray]  # t_s -> her true (x, y) in the room frame (ENU, metres)
 
@@ -55,13 +59,15 @@ def oracle_occupancy(
         if k * dt_s > horizon_s + 1e-9:
             break
         x_m, y_m = (float(v) for v in truth(t0_s + k * dt_s))
-        ix = math.floor((x_m - grid.x0_m) / grid.cell_m)
-        iy = math.floor((y_m - grid.y0_m) / grid.cell_m)
-        if not (0 <= ix < grid.nx and 0 <= iy < grid.ny):
+        past_m = max(grid.x0_m - x_m, x_m - grid.x_max_m, grid.y0_m - y_m, y_m - grid.y_max_m, 0.0)
+        if not (math.isfinite(x_m) and math.isfinite(y_m)) or past_m > WALK_ROOM_MARGIN_M:
             raise ValueError(
                 f"oracle forecast: her true position ({x_m:.3f}, {y_m:.3f}) m at "
-                f"t = {t0_s + k * dt_s:.2f} s is outside the forecast grid"
+                f"t = {t0_s + k * dt_s:.2f} s is outside the forecast grid by more than "
+                f"{WALK_ROOM_MARGIN_M} m"
             )
+        ix = min(max(math.floor((x_m - grid.x0_m) / grid.cell_m), 0), grid.nx - 1)
+        iy = min(max(math.floor((y_m - grid.y0_m) / grid.cell_m), 0), grid.ny - 1)
         occ[k, iy, ix] = 1.0
     return Occupancy.from_grids(grid, t0_s, dt_s, occ)
 

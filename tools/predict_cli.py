@@ -101,7 +101,13 @@ def replay(
         "goal_posterior": [],
         "loglik_1s": [],
         "speed_mps": [],
+        "notes": [],
     }
+    room = predictor.room
+    out_t: list[float] = []  # updates with her outside the room, and how far out
+    out_m = 0.0
+    fast_t: list[float] = []  # updates with her speed estimate beyond the model's speed_max
+    fast_mps = 0.0
     snapshots: list[tuple[float, Any]] = []
     it = range(len(t_s))
     bar = None
@@ -112,6 +118,14 @@ def replay(
     for i in it:
         t, xy = float(t_s[i]), xy_m[i]
         predictor.observe(t, xy)
+        x, y = float(xy[0]), float(xy[1])
+        past_m = max(room.x_min_m - x, x - room.x_max_m, room.y_min_m - y, y - room.y_max_m)
+        if past_m > 0:
+            out_t.append(t)
+            out_m = max(out_m, past_m)
+        if predictor.speed.raw_mps > s.speed_max_mps:
+            fast_t.append(t)
+            fast_mps = max(fast_mps, predictor.speed.raw_mps)
         j = i + round(lookahead_s / s.dt_s)
         ll: float | None = None
         if j < len(t_s):
@@ -121,7 +135,6 @@ def replay(
             ix0, ix1, iy0, iy1 = occ.cell_range(
                 float(xy_m[j, 0]), float(xy_m[j, 0]), float(xy_m[j, 1]), float(xy_m[j, 1])
             )
-            ix1, iy1 = max(ix1, ix0 + 1), max(iy1, iy0 + 1)
             cell_p = occ.grid_at(k_ahead)[iy0:iy1, ix0:ix1].max()
             ll = float(math.log(max(cell_p, 1e-12) / area))
             if keep_every and i % keep_every == 0:
@@ -136,6 +149,20 @@ def replay(
             bar.update(1)
     if bar is not None:
         bar.close()
+    if out_t:
+        rep["notes"].append(
+            f"outside the room in {len(out_t)} of {len(t_s)} updates (from t = {out_t[0]:.1f} s, "
+            f"at most {100 * out_m:.0f} cm out): her forecast starts from the grid's nearest edge "
+            "cells, and loglik_1s at a position past the grid's edge is read there"
+        )
+    if fast_t:
+        rep["notes"].append(
+            f"her speed estimate exceeds the model's speed_max {s.speed_max_mps:g} m/s in "
+            f"{len(fast_t)} of {len(t_s)} updates (from t = {fast_t[0]:.1f} s, up to "
+            f"{fast_mps:.2f} m/s): the forecast walks at most {s.speed_max_mps:g} m/s x "
+            f"{s.forecast_speed_margin:g} and falls short of her (the pipeline forecasts such a "
+            "person by reach instead)"
+        )
     rep["_snapshots"] = snapshots
     return rep
 
@@ -212,7 +239,9 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     settings = settings_from_args(args, scenario.extra.get("predictor"))
     walk = load_walk_spec(args.walk, scenario, topic=args.topic, person=args.person, seed=args.seed)
-    check_in_room(walk, scenario.room)
+    warning = check_in_room(walk, scenario.room)
+    if warning:
+        print(f"wary predict: warning: {warning}", file=sys.stderr)
     t_s, xy_m = resample(walk, settings.dt_s)
     predictor = Predictor(settings, scenario.room, scenario.goals_m)
     rep = replay(
@@ -223,6 +252,8 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     snaps = rep.pop("_snapshots")
+    for note in rep["notes"]:
+        print(f"wary predict: warning: {note}", file=sys.stderr)
     if not args.quiet:
         print(
             f"walk {walk.person_id!r} from {walk.source}: {walk.duration_s:.1f} s, "

@@ -29,22 +29,40 @@ def resample(walk: Walk, dt_s: float) -> tuple[NDArray[np.float64], NDArray[np.f
     return t, xy
 
 
-def check_in_room(walk: Walk, room: Room, margin_m: float = 0.25) -> None:
-    """Refuse a walk that leaves the room by more than margin_m (a wrong file or frame)."""
-    x, y = walk.xy_m[:, 0], walk.xy_m[:, 1]
-    bad = (
-        (x < room.x_min_m - margin_m)
-        | (x > room.x_max_m + margin_m)
-        | (y < room.y_min_m - margin_m)
-        | (y > room.y_max_m + margin_m)
+WALK_ROOM_MARGIN_M = 0.25  # a walk further than this outside the room is a wrong file or frame
+
+
+def check_in_room(walk: Walk, room: Room, margin_m: float = WALK_ROOM_MARGIN_M) -> str | None:
+    """Refuse a walk that leaves the room by more than margin_m (a wrong file or frame).
+
+    A walk that leaves it by less (real mocap: a person a few cm past a wall line, or past the
+    forecast grid's edge) is accepted: the companion forecasts her from the nearest edge of its
+    grid and counts her mass there.  Returns then a warning for the user (None if she stays
+    inside), naming how far out she went and when."""
+    x, y = walk.xy_m[:, 0], walk.xy_m[:, 1]  # finite: Walk refuses anything else
+    past = np.maximum.reduce(
+        [room.x_min_m - x, x - room.x_max_m, room.y_min_m - y, y - room.y_max_m, np.zeros_like(x)]
     )
+    bounds = f"room is x in [{room.x_min_m}, {room.x_max_m}], y in [{room.y_min_m}, {room.y_max_m}]"
+    bad = past > margin_m
     if np.any(bad):
         i = int(np.argmax(bad))
         raise InputError(
             f"{walk.source}: person {walk.person_id!r} is outside the room at t = "
-            f"{walk.t_s[i]:.2f} s, position ({x[i]:.2f}, {y[i]:.2f}) m; room is x in "
-            f"[{room.x_min_m}, {room.x_max_m}], y in [{room.y_min_m}, {room.y_max_m}]"
+            f"{walk.t_s[i]:.2f} s, position ({x[i]:.2f}, {y[i]:.2f}) m; {bounds} "
+            f"(a walk may leave it by at most {margin_m} m)"
         )
+    if not np.any(past > 0):
+        return None
+    out = past > 0
+    i = int(np.argmax(past))
+    t_out = walk.t_s[out]
+    return (
+        f"{walk.source}: person {walk.person_id!r} is outside the room in {int(out.sum())} of "
+        f"{len(past)} samples (from t = {t_out[0]:.2f} s, at most {100 * past[i]:.0f} cm out at "
+        f"t = {walk.t_s[i]:.2f} s, ({x[i]:.2f}, {y[i]:.2f}) m; {bounds}); accepted: the "
+        "companion forecasts her from the nearest edge of its grid and counts her mass there"
+    )
 
 
 def generate_for(kind: str, scenario: Scenario | None, *, seed: int = 0) -> Walk:

@@ -1,0 +1,197 @@
+"""The edges (issue 13, item 4): a person at or past the room's edge, leaving and re-entering the
+grid, standing still for a minute, or faster than the model allows.
+
+The paper room is x in [-2.0, 1.66], y in [-1.04, 2.62]; its 5 cm grid has 74 x 74 cells and ends
+at x = 1.70, y = 2.66 (docs/predict.md, "Edges").
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.errors import InputError
+from companion.grid import Grid
+from companion.nearfield import nearfield_grids
+from companion.occupancy import Occupancy
+from companion.pipeline import lost_person_occupancy
+from companion.planner import PAPER_ROOM
+from companion.predictor import Predictor
+from companion.settings import PredictorSettings
+from tools.cli import main
+from tools.oracle import oracle_occupancy
+from tools.replay import check_in_room
+from tools.walkio import Walk
+
+REPO = Path(__file__).resolve().parents[1]
+GRID = Grid.over_room(PAPER_ROOM, 0.05)
+BOUND_M = np.array([0.146, 0.146, 0.072])  # the shipped certificate's
+
+
+def _path(
+    pts: list[tuple[float, float]], speed_mps: float, dt_s: float = 0.05, stand_s: float = 0.0
+):  # type: ignore[no-untyped-def]
+    """(t, xy) of a walk through ``pts`` at ``speed_mps``, then standing ``stand_s`` with 0.3 mm
+    jitter (a real mocap stream of a standing person)."""
+    t, xy = [0.0], [np.asarray(pts[0], dtype=np.float64)]
+    for a, b in zip(pts[:-1], pts[1:], strict=True):
+        a_, b_ = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        n = max(1, math.ceil(np.linalg.norm(b_ - a_) / speed_mps / dt_s))
+        for i in range(1, n + 1):
+            t.append(t[-1] + np.linalg.norm(b_ - a_) / speed_mps / n)
+            xy.append(a_ + (b_ - a_) * i / n)
+    rng = np.random.default_rng(0)
+    for _ in range(round(stand_s / dt_s)):
+        t.append(t[-1] + dt_s)
+        xy.append(xy[-1] + rng.normal(0.0, 3e-4, 2))
+    return np.asarray(t), np.asarray(xy)
+
+
+def _csv(path: Path, t: np.ndarray, xy: np.ndarray) -> str:
+    rows = "\n".join(f"{a:.4f},{p[0]:.5f},{p[1]:.5f}" for a, p in zip(t, xy, strict=True))
+    path.write_text("t,x,y\n" + rows + "\n")
+    return str(path)
+
+
+EDGE_WALKS = {  # all from (0, 0.5) at 0.47 m/s
+    "4 cm past the grid's edge": [(0.0, 0.5), (1.74, 0.5)],
+    "at the grid's edge": [(0.0, 0.5), (1.70, 0.5)],
+    "at the room's edge": [(0.0, 0.5), (1.66, 0.5)],
+    "24 cm outside the room": [(0.0, 0.5), (1.90, 0.5)],
+    "out past the grid and back in": [(0.0, 0.5), (1.80, 0.5), (1.80, 1.0), (0.5, 1.0)],
+    "past a corner": [(0.0, 0.5), (1.72, 2.70)],
+}
+
+
+def _past_grid_m(x: float, y: float) -> float:
+    return max(GRID.x0_m - x, x - GRID.x_max_m, GRID.y0_m - y, y - GRID.y_max_m)
+
+
+# -- wary predict ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(EDGE_WALKS))
+def test_predict_a_walk_at_or_past_the_edge(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    """Before: a walk ending past the grid's edge died with "zero-size array to reduction
+    operation maximum" (the 1 s look-up of her density got an empty cell range).  Now it runs,
+    warns, and the density where she really is 1 s later is read at the nearest edge cell, where
+    the forecast holds her: walking straight out, it is not the 1e-12 floor."""
+    t, xy = _path(EDGE_WALKS[name], 0.47)
+    out = tmp_path / "r.json"
+    rc = main(["predict", "--walk", _csv(tmp_path / "w.csv", t, xy), "--quiet", "--json", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    rep = json.loads(out.read_text())
+    ll = rep["loglik_1s"]
+    assert all(v is None or math.isfinite(v) for v in ll)
+    floor = math.log(1e-12 / 0.05**2)
+    ts = np.asarray(rep["t"])
+    for i, v in enumerate(ll):
+        if v is None:
+            continue
+        x1, y1 = np.interp(ts[i] + 1.0, t, xy[:, 0]), np.interp(ts[i] + 1.0, t, xy[:, 1])
+        # 1 s later she is past the grid's edge, straight on (a turn there is a model miss)
+        if _past_grid_m(x1, y1) > 0 and len(EDGE_WALKS[name]) == 2:
+            assert v > floor + 5.0, (ts[i], x1, y1, v)
+    outside = np.any((xy[:, 0] > PAPER_ROOM.x_max_m) | (xy[:, 1] > PAPER_ROOM.y_max_m))
+    if outside:
+        assert "wary predict: warning:" in err and "accepted" in err and "outside the room" in err
+        assert rep["notes"] and "outside the room" in rep["notes"][0]
+    else:
+        assert "warning" not in err and rep["notes"] == []
+
+
+def test_predict_refuses_a_walk_further_out_than_the_margin(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    t, xy = _path([(0.0, 0.5), (1.95, 0.5)], 0.47)  # 29 cm past the wall: a wrong file or frame
+    rc = main(["predict", "--walk", _csv(tmp_path / "w.csv", t, xy), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "outside the room" in err and "at most 0.25 m" in err
+
+
+def test_check_in_room_accepts_a_few_cm_out_with_a_warning_and_refuses_more() -> None:
+    def walk(x_end: float) -> Walk:
+        t, xy = _path([(0.0, 0.5), (x_end, 0.5)], 0.47)
+        return Walk(person_id="p", t_s=t, xy_m=xy, z_m=None, source="test")
+
+    assert check_in_room(walk(1.60), PAPER_ROOM) is None
+    w = check_in_room(walk(1.74), PAPER_ROOM)
+    assert w is not None and "at most 8 cm out" in w and "accepted" in w
+    with pytest.raises(InputError, match="outside the room"):
+        check_in_room(walk(1.95), PAPER_ROOM)
+    w = check_in_room(walk(1.70), PAPER_ROOM)  # at the grid's edge: 4 cm past the wall
+    assert w is not None and "at most 4 cm out" in w
+
+
+# -- the forecast's edge: occupancy, near-field, lost person, oracle ------------------------------
+
+
+def test_her_mass_is_counted_where_she_stands_past_the_grid() -> None:
+    """A person 4 cm past the grid's edge: the forecast holds her in the edge cells, and a
+    rectangle round where she really stands - wholly off the grid - is answered by them (mass
+    about 1; before: 0 plus the slack, she had vanished)."""
+    pred = Predictor(PredictorSettings.paper(), PAPER_ROOM, [(-0.17, 2.60)])
+    her = np.array([1.74, 0.5])
+    for i in range(5):
+        pred.observe(0.1 * i, her - np.array([0.047 * (4 - i), 0.0]))
+    occ = pred.forecast(0.4, her)
+    assert occ.total_mass(0) + occ.slack[0] == pytest.approx(1.0, abs=1e-6)
+    # 2 cm either side of her in x (wholly past the grid), 6 cm in y (her bilinear split's rows)
+    assert occ.rect_mass(0, 1.72, 1.76, 0.44, 0.56) > 0.99
+    for k in range(1, occ.n_steps + 1):  # and stays there (she cannot walk through the wall)
+        assert occ.rect_mass(k, 1.72, 1.76, -1.04, 2.62) > 0.0
+    ix0, ix1, _, _ = occ.cell_range(1.72, 1.76, 0.44, 0.56)
+    assert (ix0, ix1) == (GRID.nx - 1, GRID.nx)  # the edge column
+    # a point on a cell boundary is one cell, a point below the grid the first one
+    assert occ.cell_range(-1.5, -1.5, 0.0, 0.0)[:2] == (10, 11)
+    assert occ.cell_range(-2.5, -2.4, -1.5, -1.4) == (0, 1, 0, 1)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((0, math.nan, 0.1, 0.0, 0.1), "finite"),
+        ((0, 0.0, math.inf, 0.0, 0.1), "finite"),
+        ((0, 0.2, 0.1, 0.0, 0.1), "min <= max"),
+    ],
+)
+def test_rect_mass_refuses_bad_rectangles(args: tuple[float, ...], match: str) -> None:
+    occ = Occupancy.from_grids(GRID, 0.0, 0.1, np.ones((2, GRID.ny, GRID.nx)) / GRID.cells)
+    with pytest.raises(ValueError, match=match):
+        occ.rect_mass(int(args[0]), *args[1:])
+
+
+def test_nearfield_and_lost_discs_off_the_grid_are_never_empty() -> None:
+    """Before: a near-field or lost-person disc whose centre is further off the grid than its
+    radius marked no cell (a person 20 cm past the edge had no near-field at all).  Now the centre
+    is projected onto the box of cell centres: every cell within r of the true centre is still
+    marked (projection onto a convex set brings no point further), and the disc is never empty."""
+    xc, yc = GRID.centers_m()
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        p = np.array([rng.uniform(-3.0, 3.0), rng.uniform(-2.0, 3.5)])
+        radii = np.array([0.06, 0.2, 0.5])
+        occ = nearfield_grids(GRID, p, np.zeros(2), radii, 0.1)
+        for k, r in enumerate(radii):
+            assert occ[k].sum() >= 1
+            inside = np.hypot(xc - p[0], yc - p[1]) <= r
+            assert np.all(occ[k][inside] == 1.0)  # a superset of the true disc
+    # 20 cm past the east edge: the near-field's first steps now mark the edge cells
+    occ = nearfield_grids(GRID, np.array([1.90, 0.5]), np.zeros(2), np.array([0.06]), 0.1)
+    assert occ[0, :, -1].sum() >= 1 and occ[0, :, :-2].sum() == 0
+    lost = lost_person_occupancy(GRID, np.array([2.2, 0.5]), 0.0, 0.0, 0.1, 5, 1.5)
+    assert lost.rect_mass(0, 1.6, 1.7, 0.4, 0.6) >= 1.0  # 50 cm out, seen just now
+
+
+def test_oracle_holds_a_truth_past_the_edge_in_the_edge_cell() -> None:
+    occ = oracle_occupancy(lambda t: np.array([1.74, 0.5]), GRID, 0.0, 0.1, 4)
+    assert occ.total_mass(4) == 1.0 and occ.grid_at(4)[:, -1].sum() == 1.0
+    with pytest.raises(ValueError, match="outside the forecast grid by more than 0.25 m"):
+        oracle_occupancy(lambda t: np.array([2.0, 0.5]), GRID, 0.0, 0.1, 4)
