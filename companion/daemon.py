@@ -488,6 +488,8 @@ class Daemon:
 
     def _on_result(self, res: TickResult) -> None:
         self._on_tracking(res.tracking)
+        for _, text in res.notes:  # the core's reasons at the edges of its model
+            self.say(text)
         for k, v in res.verdicts.items():
             self.verdicts[k] = self.verdicts.get(k, 0) + v
         if res.replanned and res.plan is not None:

@@ -18,7 +18,8 @@ child process (``spawn``) and talks to it over a pipe:
 - it answers :class:`TickResult`, with the new plan (times shifted back to the daemon's
   monotonic clock), the belief summary, the compact forecast and its peak grid when it
   replanned, and every tick the tracking state (``tracking``: ``guarantee_holds``,
-  ``effective_bound_m``, ``max_observed_error_m``, the escape counters, ``landing``);
+  ``effective_bound_m``, ``max_observed_error_m``, the escape counters, ``landing``) and the
+  pipeline's new notes (``notes``: a person lost, outside the room, faster than the model);
 - tracking samples ``(tau_s, pos_enu_m, ref_enu_m)`` (telemetry matched to the streamed
   reference by :mod:`companion.tracking`) come with the tick too and are fed to
   ``observe_tracking`` at the first grid point at or after their time, before its ``step``.
@@ -64,6 +65,9 @@ class TickResult:
     forecast: dict[str, Any] = field(default_factory=dict)
     peak_grid: NDArray[np.float64] | None = None
     tracking: dict[str, Any] = field(default_factory=dict)
+    # the pipeline's new notes (Pipeline.note: a person lost, outside the room, too fast, and
+    # back), (daemon monotonic time, text), for the daemon to say
+    notes: list[tuple[float, str]] = field(default_factory=list)
 
 
 def tracking_state(p: Pipeline, observed: int, actions: dict[str, int]) -> dict[str, Any]:
@@ -136,6 +140,7 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
     tq: list[TrackItem] = []  # tracking samples not yet due
     observed = 0
     actions: dict[str, int] = {}
+    notes_seen = 0  # of the pipeline's notes, those already sent
     while True:
         try:
             msg = conn.recv()
@@ -154,7 +159,7 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
                 _, start_enu_m, anchor_s = msg
                 p = _make(init, start_enu_m)
                 k_next, queue, goal, goal_at_s, newest = 0, [], None, math.inf, None
-                tq, observed, actions = [], 0, {}
+                tq, observed, actions, notes_seen = [], 0, {}, 0
                 continue
             assert p is not None, "tick before reset"
             _, k_to, poses, new_goal, new_goal_at_s, track = msg
@@ -195,6 +200,8 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
             k_next = max(k_next, k_to + 1)
             res = TickResult(tau + anchor_s, replanned, p.reached_goal(tau), verdicts)
             res.tracking = tracking_state(p, observed, actions)
+            res.notes = [(t + anchor_s, text) for t, text in p.notes_since(notes_seen)]
+            notes_seen = p.notes_total
             if replanned:
                 res.plan = replace(p.plan, times_s=p.plan.times_s + anchor_s)
                 if newest is not None:  # latency is reported for plans that used a new pose

@@ -57,8 +57,11 @@ PRESETS = ("paper", "cautious")  # PipelineSettings.preset(name)
 REACTION_KEYS = (
     "lost_person_forecasts", "lost_episodes", "overruns", "replans_skipped",
     "late_plans_adopted", "late_plans_discarded", "tracking_escapes", "widenings", "landings",
-    "reinit_ghosts", "ghost_forecasts",
+    "reinit_ghosts", "ghost_forecasts", "outside_room_forecasts", "outside_room_episodes",
+    "too_fast_forecasts", "too_fast_episodes",
 )  # fmt: skip
+NOTES_KEPT = 200  # the latest notes (Pipeline.notes) kept
+TOO_FAST_CLEAR = 0.9  # a too-fast person is back within the model below this times speed_max
 
 
 @dataclass(frozen=True)
@@ -162,6 +165,8 @@ class _Person:
         self.was_lost = False  # lost at the last replan (to count lost episodes)
         # after a track restart: the old track (no more measurements) and until when it is kept
         self.ghost: tuple[PersonTracker, float] | None = None
+        self.outside = False  # outside the room at the last replan (docs/predict.md, "Edges")
+        self.too_fast = False  # faster than the model's speed_max: forecast by reach alone
 
 
 def _recent() -> deque[float]:
@@ -232,6 +237,21 @@ class Pipeline:
         self.guarantee_holds = True  # False once the observed tracking error has left E
         self._outside = False
         self.final_descent = False  # straight down to the floor, no more replans
+        # what the core did at the edges of its model, in words (a person lost, outside the room,
+        # too fast, and back): the latest NOTES_KEPT as (t_s, text); notes_total counts them all,
+        # so a reader that remembers the count it has seen takes only the new ones
+        self.notes: deque[tuple[float, str]] = deque(maxlen=NOTES_KEPT)
+        self.notes_total = 0
+
+    def note(self, t_s: float, text: str) -> None:
+        """One line for the log (the daemon says it; the evaluation keeps it in its metrics)."""
+        self.notes.append((t_s, text))
+        self.notes_total += 1
+
+    def notes_since(self, seen: int) -> list[tuple[float, str]]:
+        """The notes after the first ``seen`` (at most the NOTES_KEPT latest)."""
+        new = self.notes_total - seen
+        return list(self.notes)[-new:] if new > 0 else []
 
     # -- inputs ---------------------------------------------------------------------------------
     def set_goal(self, goal_enu_m: ArrayLike) -> None:
@@ -294,7 +314,7 @@ class Pipeline:
                 p.predictor.reset_track()
             elif p.fresh and p.tracker.kf is not None:
                 xy, _ = p.tracker.estimate(t)
-                p.predictor.observe(t, xy)
+                p.predictor.observe(t, xy, update_speed=not p.too_fast)
                 p.fresh = False
             else:
                 p.predictor.coast(t)
@@ -353,13 +373,22 @@ class Pipeline:
         if now_s < self.next_replan_s - 1e-9 or self.goal_enu_m is None:
             return adopted
         self.next_replan_s = now_s + period
-        for p in self.persons.values():  # lost-person widening (counted; forecast() applies it)
+        for pid, p in self.persons.items():  # the edges (counted; forecast() applies them)
             lost = p.tracker.kf is not None and p.tracker.lost(now_s)
             if lost:
                 self.reactions["lost_person_forecasts"] += 1
                 if not p.was_lost:
                     self.reactions["lost_episodes"] += 1
+                    seen = p.tracker.last_accept_s
+                    self.note(now_s, f"{pid} lost: no pose accepted for "
+                              f"{now_s - (seen if seen is not None else now_s):.1f} s; counted "
+                              "as anywhere she could have walked since, at "
+                              f"{self.settings.lost_speed_mps:g} m/s")  # fmt: skip
+            elif p.was_lost and p.tracker.kf is not None:
+                self.note(now_s, f"{pid} tracked again")
             p.was_lost = lost
+            if p.tracker.kf is not None and not lost:
+                self._edge_states(pid, p, now_s)
             if p.ghost is not None and now_s >= p.ghost[1]:
                 p.ghost = None
             if p.ghost is not None:
@@ -472,6 +501,55 @@ class Pipeline:
             return "widen"
         return out
 
+    def _edge_states(self, pid: str, p: _Person, now_s: float) -> None:
+        """Count and say when a tracked person is outside the room, or faster than the model.
+
+        Outside the room (her filtered position; real mocap puts a person a few cm past a wall
+        line): her forecast starts from the grid's nearest edge cells and every forecast
+        rectangle past the edge is answered by them (``Occupancy.cell_range``), so her mass is
+        kept and counted; back inside once 2 cm in.  Faster than the predictor's
+        ``speed_max_mps`` (her filtered speed): the model cannot forecast her (its speed estimate
+        is held at that maximum, so its support ends short of her); her forecast is then every
+        cell she could reach at her own speed (``_track_occupancy``), until her speed is known
+        to be below ``TOO_FAST_CLEAR`` times the maximum (speed + 2 sigma of the filter)."""
+        xy, _ = p.tracker.estimate(now_s)
+        r = self.room
+        x, y = float(xy[0]), float(xy[1])
+        past_m = max(r.x_min_m - x, x - r.x_max_m, r.y_min_m - y, y - r.y_max_m)
+        if past_m > 0:
+            self.reactions["outside_room_forecasts"] += 1
+            if not p.outside:
+                self.reactions["outside_room_episodes"] += 1
+                self.note(now_s, f"{pid} is {100 * past_m:.0f} cm outside the room at "
+                          f"({x:.2f}, {y:.2f}) m: forecast from the grid's nearest edge, her mass "
+                          "counted there")  # fmt: skip
+            p.outside = True
+        elif p.outside and past_m <= -0.02:
+            p.outside = False
+            self.note(now_s, f"{pid} back inside the room at ({x:.2f}, {y:.2f}) m")
+        v_max = self._pred_settings.speed_max_mps
+        speed = float(np.hypot(*p.tracker.velocity()))
+        if speed > v_max:
+            if not p.too_fast:
+                self.reactions["too_fast_episodes"] += 1
+                self.note(now_s, f"{pid} moves at {speed:.2f} m/s, faster than the model's "
+                          f"speed_max {v_max:g} m/s: counted as anywhere she can reach at "
+                          f"{self._reach_speed(speed):.2f} m/s")  # fmt: skip
+            p.too_fast = True
+        elif p.too_fast and speed + 2.0 * _speed_std(p.tracker) <= TOO_FAST_CLEAR * v_max:
+            # known to be slower: a restarted track's speed is unknown (std 1 m/s) until it has
+            # seen her move, and the runner it lost is not taken for a person standing still
+            p.too_fast = False
+            self.note(now_s, f"{pid} back within the model's speed ({speed:.2f} m/s)")
+        if p.too_fast:
+            self.reactions["too_fast_forecasts"] += 1
+
+    def _reach_speed(self, speed_mps: float) -> float:
+        """The speed of a too-fast person's reach disc: hers with the forecast's margin."""
+        return max(
+            self.settings.lost_speed_mps, speed_mps * self._pred_settings.forecast_speed_margin
+        )
+
     def _box_fits(self, center: NDArray[np.float64] | None, half_m: NDArray[np.float64]) -> bool:
         """The box center +- half_m inside the room (the planner's condition on start and goal)."""
         if center is None:
@@ -502,11 +580,29 @@ class Pipeline:
         self.plan = land_plan(pos, t_s, self.settings.planner.speed_mps, self.room.z_min_m)
         self.final_descent = True
 
-    def forecast_clock(self) -> tuple[float, int]:
+    def _by_reach(self, p: _Person, now_s: float) -> bool:
+        """Every track of hers is forecast by a reach disc, none by the model: lost, or faster
+        than the model (her track and, after a restart, the old one while it is kept)."""
+        tracks = [(p.tracker, p.too_fast)]
+        if p.ghost is not None and now_s < p.ghost[1]:
+            g = p.ghost[0]
+            tracks.append((g, float(np.hypot(*g.velocity())) > self._pred_settings.speed_max_mps))
+        return all(tr.kf is None or tr.lost(now_s) or fast for tr, fast in tracks)
+
+    def forecast_clock(self, now_s: float | None = None) -> tuple[float, int]:
         """One forecast clock for everyone: the shortest step among the people (in the
-        predictor's "cell" mode that is the fastest walker's), so their forecasts add up."""
+        predictor's "cell" mode that is the fastest walker's), so their forecasts add up.
+
+        With ``now_s``, people forecast by reach alone (lost, or faster than the model) do not
+        set it: their discs are drawn on any clock, and a runner's speed estimate (held at the
+        model's maximum) would otherwise give everyone's forecast 4-8 times the steps (176 in
+        the paper preset, 320 in the cautious one: 0.1-0.5 s per forecast, a stall)."""
         s = self._pred_settings
-        clocks = [p.predictor.forecast_clock() for p in self.persons.values()]
+        clocks = [
+            p.predictor.forecast_clock()
+            for p in self.persons.values()
+            if now_s is None or not self._by_reach(p, now_s)
+        ]
         if not clocks:
             return s.dt_s, s.n_steps
         dt = min(c[0] for c in clocks)
@@ -514,7 +610,7 @@ class Pipeline:
 
     def forecast(self, now_s: float) -> Occupancy:
         """The summed forecast of everyone in the room (union bound), from now_s."""
-        dt, n = self.forecast_clock()
+        dt, n = self.forecast_clock(now_s)
         occs = []
         for p in self.persons.values():
             if p.tracker.kf is None:
@@ -558,6 +654,15 @@ class Pipeline:
                 self.settings.lost_speed_mps,
             )  # fmt: skip
         xy, cov = tracker.estimate(now_s)
+        speed = float(np.hypot(*tracker.velocity()))
+        if (p.too_fast and tracker is p.tracker) or speed > self._pred_settings.speed_max_mps:
+            # beyond the model: everywhere she can reach at her speed (a superset of what the
+            # model's forecast, walking at most speed_max, could cover), plus her uncertainty
+            sigma_m = math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov).max())))
+            return lost_person_occupancy(
+                self.grid, xy, 3.0 * sigma_m / self._reach_speed(speed), now_s, dt, n,
+                self._reach_speed(speed),
+            )  # fmt: skip
         occ = p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
         st = self.settings
         if st.nearfield_horizon_s <= 0 or tracker.kf is None:
@@ -598,6 +703,13 @@ class Pipeline:
             "effective_bound_m": self.effective_bound_m.tolist(),
             "reactions": dict(self.reactions),
         }
+
+
+def _speed_std(tracker: PersonTracker) -> float:
+    """The filter's velocity standard deviation (largest axis), m/s."""
+    assert tracker.kf is not None
+    vel_cov = np.asarray(tracker.kf.P)[np.ix_([1, 3], [1, 3])]
+    return math.sqrt(max(0.0, float(np.linalg.eigvalsh(vel_cov).max())))
 
 
 def hold_plan(pos: NDArray[np.float64], t_s: float) -> Plan:

@@ -108,12 +108,17 @@ class Predictor:
         self._last_t_s = None
         self._last_xy_m = None
 
-    def observe(self, t_s: float, xy_m: ArrayLike) -> UpdateReport | None:
+    def observe(
+        self, t_s: float, xy_m: ArrayLike, update_speed: bool = True
+    ) -> UpdateReport | None:
         """One update from the person's position at t_s: HMM time update, then Bayes.
 
         The first call only records the position.  A step of exactly zero length carries no
         information (a repeated mocap sample, not a person who stopped: real positions of a
-        standing person still jitter), so only the time update runs.
+        standing person still jitter), so only the time update runs.  ``update_speed=False``
+        leaves the walking-speed estimate alone (the pipeline passes it while she moves faster
+        than the model allows: a sprint is not evidence of her walking speed, and since standing
+        never lowers the estimate, a sprint's speed would stay in every forecast after it).
         """
         xy = np.asarray(xy_m, dtype=np.float64).reshape(2)
         if not (math.isfinite(t_s) and np.all(np.isfinite(xy))):
@@ -131,7 +136,8 @@ class Predictor:
         self.belief.time_update(eps)
         measured = step_len > 0.0
         if measured:
-            self.speed.update(step_len, dt)
+            if update_speed:
+                self.speed.update(step_len, dt)
             model_step_m = self.speed.used_mps * dt
             ll = observed_step_loglik(
                 self._last_xy_m, step, self.goals_m, self.betas, model_step_m, self._dirs

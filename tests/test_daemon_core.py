@@ -96,6 +96,37 @@ def test_a_person_stamped_ahead_does_not_hold_back_the_others():
         th.join(10.0)
 
 
+def test_the_core_tells_the_daemon_when_a_person_walks_out_of_the_room():
+    """The pipeline's notes reach the daemon with the tick that made them, once each, on the
+    daemon's clock: she walks east at 0.5 m/s from 10 cm inside the wall to 30 cm past it (the
+    validator lets poses up to 1 m outside through); the core runs on, no error."""
+    sc, bound_m = _demo()
+    r = sc.room
+    conn, child = mp.Pipe()
+    th = threading.Thread(target=_worker, args=(child, _init(sc, bound_m)), daemon=True)
+    th.start()
+    notes: list[tuple[float, str]] = []
+    try:
+        assert conn.poll(180.0) and conn.recv() == ("ready", None)
+        conn.send(("reset", np.asarray(sc.robot_start_m, dtype=np.float64), 100.0))
+        y_m = 0.5 * (r.y_min_m + r.y_max_m)
+        for k in range(0, 60, 5):  # 0.1 s ticks
+            t_s = k * 0.02
+            x_m = r.x_max_m - 0.1 + 0.5 * t_s
+            goal = np.asarray(sc.robot_goal_m, dtype=np.float64) if k == 0 else None
+            conn.send(("tick", k, [("h0", t_s, x_m, y_m, 0.0, 0.0)], goal, 0.0, []))
+            kind, res = conn.recv()
+            assert kind == "tick", res
+            notes += res.notes
+        assert len(notes) == 1, notes
+        t_note, text = notes[0]
+        assert text.startswith("h0 is") and "outside the room" in text
+        assert 100.2 <= t_note <= 101.2  # core time + the anchor: the daemon's clock
+    finally:
+        conn.send(("exit",))
+        th.join(10.0)
+
+
 @pytest.mark.slow
 def test_core_process_keeps_only_the_latest_errors():
     """A core that fails every tick (here: ticks before the reset) sends a traceback every tick;

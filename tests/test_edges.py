@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +19,10 @@ from companion.errors import InputError
 from companion.grid import Grid
 from companion.nearfield import nearfield_grids
 from companion.occupancy import Occupancy
-from companion.pipeline import lost_person_occupancy
+from companion.pipeline import Pipeline, PipelineSettings, lost_person_occupancy
 from companion.planner import PAPER_ROOM
 from companion.predictor import Predictor
+from companion.scenario import load_scenario
 from companion.settings import PredictorSettings
 from tools.cli import main
 from tools.oracle import oracle_occupancy
@@ -195,3 +197,117 @@ def test_oracle_holds_a_truth_past_the_edge_in_the_edge_cell() -> None:
     assert occ.total_mass(4) == 1.0 and occ.grid_at(4)[:, -1].sum() == 1.0
     with pytest.raises(ValueError, match="outside the forecast grid by more than 0.25 m"):
         oracle_occupancy(lambda t: np.array([2.0, 0.5]), GRID, 0.0, 0.1, 4)
+
+
+# -- the pipeline (the daemon's core) -------------------------------------------------------------
+
+
+def _fly(
+    pipe: Pipeline,
+    t: np.ndarray,
+    xy: np.ndarray,
+    t_end_s: float,
+    on_replan: Callable[[float], None],
+) -> None:
+    """Feed the walk's samples as recorded and step the pipeline every 20 ms to ``t_end_s``."""
+    i = 0
+    for n in range(round(t_end_s / 0.02) + 1):
+        now = n * 0.02
+        while i < len(t) and t[i] <= now + 1e-9:
+            pipe.on_pose("h0", float(t[i]), xy[i])
+            i += 1
+        n_fc = len(pipe.timings.forecast_ms)
+        pipe.step(now)
+        if len(pipe.timings.forecast_ms) > n_fc:
+            on_replan(now)
+
+
+def _pipeline(preset: str = "paper") -> Pipeline:
+    sc = load_scenario("paper-room")
+    return Pipeline(PipelineSettings.preset(preset), sc.room, sc.goals_m, BOUND_M,
+                    sc.robot_start_m, sc.robot_goal_m)  # fmt: skip
+
+
+@pytest.mark.parametrize("preset", ["paper", "cautious"])
+def test_pipeline_person_out_past_the_grid_and_back_in(preset: str) -> None:
+    """She walks 14 cm past the east wall (10 cm past the grid), along it, and back in, then
+    stands.  No exception; at every replan while she is past the grid's edge her forecast mass is
+    at the edge cells next to her (not lost); the core says so, and when she is back."""
+    t, xy = _path(EDGE_WALKS["out past the grid and back in"], 0.47, stand_s=2.0)
+    pipe = _pipeline(preset)
+    outside = []
+
+    def check(now: float) -> None:
+        x, y = np.interp(now, t, xy[:, 0]), np.interp(now, t, xy[:, 1])
+        occ = pipe.last_occupancy
+        assert occ is not None
+        if _past_grid_m(x, y) > 0.02:
+            outside.append(now)
+            m = occ.rect_mass(0, GRID.x_max_m - 0.05, GRID.x_max_m, y - 0.1, y + 0.1) - occ.slack[0]
+            assert m > 0.99, (now, x, y, m)
+
+    _fly(pipe, t, xy, float(t[-1]), check)
+    assert len(outside) >= 5
+    assert pipe.reactions["outside_room_episodes"] == 1
+    assert pipe.reactions["outside_room_forecasts"] >= len(outside)
+    texts = [text for _, text in pipe.notes]
+    assert any("h0 is" in s and "outside the room" in s for s in texts)
+    assert any("h0 back inside the room" in s for s in texts)
+    assert pipe.reactions["lost_person_forecasts"] == 0
+
+
+def test_pipeline_person_standing_still_a_minute() -> None:
+    """60 s standing (0.3 mm mocap jitter): never lost, her forecast starts on her, every step's
+    mass is accounted for (shown + slack = 1), the core says nothing."""
+    t, xy = _path([(0.0, 0.5), (0.3, 0.5)], 0.47, stand_s=60.0)
+    pipe = _pipeline()
+    her = xy[-1]
+    replans = []
+
+    def check(now: float) -> None:
+        occ = pipe.last_occupancy
+        assert occ is not None
+        replans.append(now)
+        total = np.array([occ.total_mass(k) for k in range(occ.n_steps + 1)]) + occ.slack
+        assert np.allclose(total, 1.0, atol=1e-4)
+        if now > 1.0:  # standing: her mass now is on her
+            assert (
+                occ.rect_mass(0, her[0] - 0.05, her[0] + 0.05, her[1] - 0.05, her[1] + 0.05) > 0.99
+            )
+
+    _fly(pipe, t, xy, float(t[-1]), check)
+    assert len(replans) >= 300
+    assert pipe.reactions["lost_person_forecasts"] == 0 and pipe.notes_total == 0
+    assert pipe.pose_results.get("accepted", 0) >= 1200
+
+
+def test_pipeline_person_faster_than_the_model() -> None:
+    """She runs at 3 m/s (the model's speed_max is 2 m/s, so its forecast walks at most 2.2 m/s
+    and ends about a metre short of her 1 s later).  Before: the planner saw no mass where she
+    would be.  Now: while she is faster than the model her forecast is every cell she can reach
+    at her speed (mass 1 where she is 1 s later), on the default clock (her runner's speed
+    estimate does not give the forecast 176 steps), and the core says so; after she stops, the
+    sprint has not raised the model's walking-speed estimate."""
+    t, xy = _path([(-1.8, -0.9), (1.5, 2.4)], 3.0, stand_s=3.0)
+    pipe = _pipeline()
+    hits = []
+
+    def check(now: float) -> None:
+        if not 0.2 <= now <= 0.5:  # mid-run (her filter has her speed), 1 s later still running
+            return
+        occ = pipe.last_occupancy
+        assert occ is not None
+        x1, y1 = np.interp(now + 1.0, t, xy[:, 0]), np.interp(now + 1.0, t, xy[:, 1])
+        k = round(1.0 / occ.dt_s)
+        hits.append(occ.rect_mass(k, x1 - 0.15, x1 + 0.15, y1 - 0.15, y1 + 0.15))
+        steps.append(occ.n_steps)
+
+    steps: list[int] = []
+    _fly(pipe, t, xy, float(t[-1]), check)
+    assert len(hits) >= 2 and min(hits) >= 1.0
+    assert set(steps) == {pipe._pred_settings.n_steps}  # 40 steps of 0.1 s
+    assert pipe.reactions["too_fast_episodes"] >= 1
+    texts = [text for _, text in pipe.notes]
+    assert any("faster than the model's speed_max 2 m/s" in s for s in texts)
+    assert any("back within the model's speed" in s for s in texts)
+    assert pipe.persons["h0"].predictor.speed.raw_mps < 1.0  # the prior 0.47 m/s and a little

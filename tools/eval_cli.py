@@ -201,9 +201,13 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     parse_method(args.method)
     walk = load_walk_spec(args.walk, scenario, seed=args.seed)
-    check_in_room(walk, scenario.room)
+    warning = check_in_room(walk, scenario.room)
+    if warning:
+        print(f"wary eval: warning: {warning}", file=sys.stderr)
     res = run_one(scenario, walk, args.method, settings)
     res["walk"] = Path(args.walk).name if not args.walk.startswith("generate:") else args.walk
+    for note in res["notes"]:
+        print(f"wary eval: note: {note}", file=sys.stderr)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
     if not args.quiet:

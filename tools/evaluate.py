@@ -200,6 +200,10 @@ def run_one(
         "true_bound_violation_steps": int(sim.bound_violations),
         "landing_at_s": core.landing_since_s,
         "touchdown_s": touchdown,
+        # what the core said at the edges of its model (a person lost, outside the room, faster
+        # than the model, and back), the latest NOTES_KEPT
+        "notes": [f"t = {t_s:.2f} s: {text}" for t_s, text in core.notes],
+        "notes_total": core.notes_total,
     }
     out.update(core.timings.summary())
     if record:
