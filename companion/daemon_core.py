@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 from companion.grid import Room
 from companion.pipeline import Pipeline, PipelineSettings
 from companion.planner import Plan
+from companion.warmup import warm_up
 
 PoseItem = tuple[str, float, float, float, float, float]
 TrackItem = tuple[float, tuple[float, float, float], tuple[float, float, float]]
@@ -120,12 +121,11 @@ def compact_forecast(pipeline: Pipeline, min_mass: float = 1e-3) -> tuple[dict[s
 
 def _worker(conn: Connection, init: dict[str, Any]) -> None:
     try:
-        # warm up the numba kernels (loading them from cache takes ~1 s the first time)
-        warm = _make(init, init["start_enu_m"])
-        warm.set_goal(init["warm_goal_enu_m"])
-        warm.on_pose("warm", 0.0, init["warm_person_xy_m"])
-        warm.step(0.0)
-        del warm  # else it lives as long as the worker: its planner's search buffers (~16 MB)
+        # before take-off: every numba kernel and stencil set the flight may need (companion/
+        # warmup.py; the old warm-up here left the fallbacks' kernels and all but one heading
+        # set to the first replan that needed them: 2.7-4 s on an empty cache)
+        warm_up(init["settings"], init["room"], init["goals_m"], init["bound_m"],
+                init["start_enu_m"], init["warm_goal_enu_m"])  # fmt: skip
         conn.send(("ready", None))
     except Exception:  # noqa: BLE001 - reported to the daemon, which stops cleanly
         conn.send(("error", traceback.format_exc()))
@@ -243,7 +243,6 @@ class CoreProcess:
     ) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        cx, cy = 0.5 * (room.x_min_m + room.x_max_m), 0.5 * (room.y_min_m + room.y_max_m)
         init = {
             "settings": settings,
             "room": room,
@@ -251,7 +250,6 @@ class CoreProcess:
             "bound_m": np.asarray(bound_m, dtype=np.float64),
             "start_enu_m": np.asarray(start_enu_m, dtype=np.float64),
             "warm_goal_enu_m": np.asarray(warm_goal_enu_m, dtype=np.float64),
-            "warm_person_xy_m": np.array([cx, cy]),
         }
         self.proc = ctx.Process(target=_worker, args=(child, init), name="wary-core", daemon=True)
         self.proc.start()

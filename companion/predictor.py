@@ -30,6 +30,9 @@ from companion.settings import PredictorSettings
 # of one process (several people, or many evaluation flights), least recently used first out.
 _SHARED_STENCILS: OrderedDict[tuple[object, ...], Stencils] = OrderedDict()
 _SHARED_MAX = 16  # the cap is at least heading_quanta + 2: every heading set and the goals stay
+# beyond that cap, sets are kept while they hold at most this many bytes, so that an evaluation
+# cycling through methods (each its own betas, hence its own sets) does not rebuild them per flight
+_SHARED_MAX_BYTES = 256 * 2**20
 _SHARED_EVICTIONS = [0]  # bumped on each eviction: memos then forget (they must not keep alive
 # what the shared cache let go, or each person holds her own copies)
 
@@ -101,6 +104,7 @@ class Predictor:
         self._max_cached = max_cached_stencils
         self.updates = 0
         self.skipped_repeats = 0
+        self.stencils_built = 0  # stencil sets this predictor had to build (not found shared)
 
     # -- belief -------------------------------------------------------------------------------
     def reset_track(self) -> None:
@@ -215,14 +219,16 @@ class Predictor:
         """The known goals' stencils (per quantised speed in "dt" mode; one set in "cell" mode)."""
         return self._stencils_for(self.goals_m)
 
-    def heading_stencils(self) -> Stencils:
+    def heading_stencils(self, quantum: int | None = None) -> Stencils:
         """The heading hypothesis' stencils: a far goal along her heading quantised to
         ``heading_quanta`` directions, from the room's centre (the policy is the same everywhere
-        but at the walls)."""
-        h = self.heading_unit()
+        but at the walls).  ``quantum`` picks a quantised heading instead of hers."""
         n = self.settings.heading_quanta
-        ang = 0.0 if h is None else math.atan2(h[1], h[0])
-        aq = 2.0 * math.pi * round(ang / (2.0 * math.pi / n)) / n
+        if quantum is None:
+            h = self.heading_unit()
+            ang = 0.0 if h is None else math.atan2(h[1], h[0])
+            quantum = round(ang / (2.0 * math.pi / n))
+        aq = 2.0 * math.pi * quantum / n
         centre = np.array(
             [
                 0.5 * (self.room.x_min_m + self.room.x_max_m),
@@ -231,6 +237,21 @@ class Predictor:
         )
         g = heading_goal(centre, np.array([math.cos(aq), math.sin(aq)]))
         return self._stencils_for(np.round(g[None, :], 6))
+
+    def warm_stencils(self) -> int:
+        """Build (or find shared) every stencil set a flight may ask for, before take-off: the
+        known goals' set and, with ``heading_goal``, one per quantised heading, so that no set is
+        built in flight whichever way she turns (each build of ``infer``'s sets takes 40-90 ms on
+        the 2-core machine).  Returns how many had to be built.  In ``forecast_step = "dt"``
+        mode the sets also depend on her quantised speed; only the current speed's are built."""
+        before = self.stencils_built
+        self.stencils()
+        if self.settings.heading_goal:
+            n = self.settings.heading_quanta
+            # exactly the quanta heading_stencils() rounds her heading to (atan2 in [-pi, pi])
+            for q in range(round(-n / 2), round(n / 2) + 1):
+                self.heading_stencils(q)
+        return self.stencils_built - before
 
     def _stencils_for(self, goals_m: NDArray[np.float64]) -> Stencils:
         _, _, q, step_m = self.forecast_clock()
@@ -256,9 +277,12 @@ class Predictor:
                 self.grid, self.room, goals_m, self.betas, step_m, self.settings.n_headings
             )
             _SHARED_STENCILS[key] = st
+            self.stencils_built += 1
             cap = max(_SHARED_MAX, self._max_cached, self.settings.heading_quanta + 2)
-            while len(_SHARED_STENCILS) > cap:
-                _SHARED_STENCILS.popitem(last=False)
+            held = sum(v.gather.nbytes for v in _SHARED_STENCILS.values())
+            while len(_SHARED_STENCILS) > cap and held > _SHARED_MAX_BYTES:
+                _, gone = _SHARED_STENCILS.popitem(last=False)
+                held -= gone.gather.nbytes
                 _SHARED_EVICTIONS[0] += 1
         else:
             _SHARED_STENCILS.move_to_end(key)

@@ -27,16 +27,13 @@ def _demo():  # type: ignore[no-untyped-def]
 
 
 def _init(sc, bound_m):  # type: ignore[no-untyped-def]
-    r = sc.room
-    centre = np.array([0.5 * (r.x_min_m + r.x_max_m), 0.5 * (r.y_min_m + r.y_max_m)])
     return {
         "settings": PipelineSettings(),
-        "room": r,
+        "room": sc.room,
         "goals_m": np.asarray(sc.goals_m, dtype=np.float64),
         "bound_m": bound_m,
         "start_enu_m": np.asarray(sc.robot_start_m, dtype=np.float64),
         "warm_goal_enu_m": np.asarray(sc.robot_goal_m, dtype=np.float64),
-        "warm_person_xy_m": centre,
     }
 
 
@@ -197,9 +194,13 @@ def test_heading_stencils_level_off_once_every_heading_is_seen():
     quanta = st.predictor.heading_quanta
     one_mb = mb6 / n6
     # every heading seen in two laps: 32 heading sets + the goals' (~2 MB each, demo room); the
-    # shared cache holds them all (cap heading_quanta + 2), so nothing is rebuilt or copied
+    # shared cache holds them all (at least heading_quanta + 2 sets; beyond that, other sets of
+    # this process within _SHARED_MAX_BYTES), so nothing is rebuilt or copied
     assert n2 >= quanta - 2
     assert n6 <= quanta + 1
-    assert len(predictor_mod._SHARED_STENCILS) <= quanta + 2
+    held = sum(s.gather.nbytes for s in predictor_mod._SHARED_STENCILS.values())
+    assert (
+        len(predictor_mod._SHARED_STENCILS) <= quanta + 2 or held <= predictor_mod._SHARED_MAX_BYTES
+    )
     assert n6 - n2 <= 2 and mb6 - mb2 <= 2 * one_mb + 1e-9
     assert p.plans > 0

@@ -1,5 +1,6 @@
 """The edges (issue 13, item 4): a person at or past the room's edge, leaving and re-entering the
-grid, standing still for a minute, or faster than the model allows.
+grid, standing still for a minute, or faster than the model allows; and the warm-up that leaves
+no compile or stencil build to the flight.
 
 The paper room is x in [-2.0, 1.66], y in [-1.04, 2.62]; its 5 cm grid has 74 x 74 cells and ends
 at x = 1.70, y = 2.66 (docs/predict.md, "Edges").
@@ -9,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -311,3 +314,100 @@ def test_pipeline_person_faster_than_the_model() -> None:
     assert any("faster than the model's speed_max 2 m/s" in s for s in texts)
     assert any("back within the model's speed" in s for s in texts)
     assert pipe.persons["h0"].predictor.speed.raw_mps < 1.0  # the prior 0.47 m/s and a little
+
+
+# -- wary eval ------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_eval_flies_a_walk_past_the_edge(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    t, xy = _path(EDGE_WALKS["4 cm past the grid's edge"], 0.47)
+    out = tmp_path / "run.json"
+    rc = main(["eval", "--walk", _csv(tmp_path / "w.csv", t, xy), "--json", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "wary eval: warning:" in err and "wary eval: note:" in err
+    res = json.loads(out.read_text())
+    assert res["violations"] == 0 and res["reached_goal"]
+    assert res["reactions"]["outside_room_episodes"] == 1
+    assert any("outside the room" in n for n in res["notes"])
+    assert res["warmup_s"] >= 0.0 and res["forecast_max_ms"] > 0.0
+
+
+# -- the warm-up ----------------------------------------------------------------------------------
+
+_WARM_CHECK = r"""
+import json, threading, multiprocessing as mp
+import numpy as np
+import companion.forecast as fc, companion.planner_kernel as pk, companion.predictor as pm
+from companion.daemon_core import _worker
+from companion.pipeline import Pipeline, PipelineSettings
+from companion.scenario import load_scenario
+
+def sigs():
+    return {f"{m.__name__}.{k}": len(v.signatures) for m in (fc, pk)
+            for k, v in vars(m).items() if hasattr(v, "signatures")}
+
+sc = load_scenario("paper-room")
+bound = np.array([0.146, 0.146, 0.072])
+out = {}
+for preset in ("paper", "cautious"):  # minimax and escape fallbacks, near-field off and on
+    st = PipelineSettings.preset(preset)
+    init = {"settings": st, "room": sc.room, "goals_m": np.asarray(sc.goals_m, dtype=float),
+            "bound_m": bound, "start_enu_m": np.asarray(sc.robot_start_m, dtype=float),
+            "warm_goal_enu_m": np.asarray(sc.robot_goal_m, dtype=float),
+            "warm_person_xy_m": np.array([-0.17, 0.79])}  # (what the old warm-up wanted)
+    conn, child = mp.Pipe()
+    th = threading.Thread(target=_worker, args=(child, init), daemon=True)
+    th.start()
+    assert conn.poll(300.0) and conn.recv() == ("ready", None)
+    conn.send(("exit",)); th.join(10.0)
+    before, sets = sigs(), len(pm._SHARED_STENCILS)
+    # a flight through the edges: she walks onto the robot's start and stands there (holding
+    # fails: the min-risk motion), leaves past the east wall, comes back, runs, and is lost
+    p = Pipeline(st, sc.room, sc.goals_m, bound, sc.robot_start_m, sc.robot_goal_m)
+    kinds, builds = set(), 0
+    path = [((0.6, 1.2), 0.0), ((-0.27, 2.24), 2.5), ((-0.27, 2.24), 6.0), ((1.78, 2.0), 10.5),
+            ((1.0, 0.0), 15.0), ((-1.6, -0.8), 16.0), ((0.0, 0.0), 22.0)]
+    ts = np.array([q[1] for q in path]); xs = np.array([q[0] for q in path])
+    for n in range(int(19.0 / 0.02)):
+        t = n * 0.02
+        if t < 17.0 or t > 18.0:  # a second unseen: lost
+            p.on_pose("h0", t, np.array([np.interp(t, ts, xs[:, 0]), np.interp(t, ts, xs[:, 1])])
+                      + np.random.default_rng(n).normal(0, 3e-4, 2))
+        if p.step(t):
+            kinds.add(p.plan.kind)
+        pred = p.persons["h0"].predictor
+        builds += getattr(pred, "stencils_built", 0)
+        pred.stencils_built = 0
+    after = sigs()
+    out[preset] = {"new": {k: after[k] - before[k] for k in after if after[k] != before[k]},
+                   "fallbacks_loaded": [before["companion.planner_kernel.minimax_xy"],
+                                        before["companion.planner_kernel.escape_xy"]],
+                   "sets_ready": sets, "sets_after": len(pm._SHARED_STENCILS), "builds": builds,
+                   "kinds": sorted(kinds), "reactions": p.reactions}
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_the_cores_warm_up_leaves_nothing_to_compile_or_build_in_flight() -> None:
+    """In a fresh process: the daemon core's worker warms up and reports ready; then a flight
+    through the edges (boxed in by her, so the min-risk fallback; out past the wall; a sprint;
+    lost) compiles no numba kernel and builds no stencil set.  Before, the worker ran one forecast
+    and one plan from a free start: the fallback kernels and all heading sets but one were left
+    to the first replan that needed them (2.7-4 s on an empty numba cache)."""
+    run = subprocess.run([sys.executable, "-c", _WARM_CHECK], cwd=REPO, capture_output=True,
+                         text=True, timeout=900)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    res = json.loads(run.stdout.strip().splitlines()[-1])
+    for preset, r in res.items():
+        assert r["new"] == {}, (preset, r["new"])  # no kernel compiled in flight
+        assert r["builds"] == 0 and r["sets_after"] == r["sets_ready"], preset
+        assert min(r["fallbacks_loaded"]) >= 1, preset  # both fallback kernels ready at take-off
+        assert r["sets_ready"] >= 33  # the goal's set and one per quantised heading (32)
+        assert "min-risk" in r["kinds"], (preset, r["kinds"])  # the flight needed a fallback
+        assert r["reactions"]["outside_room_episodes"] >= 1, preset
+        assert r["reactions"]["lost_episodes"] >= 1, preset

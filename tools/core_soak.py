@@ -144,8 +144,6 @@ def core_soak(a: argparse.Namespace, out: IO[str] = sys.stderr) -> list[dict[str
         init = {
             "settings": settings, "room": r, "goals_m": np.asarray(sc.goals_m, dtype=np.float64),
             "bound_m": bound_m, "start_enu_m": start, "warm_goal_enu_m": goal,
-            "warm_person_xy_m": np.array([0.5 * (r.x_min_m + r.x_max_m),
-                                          0.5 * (r.y_min_m + r.y_max_m)]),
         }  # fmt: skip
         conn, child = mp.Pipe()
         thread = threading.Thread(target=_worker, args=(child, init), daemon=True)

@@ -14,7 +14,9 @@ the first time it is within ``arrive_tol_m`` of its goal; with a disturbance, wh
 from ever settling that close, also when the reference is at the goal and the robot inside its
 tracking-error box round it),
 reached_goal, violations (control steps with the robot inside the keep-out square of side l round
-the person), max_tracking_error_m (per axis), plans, fallbacks, timing percentiles.
+the person), max_tracking_error_m (per axis), plans, fallbacks, timing percentiles.  Before the
+loop ``companion.warmup.warm_up`` readies every kernel and stencil set, as the daemon does before
+take-off, so the timing percentiles are in-flight ones.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 from companion.errors import InputError
 from companion.pipeline import Pipeline, PipelineSettings, parse_method
 from companion.scenario import Scenario
+from companion.warmup import warm_up
 from tools.faults import FaultSettings, deliver_poses, plan_latency_s
 from tools.walkio import Walk, drop_repeats
 
@@ -96,6 +99,9 @@ def run_one(
     goal = np.asarray(scenario.robot_goal_m, dtype=np.float64)
     sim.reset(start)
     delay_s = scenario.robot_start_delay_s
+    # before take-off, as the daemon's core: every kernel and stencil set this flight may need,
+    # so that the timings below are in-flight ones (no compile or stencil build in them)
+    warm = warm_up(ps, scenario.room, scenario.goals_m, cert.bound_m, start, goal)
     truth, walk_end_s = _truth(walk)
     from tools.oracle import OraclePipeline, parse_forecast
 
@@ -200,6 +206,7 @@ def run_one(
         "true_bound_violation_steps": int(sim.bound_violations),
         "landing_at_s": core.landing_since_s,
         "touchdown_s": touchdown,
+        "warmup_s": warm.seconds,
         # what the core said at the edges of its model (a person lost, outside the room, faster
         # than the model, and back), the latest NOTES_KEPT
         "notes": [f"t = {t_s:.2f} s: {text}" for t_s, text in core.notes],
