@@ -58,7 +58,7 @@ REACTION_KEYS = (
     "lost_person_forecasts", "lost_episodes", "overruns", "replans_skipped",
     "late_plans_adopted", "late_plans_discarded", "tracking_escapes", "widenings", "landings",
     "reinit_ghosts", "ghost_forecasts", "outside_room_forecasts", "outside_room_episodes",
-    "too_fast_forecasts", "too_fast_episodes",
+    "too_fast_forecasts", "too_fast_episodes", "uncertain_forecasts", "uncertain_episodes",
 )  # fmt: skip
 NOTES_KEPT = 200  # the latest notes (Pipeline.notes) kept
 TOO_FAST_CLEAR = 0.9  # a too-fast person is back within the model below this times speed_max
@@ -101,6 +101,12 @@ class PipelineSettings:
     nearfield_horizon_s: float = 0.0
     nearfield_accel_mps2: float = 1.0
     nearfield_n_sigma: float = 3.0
+    # a track whose position is this uncertain (largest std, m) is forecast by reach, not by the
+    # model: a fresh track coasting on repeated mocap samples (its velocity std is 1 m/s), or a
+    # dropout.  The model's forecast from so wide a start costs 40-80 ms (every cell of the room
+    # in every hypothesis' window) and already blocks the planner round her; the reach disc is
+    # its support at mass 1 (docs/predict.md, "Edges")
+    wide_start_m: float = 0.2
 
     def __post_init__(self) -> None:
         parse_method(self.method)
@@ -112,7 +118,7 @@ class PipelineSettings:
                 f"got {self.escape_reaction!r}"
             )
         for name in ("escape_tol_m", "splice_tol_m", "reinit_ghost_s", "nearfield_horizon_s",
-                     "nearfield_accel_mps2", "nearfield_n_sigma"):  # fmt: skip
+                     "nearfield_accel_mps2", "nearfield_n_sigma", "wide_start_m"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -167,6 +173,7 @@ class _Person:
         self.ghost: tuple[PersonTracker, float] | None = None
         self.outside = False  # outside the room at the last replan (docs/predict.md, "Edges")
         self.too_fast = False  # faster than the model's speed_max: forecast by reach alone
+        self.uncertain = False  # her position std above wide_start_m: forecast by reach alone
 
 
 def _recent() -> deque[float]:
@@ -180,10 +187,13 @@ class Timings:
     forecast_ms: deque[float] = field(default_factory=_recent)
     plan_ms: deque[float] = field(default_factory=_recent)
     belief_ms: deque[float] = field(default_factory=_recent)
+    # the forecast's CPU time in this thread (time.thread_time): on a machine shared with other
+    # jobs its wall time also counts their share of the cores, this does not
+    forecast_cpu_ms: deque[float] = field(default_factory=_recent)
 
     def summary(self) -> dict[str, float]:
         out: dict[str, float] = {}
-        for name in ("forecast_ms", "plan_ms", "belief_ms"):
+        for name in ("forecast_ms", "plan_ms", "belief_ms", "forecast_cpu_ms"):
             v = np.asarray(getattr(self, name))
             if v.size:
                 out[f"{name[:-3]}_p50_ms"] = float(np.percentile(v, 50))
@@ -393,9 +403,9 @@ class Pipeline:
                 p.ghost = None
             if p.ghost is not None:
                 self.reactions["ghost_forecasts"] += 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         occ = self.forecast(now_s)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         # plan from where the reference will be when the plan is expected in: the largest latency
         # of the latest plans (0 while the planner is on time: the lockstep's instant plan)
         ahead_s = max(self._latencies_s, default=0.0)
@@ -407,6 +417,7 @@ class Pipeline:
         plan = self.planner.plan(occ, start, self.goal_enu_m, t_start)
         t2 = time.perf_counter()
         self.timings.forecast_ms.append(1e3 * (t1 - t0))
+        self.timings.forecast_cpu_ms.append(1e3 * (c1 - c0))
         self.timings.plan_ms.append(1e3 * (t2 - t1))
         if plan_latency_s > 0:
             self.pending = (plan, now_s + plan_latency_s, occ)
@@ -543,6 +554,20 @@ class Pipeline:
             self.note(now_s, f"{pid} back within the model's speed ({speed:.2f} m/s)")
         if p.too_fast:
             self.reactions["too_fast_forecasts"] += 1
+        sigma_m = _pos_std(p.tracker, now_s)
+        if sigma_m > self.settings.wide_start_m:
+            self.reactions["uncertain_forecasts"] += 1
+            if not p.uncertain:
+                self.reactions["uncertain_episodes"] += 1
+                seen = p.tracker.last_accept_s
+                self.note(now_s, f"{pid}'s position is uncertain (std {100 * sigma_m:.0f} cm, "
+                          f"{now_s - (seen if seen is not None else now_s):.1f} s since a pose "
+                          "was accepted): counted as anywhere her forecast could reach from "
+                          "within 4 std")  # fmt: skip
+            p.uncertain = True
+        elif p.uncertain:
+            p.uncertain = False
+            self.note(now_s, f"{pid}'s position is known again (std {100 * sigma_m:.0f} cm)")
 
     def _reach_speed(self, speed_mps: float) -> float:
         """The speed of a too-fast person's reach disc: hers with the forecast's margin."""
@@ -580,14 +605,29 @@ class Pipeline:
         self.plan = land_plan(pos, t_s, self.settings.planner.speed_mps, self.room.z_min_m)
         self.final_descent = True
 
+    def _reach(self, p: _Person, tracker: PersonTracker, now_s: float) -> str | None:
+        """Why this track of hers is forecast by a reach disc instead of the model (None: it
+        is not): "lost", "too_fast" (faster than the model: her track's hysteresis state, an
+        old track's own speed) or "uncertain" (position std above ``wide_start_m``)."""
+        if tracker.kf is None or tracker.lost(now_s):
+            return "lost"
+        if tracker is p.tracker:
+            fast = p.too_fast
+        else:
+            fast = float(np.hypot(*tracker.velocity())) > self._pred_settings.speed_max_mps
+        if fast:
+            return "too_fast"
+        if _pos_std(tracker, now_s) > self.settings.wide_start_m:
+            return "uncertain"
+        return None
+
     def _by_reach(self, p: _Person, now_s: float) -> bool:
-        """Every track of hers is forecast by a reach disc, none by the model: lost, or faster
-        than the model (her track and, after a restart, the old one while it is kept)."""
-        tracks = [(p.tracker, p.too_fast)]
+        """Every track of hers is forecast by a reach disc, none by the model (her track and,
+        after a restart, the old one while it is kept)."""
+        tracks = [p.tracker]
         if p.ghost is not None and now_s < p.ghost[1]:
-            g = p.ghost[0]
-            tracks.append((g, float(np.hypot(*g.velocity())) > self._pred_settings.speed_max_mps))
-        return all(tr.kf is None or tr.lost(now_s) or fast for tr, fast in tracks)
+            tracks.append(p.ghost[0])
+        return all(self._reach(p, tr, now_s) is not None for tr in tracks)
 
     def forecast_clock(self, now_s: float | None = None) -> tuple[float, int]:
         """One forecast clock for everyone: the shortest step among the people (in the
@@ -654,16 +694,22 @@ class Pipeline:
                 self.settings.lost_speed_mps,
             )  # fmt: skip
         xy, cov = tracker.estimate(now_s)
-        speed = float(np.hypot(*tracker.velocity()))
-        if (p.too_fast and tracker is p.tracker) or speed > self._pred_settings.speed_max_mps:
+        sigma_m = math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov).max())))
+        why = self._reach(p, tracker, now_s)
+        if why == "too_fast":
             # beyond the model: everywhere she can reach at her speed (a superset of what the
             # model's forecast, walking at most speed_max, could cover), plus her uncertainty
-            sigma_m = math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov).max())))
-            return lost_person_occupancy(
-                self.grid, xy, 3.0 * sigma_m / self._reach_speed(speed), now_s, dt, n,
-                self._reach_speed(speed),
-            )  # fmt: skip
-        occ = p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
+            reach = self._reach_speed(float(np.hypot(*tracker.velocity())))
+            occ = lost_person_occupancy(self.grid, xy, 3.0 * sigma_m / reach, now_s, dt, n, reach)
+        elif why == "uncertain":
+            # the model's own support at mass 1: its start box (start_gaussian: 4 std + a cell
+            # either side, inside the circle of sqrt(2) times that) and one cell per step at the
+            # forecast's speed
+            reach = p.predictor.speed.used_mps * self._pred_settings.forecast_speed_margin
+            box_m = math.sqrt(2.0) * (4.0 * sigma_m + self.grid.cell_m)
+            occ = lost_person_occupancy(self.grid, xy, box_m / reach, now_s, dt, n, reach)
+        else:
+            occ = p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
         st = self.settings
         if st.nearfield_horizon_s <= 0 or tracker.kf is None:
             return occ
@@ -703,6 +749,12 @@ class Pipeline:
             "effective_bound_m": self.effective_bound_m.tolist(),
             "reactions": dict(self.reactions),
         }
+
+
+def _pos_std(tracker: PersonTracker, now_s: float) -> float:
+    """The filter's position standard deviation at now_s (largest axis), m."""
+    _, cov = tracker.estimate(now_s)
+    return math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov).max())))
 
 
 def _speed_std(tracker: PersonTracker) -> float:

@@ -27,6 +27,7 @@ from companion.planner import PAPER_ROOM
 from companion.predictor import Predictor
 from companion.scenario import load_scenario
 from companion.settings import PredictorSettings
+from companion.warmup import warm_up
 from tools.cli import main
 from tools.oracle import oracle_occupancy
 from tools.replay import check_in_room
@@ -282,6 +283,46 @@ def test_pipeline_person_standing_still_a_minute() -> None:
     assert len(replans) >= 300
     assert pipe.reactions["lost_person_forecasts"] == 0 and pipe.notes_total == 0
     assert pipe.pose_results.get("accepted", 0) >= 1200
+
+
+def test_pipeline_person_standing_on_repeated_samples_is_forecast_by_reach() -> None:
+    """The recorded pilot walks start with a second of bitwise-repeated samples (the logger
+    re-sending a standing person's pose): the tracker takes no news from them, so a fresh track
+    (velocity std 1 m/s) coasts and its position std grows about 1 m/s.  Before, the model was
+    run from that ever wider start: 70-80 ms of CPU per forecast at 0.8-1 s (sylvia_right_angle,
+    50 hypotheses), over the 50 ms budget.  Now, past ``wide_start_m`` (0.2 m) her forecast is
+    the model's support at mass 1 (the circle round her 4-std start box, a cell a step at the
+    forecast's speed): every cell the model gives mass to is covered, the core says why, then
+    she is lost."""
+    sc = load_scenario("pilot-room")
+    st = PipelineSettings.paper()
+    warm_up(st, sc.room, sc.goals_m, BOUND_M, sc.robot_start_m, sc.robot_goal_m)
+    pipe = Pipeline(st, sc.room, sc.goals_m, BOUND_M, sc.robot_start_m, sc.robot_goal_m)
+    her = np.array([-2.02, -1.048])
+    t = np.arange(0.0, 1.6, 0.065)
+    xy = np.repeat(her[None], t.size, axis=0)
+    checked = []
+
+    def check(now: float) -> None:
+        p = pipe.persons["h0"]
+        if not p.uncertain or p.tracker.lost(now):
+            return
+        occ = pipe.last_occupancy
+        assert occ is not None
+        est, cov = p.tracker.estimate(now)
+        model = p.predictor.forecast(now, est, cov_m2=cov)  # on her own clock
+        for k in range(0, model.n_steps + 1, 5):
+            j = min(occ.n_steps, math.floor(k * model.dt_s / occ.dt_s + 1e-9))  # not later
+            disc, fc = occ.grid_at(j), model.grid_at(k)
+            assert np.all(disc[fc > 0.0] >= 1.0 - 1e-9), k  # the model's support, at mass 1
+        checked.append(now)
+
+    _fly(pipe, t, xy, 1.6, check)
+    assert len(checked) >= 3
+    assert pipe.reactions["uncertain_episodes"] == 1 and pipe.reactions["lost_episodes"] == 1
+    texts = [text for _, text in pipe.notes]
+    assert "position is uncertain" in texts[0] and "lost" in texts[1]
+    assert max(pipe.timings.forecast_cpu_ms) < 50.0  # the disc is cheap (the model was 70-80)
 
 
 def test_pipeline_person_faster_than_the_model() -> None:
