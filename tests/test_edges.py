@@ -31,6 +31,7 @@ from companion.warmup import warm_up
 from tools.cli import main
 from tools.oracle import oracle_occupancy
 from tools.replay import check_in_room
+from tools.study import write_report
 from tools.walkio import Walk
 
 REPO = Path(__file__).resolve().parents[1]
@@ -375,6 +376,27 @@ def test_eval_flies_a_walk_past_the_edge(
     assert res["reactions"]["outside_room_episodes"] == 1
     assert any("outside the room" in n for n in res["notes"])
     assert res["warmup_s"] >= 0.0 and res["forecast_max_ms"] > 0.0
+
+
+def test_report_has_forecast_p99_and_max_per_flight(tmp_path: Path) -> None:
+    base = {"env": "pilot-room", "min_distance_m": 0.4, "travel_time_s": 15.0, "reached_goal": True,
+            "violations": 0, "fallbacks": 2, "sim_s": 20.0, "wall_s": 2.0, "forecast_p50_ms": 4.0,
+            "plan_p50_ms": 1.0, "plan_max_ms": 9.0}  # fmt: skip
+    results = [
+        {**base, "walk": "a.bag", "method": "infer", "forecast_p99_ms": 31.25,
+         "forecast_max_ms": 44.5, "forecast_cpu_max_ms": 20.04},
+        {**base, "walk": "a.bag", "method": "fixed:10", "forecast_p99_ms": 12.0,
+         "forecast_max_ms": 17.75},
+    ]  # fmt: skip
+    write_report(results, tmp_path, "wary eval test")
+    report = (tmp_path / "report.md").read_text()
+    assert "| walk | environment | method |" in report
+    assert "| forecast p99 | forecast max | forecast max CPU |" in report
+    row = "| a.bag | pilot-room | infer | 0.40 | 15.00 | 0 | 2 | 4.0 | 31.2 | 44.5 | 20.0 | 9.0 |"
+    assert row in report
+    assert "| a.bag | pilot-room | fixed:10 |" in report and "| 12.0 | 17.8 | - | 9.0 |" in report
+    assert "forecast_max_ms: largest over flights 44.50" in report
+    assert "forecast_cpu_max_ms: largest over flights 20.04" in report
 
 
 # -- the warm-up ----------------------------------------------------------------------------------

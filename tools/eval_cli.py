@@ -212,8 +212,9 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(res, indent=1))
     if not args.quiet:
         for k in ("min_distance_m", "travel_time_s", "reached_goal", "violations",
-                  "max_tracking_error_m", "plans", "fallbacks", "realtime_factor"):  # fmt: skip
-            print(f"{k:22s} {res[k]}")
+                  "max_tracking_error_m", "plans", "fallbacks", "forecast_p99_ms",
+                  "forecast_max_ms", "forecast_cpu_max_ms", "realtime_factor"):  # fmt: skip
+            print(f"{k:22s} {res.get(k, '-')}")
         if res["faults"] != "none" or not res["guarantee_holds"]:
             for k in ("faults", "poses_dropped", "poses_swapped", "reactions", "guarantee_holds",
                       "max_observed_error_m", "landing_at_s"):  # fmt: skip

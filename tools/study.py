@@ -162,9 +162,39 @@ def write_report(results: list[dict[str, Any]], out: Path, command: str) -> list
         v = [r[key] for r in clean if key in r]
         if v:
             lines.append(f"- {key}: median over flights {np.median(v):.2f}")
+    for key in ("forecast_max_ms", "forecast_cpu_max_ms"):
+        v = [r[key] for r in clean if key in r]
+        if v:
+            lines.append(f"- {key}: largest over flights {max(v):.2f}")
+    lines += flight_table(clean)
     (out / "report.md").write_text("\n".join(lines) + "\n")
     _plots(clean, out)
     return rows
+
+
+def flight_table(results: list[dict[str, Any]]) -> list[str]:
+    """The report's per-flight table: the outcome, the forecast's p50 / p99 / max wall time
+    (in-flight timings: ``run_one`` warms every kernel and stencil set before its loop), its
+    largest CPU time (this thread's: on a shared machine the wall time also holds the other
+    jobs' share of the cores) and the plan's max, in milliseconds."""
+    lines = [
+        "",
+        "Per flight (ms of the forecast and the plan, after the warm-up; wall clock but for "
+        '"forecast max CPU"):',
+        "",
+        "| walk | environment | method | min distance (m) | travel time (s) | violations | "
+        "fallbacks | forecast p50 | forecast p99 | forecast max | forecast max CPU | plan max |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r.get('walk', '-')} | {r.get('env', '-')} | {r['method']} | "
+            f"{_fmt(r['min_distance_m'])} | {_fmt(r['travel_time_s'])} | {r['violations']} | "
+            f"{r['fallbacks']} | {_fmt(r.get('forecast_p50_ms'), 1)} | "
+            f"{_fmt(r.get('forecast_p99_ms'), 1)} | {_fmt(r.get('forecast_max_ms'), 1)} | "
+            f"{_fmt(r.get('forecast_cpu_max_ms'), 1)} | {_fmt(r.get('plan_max_ms'), 1)} |"
+        )
+    return lines
 
 
 def _plots(results: list[dict[str, Any]], out: Path) -> None:
