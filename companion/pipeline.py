@@ -14,7 +14,10 @@ runs the HMM time update).  Every ``replan_period_s`` each person's forecast is 
 filtered position and covariance, the forecasts are summed (a union bound over people), and the
 planner replans from the current *reference* state.  A person not seen for
 ``tracker.lost_after_s`` is treated as possibly anywhere she could have walked since: every cell
-within ``lost_speed_mps * (now - last seen + tau)`` of her last position counts as occupied.
+within ``lost_speed_mps * (now - last seen + tau)`` of her last position counts as occupied.  A
+person faster than the model, or whose position std exceeds ``wide_start_m``, is forecast by
+reach the same way; the core says each of these in words (``Pipeline.notes``; docs/predict.md,
+"Edges").
 """
 
 from __future__ import annotations
@@ -513,7 +516,8 @@ class Pipeline:
         return out
 
     def _edge_states(self, pid: str, p: _Person, now_s: float) -> None:
-        """Count and say when a tracked person is outside the room, or faster than the model.
+        """Count and say when a tracked person is outside the room, faster than the model, or
+        uncertain (position std above ``wide_start_m``), and when she is back.
 
         Outside the room (her filtered position; real mocap puts a person a few cm past a wall
         line): her forecast starts from the grid's nearest edge cells and every forecast
