@@ -14,7 +14,10 @@ runs the HMM time update).  Every ``replan_period_s`` each person's forecast is 
 filtered position and covariance, the forecasts are summed (a union bound over people), and the
 planner replans from the current *reference* state.  A person not seen for
 ``tracker.lost_after_s`` is treated as possibly anywhere she could have walked since: every cell
-within ``lost_speed_mps * (now - last seen + tau)`` of her last position counts as occupied.
+within ``lost_speed_mps * (now - last seen + tau)`` of her last position counts as occupied.  A
+person faster than the model, or whose position std exceeds ``wide_start_m``, is forecast by
+reach the same way; the core says each of these in words (``Pipeline.notes``; docs/predict.md,
+"Edges").
 """
 
 from __future__ import annotations
@@ -59,8 +62,11 @@ PRESETS = ("paper", "cautious")  # PipelineSettings.preset(name)
 REACTION_KEYS = (
     "lost_person_forecasts", "lost_episodes", "overruns", "replans_skipped",
     "late_plans_adopted", "late_plans_discarded", "tracking_escapes", "widenings", "landings",
-    "reinit_ghosts", "ghost_forecasts",
+    "reinit_ghosts", "ghost_forecasts", "outside_room_forecasts", "outside_room_episodes",
+    "too_fast_forecasts", "too_fast_episodes", "uncertain_forecasts", "uncertain_episodes",
 )  # fmt: skip
+NOTES_KEPT = 200  # the latest notes (Pipeline.notes) kept
+TOO_FAST_CLEAR = 0.9  # a too-fast person is back within the model below this times speed_max
 
 
 @dataclass(frozen=True)
@@ -100,6 +106,12 @@ class PipelineSettings:
     nearfield_horizon_s: float = 0.0
     nearfield_accel_mps2: float = 1.0
     nearfield_n_sigma: float = 3.0
+    # a track whose position is this uncertain (largest std, m) is forecast by reach, not by the
+    # model: a fresh track coasting on repeated mocap samples (its velocity std is 1 m/s), or a
+    # dropout.  The model's forecast from so wide a start costs 40-80 ms (every cell of the room
+    # in every hypothesis' window) and already blocks the planner round her; the reach disc is
+    # its support at mass 1 (docs/predict.md, "Edges")
+    wide_start_m: float = 0.2
 
     def __post_init__(self) -> None:
         parse_method(self.method)
@@ -111,7 +123,7 @@ class PipelineSettings:
                 f"got {self.escape_reaction!r}"
             )
         for name in ("escape_tol_m", "splice_tol_m", "reinit_ghost_s", "nearfield_horizon_s",
-                     "nearfield_accel_mps2", "nearfield_n_sigma"):  # fmt: skip
+                     "nearfield_accel_mps2", "nearfield_n_sigma", "wide_start_m"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -164,6 +176,9 @@ class _Person:
         self.was_lost = False  # lost at the last replan (to count lost episodes)
         # after a track restart: the old track (no more measurements) and until when it is kept
         self.ghost: tuple[PersonTracker, float] | None = None
+        self.outside = False  # outside the room at the last replan (docs/predict.md, "Edges")
+        self.too_fast = False  # faster than the model's speed_max: forecast by reach alone
+        self.uncertain = False  # her position std above wide_start_m: forecast by reach alone
 
 
 def _recent() -> deque[float]:
@@ -177,10 +192,13 @@ class Timings:
     forecast_ms: deque[float] = field(default_factory=_recent)
     plan_ms: deque[float] = field(default_factory=_recent)
     belief_ms: deque[float] = field(default_factory=_recent)
+    # the forecast's CPU time in this thread (time.thread_time): on a machine shared with other
+    # jobs its wall time also counts their share of the cores, this does not
+    forecast_cpu_ms: deque[float] = field(default_factory=_recent)
 
     def summary(self) -> dict[str, float]:
         out: dict[str, float] = {}
-        for name in ("forecast_ms", "plan_ms", "belief_ms"):
+        for name in ("forecast_ms", "plan_ms", "belief_ms", "forecast_cpu_ms"):
             v = np.asarray(getattr(self, name))
             if v.size:
                 out[f"{name[:-3]}_p50_ms"] = float(np.percentile(v, 50))
@@ -234,6 +252,21 @@ class Pipeline:
         self.guarantee_holds = True  # False once the observed tracking error has left E
         self._outside = False
         self.final_descent = False  # straight down to the floor, no more replans
+        # what the core did at the edges of its model, in words (a person lost, outside the room,
+        # too fast, and back): the latest NOTES_KEPT as (t_s, text); notes_total counts them all,
+        # so a reader that remembers the count it has seen takes only the new ones
+        self.notes: deque[tuple[float, str]] = deque(maxlen=NOTES_KEPT)
+        self.notes_total = 0
+
+    def note(self, t_s: float, text: str) -> None:
+        """One line for the log (the daemon says it; the evaluation keeps it in its metrics)."""
+        self.notes.append((t_s, text))
+        self.notes_total += 1
+
+    def notes_since(self, seen: int) -> list[tuple[float, str]]:
+        """The notes after the first ``seen`` (at most the NOTES_KEPT latest)."""
+        new = self.notes_total - seen
+        return list(self.notes)[-new:] if new > 0 else []
 
     # -- inputs ---------------------------------------------------------------------------------
     def set_goal(self, goal_enu_m: ArrayLike) -> None:
@@ -296,7 +329,7 @@ class Pipeline:
                 p.predictor.reset_track()
             elif p.fresh and p.tracker.kf is not None:
                 xy, _ = p.tracker.estimate(t)
-                p.predictor.observe(t, xy)
+                p.predictor.observe(t, xy, update_speed=not p.too_fast)
                 p.fresh = False
             else:
                 p.predictor.coast(t)
@@ -355,20 +388,29 @@ class Pipeline:
         if now_s < self.next_replan_s - 1e-9 or self.goal_enu_m is None:
             return adopted
         self.next_replan_s = now_s + period
-        for p in self.persons.values():  # lost-person widening (counted; forecast() applies it)
+        for pid, p in self.persons.items():  # the edges (counted; forecast() applies them)
             lost = p.tracker.kf is not None and p.tracker.lost(now_s)
             if lost:
                 self.reactions["lost_person_forecasts"] += 1
                 if not p.was_lost:
                     self.reactions["lost_episodes"] += 1
+                    seen = p.tracker.last_accept_s
+                    self.note(now_s, f"{pid} lost: no pose accepted for "
+                              f"{now_s - (seen if seen is not None else now_s):.1f} s; counted "
+                              "as anywhere she could have walked since, at "
+                              f"{self.settings.lost_speed_mps:g} m/s")  # fmt: skip
+            elif p.was_lost and p.tracker.kf is not None:
+                self.note(now_s, f"{pid} tracked again")
             p.was_lost = lost
+            if p.tracker.kf is not None and not lost:
+                self._edge_states(pid, p, now_s)
             if p.ghost is not None and now_s >= p.ghost[1]:
                 p.ghost = None
             if p.ghost is not None:
                 self.reactions["ghost_forecasts"] += 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         occ = self.forecast(now_s)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         # plan from where the reference will be when the plan is expected in: the largest latency
         # of the latest plans (0 while the planner is on time: the lockstep's instant plan)
         ahead_s = max(self._latencies_s, default=0.0)
@@ -380,6 +422,7 @@ class Pipeline:
         plan = self.planner.plan(occ, start, self.goal_enu_m, t_start)
         t2 = time.perf_counter()
         self.timings.forecast_ms.append(1e3 * (t1 - t0))
+        self.timings.forecast_cpu_ms.append(1e3 * (c1 - c0))
         self.timings.plan_ms.append(1e3 * (t2 - t1))
         if plan_latency_s > 0:
             self.pending = (plan, now_s + plan_latency_s, occ)
@@ -474,6 +517,70 @@ class Pipeline:
             return "widen"
         return out
 
+    def _edge_states(self, pid: str, p: _Person, now_s: float) -> None:
+        """Count and say when a tracked person is outside the room, faster than the model, or
+        uncertain (position std above ``wide_start_m``), and when she is back.
+
+        Outside the room (her filtered position; real mocap puts a person a few cm past a wall
+        line): her forecast starts from the grid's nearest edge cells and every forecast
+        rectangle past the edge is answered by them (``Occupancy.cell_range``), so her mass is
+        kept and counted; back inside once 2 cm in.  Faster than the predictor's
+        ``speed_max_mps`` (her filtered speed): the model cannot forecast her (its speed estimate
+        is held at that maximum, so its support ends short of her); her forecast is then every
+        cell she could reach at her own speed (``_track_occupancy``), until her speed is known
+        to be below ``TOO_FAST_CLEAR`` times the maximum (speed + 2 sigma of the filter)."""
+        xy, _ = p.tracker.estimate(now_s)
+        r = self.room
+        x, y = float(xy[0]), float(xy[1])
+        past_m = max(r.x_min_m - x, x - r.x_max_m, r.y_min_m - y, y - r.y_max_m)
+        if past_m > 0:
+            self.reactions["outside_room_forecasts"] += 1
+            if not p.outside:
+                self.reactions["outside_room_episodes"] += 1
+                self.note(now_s, f"{pid} is {100 * past_m:.0f} cm outside the room at "
+                          f"({x:.2f}, {y:.2f}) m: forecast from the grid's nearest edge, her mass "
+                          "counted there")  # fmt: skip
+            p.outside = True
+        elif p.outside and past_m <= -0.02:
+            p.outside = False
+            self.note(now_s, f"{pid} back inside the room at ({x:.2f}, {y:.2f}) m")
+        v_max = self._pred_settings.speed_max_mps
+        speed = float(np.hypot(*p.tracker.velocity()))
+        if speed > v_max:
+            if not p.too_fast:
+                self.reactions["too_fast_episodes"] += 1
+                self.note(now_s, f"{pid} moves at {speed:.2f} m/s, faster than the model's "
+                          f"speed_max {v_max:g} m/s: counted as anywhere she can reach at "
+                          f"{self._reach_speed(speed):.2f} m/s")  # fmt: skip
+            p.too_fast = True
+        elif p.too_fast and speed + 2.0 * _speed_std(p.tracker) <= TOO_FAST_CLEAR * v_max:
+            # known to be slower: a restarted track's speed is unknown (std 1 m/s) until it has
+            # seen her move, and the runner it lost is not taken for a person standing still
+            p.too_fast = False
+            self.note(now_s, f"{pid} back within the model's speed ({speed:.2f} m/s)")
+        if p.too_fast:
+            self.reactions["too_fast_forecasts"] += 1
+        sigma_m = _pos_std(p.tracker, now_s)
+        if sigma_m > self.settings.wide_start_m:
+            self.reactions["uncertain_forecasts"] += 1
+            if not p.uncertain:
+                self.reactions["uncertain_episodes"] += 1
+                seen = p.tracker.last_accept_s
+                self.note(now_s, f"{pid}'s position is uncertain (std {100 * sigma_m:.0f} cm, "
+                          f"{now_s - (seen if seen is not None else now_s):.1f} s since a pose "
+                          "was accepted): counted as anywhere her forecast could reach from "
+                          "within 4 std")  # fmt: skip
+            p.uncertain = True
+        elif p.uncertain:
+            p.uncertain = False
+            self.note(now_s, f"{pid}'s position is known again (std {100 * sigma_m:.0f} cm)")
+
+    def _reach_speed(self, speed_mps: float) -> float:
+        """The speed of a too-fast person's reach disc: hers with the forecast's margin."""
+        return max(
+            self.settings.lost_speed_mps, speed_mps * self._pred_settings.forecast_speed_margin
+        )
+
     def _box_fits(self, center: NDArray[np.float64] | None, half_m: NDArray[np.float64]) -> bool:
         """The box center +- half_m inside the room (the planner's condition on start and goal)."""
         if center is None:
@@ -504,11 +611,44 @@ class Pipeline:
         self.plan = land_plan(pos, t_s, self.settings.planner.speed_mps, self.room.z_min_m)
         self.final_descent = True
 
-    def forecast_clock(self) -> tuple[float, int]:
+    def _reach(self, p: _Person, tracker: PersonTracker, now_s: float) -> str | None:
+        """Why this track of hers is forecast by a reach disc instead of the model (None: it
+        is not): "lost", "too_fast" (faster than the model: her track's hysteresis state, an
+        old track's own speed) or "uncertain" (position std above ``wide_start_m``)."""
+        if tracker.kf is None or tracker.lost(now_s):
+            return "lost"
+        if tracker is p.tracker:
+            fast = p.too_fast
+        else:
+            fast = float(np.hypot(*tracker.velocity())) > self._pred_settings.speed_max_mps
+        if fast:
+            return "too_fast"
+        if _pos_std(tracker, now_s) > self.settings.wide_start_m:
+            return "uncertain"
+        return None
+
+    def _by_reach(self, p: _Person, now_s: float) -> bool:
+        """Every track of hers is forecast by a reach disc, none by the model (her track and,
+        after a restart, the old one while it is kept)."""
+        tracks = [p.tracker]
+        if p.ghost is not None and now_s < p.ghost[1]:
+            tracks.append(p.ghost[0])
+        return all(self._reach(p, tr, now_s) is not None for tr in tracks)
+
+    def forecast_clock(self, now_s: float | None = None) -> tuple[float, int]:
         """One forecast clock for everyone: the shortest step among the people (in the
-        predictor's "cell" mode that is the fastest walker's), so their forecasts add up."""
+        predictor's "cell" mode that is the fastest walker's), so their forecasts add up.
+
+        With ``now_s``, people forecast by reach alone (lost, or faster than the model) do not
+        set it: their discs are drawn on any clock, and a runner's speed estimate (held at the
+        model's maximum) would otherwise give everyone's forecast 4-8 times the steps (176 in
+        the paper preset, 320 in the cautious one: 0.1-0.5 s per forecast, a stall)."""
         s = self._pred_settings
-        clocks = [p.predictor.forecast_clock() for p in self.persons.values()]
+        clocks = [
+            p.predictor.forecast_clock()
+            for p in self.persons.values()
+            if now_s is None or not self._by_reach(p, now_s)
+        ]
         if not clocks:
             return s.dt_s, s.n_steps
         dt = min(c[0] for c in clocks)
@@ -516,7 +656,7 @@ class Pipeline:
 
     def forecast(self, now_s: float) -> Occupancy:
         """The summed forecast of everyone in the room (union bound), from now_s."""
-        dt, n = self.forecast_clock()
+        dt, n = self.forecast_clock(now_s)
         occs = []
         for p in self.persons.values():
             if p.tracker.kf is None:
@@ -560,7 +700,22 @@ class Pipeline:
                 self.settings.lost_speed_mps,
             )  # fmt: skip
         xy, cov = tracker.estimate(now_s)
-        occ = p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
+        sigma_m = math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov).max())))
+        why = self._reach(p, tracker, now_s)
+        if why == "too_fast":
+            # beyond the model: everywhere she can reach at her speed (a superset of what the
+            # model's forecast, walking at most speed_max, could cover), plus her uncertainty
+            reach = self._reach_speed(float(np.hypot(*tracker.velocity())))
+            occ = lost_person_occupancy(self.grid, xy, 3.0 * sigma_m / reach, now_s, dt, n, reach)
+        elif why == "uncertain":
+            # the model's own support at mass 1: its start box (start_gaussian: 4 std + a cell
+            # either side, inside the circle of sqrt(2) times that) and one cell per step at the
+            # forecast's speed
+            reach = p.predictor.speed.used_mps * self._pred_settings.forecast_speed_margin
+            box_m = math.sqrt(2.0) * (4.0 * sigma_m + self.grid.cell_m)
+            occ = lost_person_occupancy(self.grid, xy, box_m / reach, now_s, dt, n, reach)
+        else:
+            occ = p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
         st = self.settings
         if st.nearfield_horizon_s <= 0 or tracker.kf is None:
             return occ
@@ -615,6 +770,19 @@ class Pipeline:
             "effective_bound_m": self.effective_bound_m.tolist(),
             "reactions": dict(self.reactions),
         }
+
+
+def _pos_std(tracker: PersonTracker, now_s: float) -> float:
+    """The filter's position standard deviation at now_s (largest axis), m."""
+    _, cov = tracker.estimate(now_s)
+    return math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov).max())))
+
+
+def _speed_std(tracker: PersonTracker) -> float:
+    """The filter's velocity standard deviation (largest axis), m/s."""
+    assert tracker.kf is not None
+    vel_cov = np.asarray(tracker.kf.P)[np.ix_([1, 3], [1, 3])]
+    return math.sqrt(max(0.0, float(np.linalg.eigvalsh(vel_cov).max())))
 
 
 def hold_plan(pos: NDArray[np.float64], t_s: float) -> Plan:

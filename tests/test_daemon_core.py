@@ -27,16 +27,13 @@ def _demo():  # type: ignore[no-untyped-def]
 
 
 def _init(sc, bound_m):  # type: ignore[no-untyped-def]
-    r = sc.room
-    centre = np.array([0.5 * (r.x_min_m + r.x_max_m), 0.5 * (r.y_min_m + r.y_max_m)])
     return {
         "settings": PipelineSettings(),
-        "room": r,
+        "room": sc.room,
         "goals_m": np.asarray(sc.goals_m, dtype=np.float64),
         "bound_m": bound_m,
         "start_enu_m": np.asarray(sc.robot_start_m, dtype=np.float64),
         "warm_goal_enu_m": np.asarray(sc.robot_goal_m, dtype=np.float64),
-        "warm_person_xy_m": centre,
     }
 
 
@@ -91,6 +88,37 @@ def test_a_person_stamped_ahead_does_not_hold_back_the_others():
             fed.append(sum(res.verdicts.values()))
         # each tick feeds h0's pose of that tick (at tau = t); none of h1's is due within 1 s
         assert fed == [1] * 10
+    finally:
+        conn.send(("exit",))
+        th.join(10.0)
+
+
+def test_the_core_tells_the_daemon_when_a_person_walks_out_of_the_room():
+    """The pipeline's notes reach the daemon with the tick that made them, once each, on the
+    daemon's clock: she walks east at 0.5 m/s from 10 cm inside the wall to 30 cm past it (the
+    validator lets poses up to 1 m outside through); the core runs on, no error."""
+    sc, bound_m = _demo()
+    r = sc.room
+    conn, child = mp.Pipe()
+    th = threading.Thread(target=_worker, args=(child, _init(sc, bound_m)), daemon=True)
+    th.start()
+    notes: list[tuple[float, str]] = []
+    try:
+        assert conn.poll(180.0) and conn.recv() == ("ready", None)
+        conn.send(("reset", np.asarray(sc.robot_start_m, dtype=np.float64), 100.0))
+        y_m = 0.5 * (r.y_min_m + r.y_max_m)
+        for k in range(0, 60, 5):  # 0.1 s ticks
+            t_s = k * 0.02
+            x_m = r.x_max_m - 0.1 + 0.5 * t_s
+            goal = np.asarray(sc.robot_goal_m, dtype=np.float64) if k == 0 else None
+            conn.send(("tick", k, [("h0", t_s, x_m, y_m, 0.0, 0.0)], goal, 0.0, []))
+            kind, res = conn.recv()
+            assert kind == "tick", res
+            notes += res.notes
+        assert len(notes) == 1, notes
+        t_note, text = notes[0]
+        assert text.startswith("h0 is") and "outside the room" in text
+        assert 100.2 <= t_note <= 101.2  # core time + the anchor: the daemon's clock
     finally:
         conn.send(("exit",))
         th.join(10.0)
@@ -166,9 +194,13 @@ def test_heading_stencils_level_off_once_every_heading_is_seen():
     quanta = st.predictor.heading_quanta
     one_mb = mb6 / n6
     # every heading seen in two laps: 32 heading sets + the goals' (~2 MB each, demo room); the
-    # shared cache holds them all (cap heading_quanta + 2), so nothing is rebuilt or copied
+    # shared cache holds them all (at least heading_quanta + 2 sets; beyond that, other sets of
+    # this process within _SHARED_MAX_BYTES), so nothing is rebuilt or copied
     assert n2 >= quanta - 2
     assert n6 <= quanta + 1
-    assert len(predictor_mod._SHARED_STENCILS) <= quanta + 2
+    held = sum(s.gather.nbytes for s in predictor_mod._SHARED_STENCILS.values())
+    assert (
+        len(predictor_mod._SHARED_STENCILS) <= quanta + 2 or held <= predictor_mod._SHARED_MAX_BYTES
+    )
     assert n6 - n2 <= 2 and mb6 - mb2 <= 2 * one_mb + 1e-9
     assert p.plans > 0

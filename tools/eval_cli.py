@@ -71,8 +71,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "[the preset's: 0.7; cautious 0.2]")  # fmt: skip
     p.add_argument("--human-model", default="wary", choices=HUMAN_MODELS,
                    help="companion option: wary (the known goals and a heading goal, a goal at "
-                   "infinity along her recent heading: the defaults) or paper (the paper's exact "
-                   "model, the known goals only, every step scored, standing too) [wary]")  # fmt: skip
+                   "infinity along her recent heading: the defaults) or paper (the paper's "
+                   "exact model: the known goals only, every step scored, standing too) [wary]")  # fmt: skip
     p.add_argument("--oracle", nargs="?", const="all", metavar="H_S",
                    help="evaluation floor, never flown: the planner gets her true future as its "
                    "forecast (no H_S), or its own forecast plus her truth over the first H_S "
@@ -201,7 +201,9 @@ def run(args: argparse.Namespace) -> int:
             methods = _methods(args.methods)
             jobs = []
             for f in _walk_files(args.walks):
-                check_in_room(load_walk_spec(str(f), scenario), scenario.room)
+                warning = check_in_room(load_walk_spec(str(f), scenario), scenario.room)
+                if warning and not args.quiet:
+                    print(f"wary eval: warning: {warning}", file=sys.stderr)
                 for m in methods:
                     jobs.append(Job(scenario.name, args.scenario, f.name, str(f), 0, m, settings))
         results = run_jobs(jobs, workers=args.workers, progress=not args.quiet)
@@ -216,15 +218,20 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     parse_method(args.method)
     walk = load_walk_spec(args.walk, scenario, seed=args.seed)
-    check_in_room(walk, scenario.room)
+    warning = check_in_room(walk, scenario.room)
+    if warning:
+        print(f"wary eval: warning: {warning}", file=sys.stderr)
     res = run_one(scenario, walk, args.method, settings)
     res["walk"] = Path(args.walk).name if not args.walk.startswith("generate:") else args.walk
+    for note in res["notes"]:
+        print(f"wary eval: note: {note}", file=sys.stderr)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
     if not args.quiet:
         for k in ("min_distance_m", "travel_time_s", "reached_goal", "violations",
-                  "max_tracking_error_m", "plans", "fallbacks", "realtime_factor"):  # fmt: skip
-            print(f"{k:22s} {res[k]}")
+                  "max_tracking_error_m", "plans", "fallbacks", "forecast_p99_ms",
+                  "forecast_max_ms", "forecast_cpu_max_ms", "realtime_factor"):  # fmt: skip
+            print(f"{k:22s} {res.get(k, '-')}")
         if res["faults"] != "none" or not res["guarantee_holds"]:
             for k in ("faults", "poses_dropped", "poses_swapped", "reactions", "guarantee_holds",
                       "max_observed_error_m", "landing_at_s"):  # fmt: skip
