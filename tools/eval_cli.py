@@ -70,9 +70,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(PredictorSettings.heading_tau_s) "
                    "[the preset's: 0.7; cautious 0.2]")  # fmt: skip
     p.add_argument("--human-model", default="wary", choices=HUMAN_MODELS,
-                   help="companion option: wary (the known goals and a heading goal, a goal at "
-                   "infinity along her recent heading: the defaults) or paper (the paper's "
-                   "exact model: the known goals only, every step scored, standing too) [wary]")  # fmt: skip
+                   help="companion option: wary (the known goals and a heading goal, a goal "
+                   "at infinity along her recent heading: the defaults) or paper (the paper's "
+                   "exact model: the known goals only, every step scored, standing too) "
+                   "[wary]")  # fmt: skip
     p.add_argument("--oracle", nargs="?", const="all", metavar="H_S",
                    help="evaluation floor, never flown: the planner gets her true future as its "
                    "forecast (no H_S), or its own forecast plus her truth over the first H_S "
