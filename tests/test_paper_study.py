@@ -149,3 +149,23 @@ def test_metrics_garbage_is_refused(tmp_path: Path, text: str, reason: str) -> N
     p.write_text(text)
     with pytest.raises(StudyFormatError, match=reason):
         read_leg_metrics(p)
+
+
+@pytest.mark.slow
+def test_wary_predict_runs_on_every_study_file(shared_data: Path, tmp_path: Path) -> None:
+    import json
+
+    from tools.cli import main as wary_main
+
+    for f in _study_files(shared_data):
+        out = tmp_path / (f.stem + ".json")
+        code = wary_main(
+            ["predict", "--walk", str(f), "--scenario", "paper-room", "--dt", "0.2",
+             "--horizon", "1.0", "--cell", "0.1", "--quiet", "--json", str(out)]
+        )  # fmt: skip
+        assert code == 0, f.name
+        report = json.loads(out.read_text())
+        # one update per 0.2 s of her walk (repeats dropped: about 10-16 s), posteriors normalised
+        assert len(report["t"]) >= 45, f.name
+        for post in report["beta_posterior"]:
+            assert abs(sum(post) - 1.0) < 1e-6

@@ -36,7 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--walk", help="one walk: a file or generate:KIND (straight, detour, ...)")
     p.add_argument("--method", default="infer", help="infer, fixed:0.05, fixed:10 [infer]")
-    p.add_argument("--walks", help="a study: a directory or a glob of walk files")
+    p.add_argument("--walks", help="a study: a directory or a glob of walk files (a directory "
+                   "of the paper study's logs: its *_metrics.txt are the paper's drone's results, "
+                   "reported beside ours, not walks)")  # fmt: skip
     p.add_argument("--methods", default="infer,fixed:0.05,fixed:10", help="methods of a study")
     p.add_argument("--reproduce-paper", action="store_true", help="the paper's 3 x 16 x 3 study")
     p.add_argument("--walkers", type=int, default=16, help="generated walkers per environment")

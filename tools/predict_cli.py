@@ -28,7 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--walk",
         required=True,
-        help="walk file (CSV t,x,y[,id], ROS 1/2 bag, ETH obsmat, UCY, THOR CSV) or "
+        help="walk file (CSV t,x,y[,id], ROS 1/2 bag, ETH obsmat, UCY, THOR CSV, the paper "
+        "study's *_positions.pkl) or "
         "generate:KIND (straight, detour, triangle, turn-away)",
     )
     p.add_argument(
