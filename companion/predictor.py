@@ -140,7 +140,9 @@ class Predictor:
         eps = 1.0 - (1.0 - self.settings.epsilon) ** periods
         self.belief.time_update(eps)
         walking = step_len / dt >= self.settings.speed_walking_min_mps
-        measured = step_len > 0.0 and (walking or self.settings.standing_is_evidence)
+        measured = step_len > 0.0 and (
+            walking or self.settings.standing_is_evidence or self._at_a_goal(xy)
+        )
         if step_len > 0.0 and not measured:
             self.standing_steps += 1  # she stands: no evidence of her goal or confidence
         if measured:
@@ -168,6 +170,12 @@ class Predictor:
         self._last_t_s, self._last_xy_m = t_s, xy
         self.updates += 1
         return UpdateReport(t_s, measured, step_len, self.speed.used_mps)
+
+    def _at_a_goal(self, xy_m: NDArray[np.float64]) -> bool:
+        """Within ``standing_goal_radius_m`` of a known goal: standing there is having arrived,
+        which the model explains (stay is then its best action by two step lengths)."""
+        d_m = np.hypot(*(self.goals_m - xy_m).T)
+        return bool(d_m.min() <= self.settings.standing_goal_radius_m)
 
     def heading_unit(self) -> NDArray[np.float64] | None:
         """Her recent walking direction (unit vector), or None before she has walked."""

@@ -46,6 +46,11 @@ class PredictorSettings:
         the highest beta within a second: the forecast of someone who has not yet chosen where
         to go becomes its sharpest.  False (ours): only the HMM time update runs while she
         stands, so her belief relaxes towards uniform; True: the paper's update of every step.
+        Standing within ``standing_goal_radius_m`` of a known goal is scored either way: there
+        "stay" is the model's best action by two step lengths (she has arrived), and a belief
+        left to relax would send her, in the forecast, on to every other goal for as long as she
+        stands there (the drone waited 0.3 m short of its goal in the pilot walk
+        sylvia_right_angle while she stood at hers).
     drop_weight: total belief weight of (beta, goal) components the forecast may skip for speed;
         the skipped weight is carried as slack, so rectangle masses stay upper bounds.
     trim_line_mass: an edge row/column of a component's window whose mass is below this is
@@ -73,6 +78,7 @@ class PredictorSettings:
     heading_tau_s: float = 0.7
     heading_quanta: int = 32
     standing_is_evidence: bool = False
+    standing_goal_radius_m: float = 0.5
 
     def __post_init__(self) -> None:
         b = self.beta_values
@@ -91,6 +97,7 @@ class PredictorSettings:
             "speed_prior_mps",
             "speed_tau_s",
             "heading_tau_s",
+            "standing_goal_radius_m",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

@@ -47,3 +47,18 @@ def test_a_walking_person_is_still_scored() -> None:
         p.observe(k * s.dt_s, start + 0.05 * k * to_goal)
     assert p.standing_steps == 0
     assert p.belief.goal_marginal()[0] > 0.8 and p.belief.mean_log_beta() > 1.5
+
+
+def test_standing_at_a_known_goal_is_having_arrived() -> None:
+    """At a goal "stay" is the model's best action by two step lengths: scored, the belief
+    settles on that goal, where a belief left to relax would send her on to every other goal
+    (the drone then waited 0.3 m short of its own goal in sylvia_right_angle while she stood at
+    hers, 1.2 m away)."""
+    s = PredictorSettings.paper()
+    p = Predictor(s, ROOM, GOALS)
+    rng = np.random.default_rng(4)
+    at = np.array(GOALS[1]) + [0.2, 0.1]  # 0.22 m from the goal: within standing_goal_radius_m
+    for k in range(31):
+        p.observe(k * s.dt_s, at + rng.normal(0.0, 1e-3, 2))
+    assert p.standing_steps == 0
+    assert p.belief.goal_marginal()[1] > 0.6 and p.belief.mean_log_beta() > 1.5
