@@ -709,9 +709,14 @@ class Pipeline:
             occ = lost_person_occupancy(self.grid, xy, 3.0 * sigma_m / reach, now_s, dt, n, reach)
         elif why == "uncertain":
             # the model's own support at mass 1: its start box (start_gaussian: 4 std + a cell
-            # either side, inside the circle of sqrt(2) times that) and one cell per step at the
-            # forecast's speed
-            reach = p.predictor.speed.used_mps * self._pred_settings.forecast_speed_margin
+            # either side, inside the circle of sqrt(2) times that) and a step at the forecast's
+            # speed, which the stencils' interpolation spreads up to a cell on each axis: sqrt(2)
+            # cells per step along a diagonal (one cell per step left a diagonal rim uncovered)
+            reach = (
+                math.sqrt(2.0)
+                * p.predictor.speed.used_mps
+                * self._pred_settings.forecast_speed_margin
+            )
             box_m = math.sqrt(2.0) * (4.0 * sigma_m + self.grid.cell_m)
             occ = lost_person_occupancy(self.grid, xy, box_m / reach, now_s, dt, n, reach)
         else:

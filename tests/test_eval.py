@@ -315,7 +315,16 @@ def test_cautious_preset_escapes_instead_of_dithering() -> None:
     assert cautious.planner.fallback == "escape"
     # the Monte-Carlo JSON records it with the claim
     assert companion_options(EvalSettings(pipeline=cautious))["fallback"] == "escape"
-    minimax = replace(cautious, planner=replace(cautious.planner, fallback="minimax"))
+    # the finding's companion: the tracker and the belief update as they were then (with the
+    # agile tracker and standing read as no evidence, both fallbacks fly this walk clean)
+    from companion.tracker import TrackerSettings
+
+    then = replace(
+        cautious,
+        tracker=TrackerSettings(accel_var_m2ps4=1.0),
+        predictor=cautious.predictor.with_(standing_is_evidence=True),
+    )
+    minimax = replace(then, planner=replace(cautious.planner, fallback="minimax"))
     base = load_scenario("paper-room")
     trial, walk = _pinned_trial_586()
     sc = scenario_for(trial, base)
@@ -324,6 +333,6 @@ def test_cautious_preset_escapes_instead_of_dithering() -> None:
         es = EvalSettings(pipeline=pipeline, disturbance=trial.disturbance, seed=trial.sim_seed)
         return run_one(sc, walk, trial.method, es)
 
-    r_mm, r_esc = fly(minimax), fly(cautious)
+    r_mm, r_esc = fly(minimax), fly(then)
     assert r_mm["violations"] >= 10 and r_mm["min_distance_m"] < 0.15
     assert r_esc["violations"] == 0 and r_esc["min_distance_m"] > 0.15

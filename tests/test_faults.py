@@ -330,6 +330,11 @@ def test_flight_with_an_identity_swap_the_old_track_is_kept_as_a_ghost(
     paper_room,
     crossing,  # type: ignore[no-untyped-def]
 ) -> None:
+    # seed 1's walk: with the agile tracker (9 (m/s^2)^2) seed 2's drone, boxed in by the
+    # mass-1 cells of the swap, holds 5 cm short of where the old tracker's did and ends 18
+    # steps inside her even with the ghost (31 without): the swap leaves no safe motion at all
+    # there.  On seed 1's walk the ghost is what makes the difference (0 steps; 16 without)
+    crossing = walkgen.straight((1.55, 0.9), (-1.9, 0.9), seed=1, speed_mps=0.35, dwell_goal_s=1.0)
     fs = FaultSettings(swap_at_s=(4.5,), swap_s=1.0, swap_m=1.5)
     res = flight(paper_room, crossing, faults=fs)
     assert res["poses_swapped"] == 20

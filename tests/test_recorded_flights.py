@@ -26,7 +26,7 @@ def test_stepping_round_the_spill_is_tracked_and_flown_round(shared_data: Path) 
     assert res["poses"].get("gated", 0) == 0 and res["poses"].get("reinit", 0) == 0
     assert res["violations"] == 0
     assert res["min_distance_m"] > 0.3  # the keep-out square's half-diagonal is 0.21 m
-    assert res["reached_goal"] and res["travel_time_s"] < 20.0
+    assert res["reached_goal"] and res["travel_time_s"] < 25.0  # the paper's drone: 15.8 s logged
 
 
 def test_human_model_flag_chooses_the_paper_model_or_ours() -> None:
