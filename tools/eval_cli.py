@@ -26,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
         "Closed-loop, lockstep, faster than real time: a replayed person, the companion's pipeline "
         "core, and the SITL's dynamics and FaSTrack controller in-process.  One flight (--walk, "
-        "--method), a study (--walks, --methods, --out) or the paper's reproduction "
+        "--method), a study (--walks, --methods, --out), a crossing study of a scene file "
+        "(--crossings, --out) or the paper's reproduction "
         "(--reproduce-paper --out)."
     )
     p.add_argument(
@@ -37,7 +38,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--walk", help="one walk: a file or generate:KIND (straight, detour, ...)")
     p.add_argument("--method", default="infer", help="infer, fixed:0.05, fixed:10 [infer]")
     p.add_argument("--walks", help="a study: a directory or a glob of walk files")
-    p.add_argument("--methods", default="infer,fixed:0.05,fixed:10", help="methods of a study")
+    p.add_argument(
+        "--methods",
+        default=None,
+        help="methods of a study [infer,fixed:0.05,fixed:10; --crossings: infer]",
+    )
+    p.add_argument("--crossings", metavar="FILE_OR_GLOB",
+                   help="a crossing study: in each scene file (THÖR, ETH/UCY, any file with many "
+                   "people that tools/walkio reads), the drone crosses the path of every walk of "
+                   "at least 4 m and 5 s (at most --max-crossings per file, every k-th), "
+                   "perpendicular, timed to meet her, inside the --scenario's room; only she is "
+                   "replayed (docs/crossings.md); needs --out")  # fmt: skip
+    p.add_argument("--max-crossings", type=int, default=12, metavar="N",
+                   help="--crossings: flights per scene file [12]")  # fmt: skip
     p.add_argument("--reproduce-paper", action="store_true", help="the paper's 3 x 16 x 3 study")
     p.add_argument("--walkers", type=int, default=16, help="generated walkers per environment")
     p.add_argument("--seed", type=int, default=0, help="seed of generated walks [0]")
@@ -148,6 +161,90 @@ def _walk_files(spec: str) -> list[Path]:
     return files
 
 
+def _crossing_files(spec: str) -> list[Path]:
+    """The scene files of ``--crossings`` (a file or a glob; not a directory)."""
+    p = Path(spec)
+    if p.is_dir():
+        raise InputError(f"--crossings {spec!r}: a directory; give the scene file(s), a file or "
+                         "a glob (e.g. '../shared/data/thor/*.csv')")  # fmt: skip
+    files = [Path(x) for x in sorted(glob.glob(spec))] if not p.is_file() else [p]
+    files = [f for f in files if not f.is_dir()]
+    if not files:
+        raise InputError(f"--crossings {spec!r}: no such file")
+    return files
+
+
+def _scene_name(f: Path, taken: set[str]) -> str:
+    """A short name for a scene file in the report and the plots' file names."""
+    name = f.stem if f.stem != "obsmat" else f"{f.parent.name}"
+    while name in taken:
+        name = f"{f.parent.name}-{name}"
+    taken.add(name)
+    return name
+
+
+def run_crossings(args: argparse.Namespace, settings: EvalSettings, command: str) -> int:
+    """``--crossings``: every scene file's crossing tasks x methods, report and plots."""
+    from tools.crossing import (
+        CrossingJob,
+        CrossingRule,
+        SceneChoice,
+        check_scene_in_room,
+        choose_tasks,
+        crossing_report,
+        run_crossing_job,
+    )
+    from tools.study import run_jobs, write_report
+    from tools.walkio import load_walks
+
+    clash = [flag for flag, on in (("--walks", args.walks), ("--walk", args.walk),
+             ("--reproduce-paper", args.reproduce_paper),
+             ("--monte-carlo", args.monte_carlo is not None),
+             ("--mc-replay", args.mc_replay is not None)) if on]  # fmt: skip
+    if clash:
+        raise InputError(f"--crossings is a study of its own: not with {', '.join(clash)}")
+    if args.out is None:
+        raise InputError("a study needs --out DIR")
+    rule = CrossingRule(max_per_file=args.max_crossings)
+    scenario = load_scenario(args.scenario)
+    methods = _methods(args.methods or "infer")
+    jobs: list[CrossingJob] = []
+    choices: list[SceneChoice] = []
+    envs: list[str] = []
+    taken: set[str] = set()
+    for f in _crossing_files(args.crossings):
+        walks = load_walks(f)
+        check_scene_in_room(walks, scenario, str(f))
+        ch = choose_tasks(walks, scenario, str(f), rule)
+        env = _scene_name(f, taken)
+        choices.append(ch)
+        envs.append(env)
+        for task in ch.tasks:
+            for m in methods:
+                jobs.append(CrossingJob(env, args.scenario, str(f), task, m, settings))
+    if not args.quiet:
+        for env, ch in zip(envs, choices, strict=True):
+            print(
+                f"{env}: {ch.persons} persons, {ch.eligible} long enough, {ch.buildable} with "
+                f"a crossing task, flying every {ch.every}: {len(ch.tasks)}",
+                file=sys.stderr,
+            )
+    results = run_jobs(jobs, workers=args.workers, progress=not args.quiet, fn=run_crossing_job)
+    rows = write_report(results, args.out, command)
+    with (args.out / "report.md").open("a") as fh:
+        fh.write("\n".join(crossing_report(results, choices, envs)) + "\n")
+    (args.out / "crossings.json").write_text(json.dumps(
+        [{"scene": env, "file": ch.source, "persons": ch.persons, "eligible": ch.eligible,
+          "with_task": ch.buildable, "every": ch.every, "skipped": ch.skipped,
+          "tasks": [t.describe() for t in ch.tasks]}
+         for env, ch in zip(envs, choices, strict=True)], indent=1))  # fmt: skip
+    if not args.quiet:
+        print((args.out / "report.md").read_text())
+        print(f"wrote {args.out}/metrics.json, crossings.json, report.md and plots")
+    bad = sum(r["violations"] for r in rows if r["method"] == "infer")
+    return 0 if bad == 0 else 1
+
+
 def run(args: argparse.Namespace) -> int:
     from tools.study import Job, paper_jobs, run_jobs, write_report
 
@@ -171,6 +268,8 @@ def run(args: argparse.Namespace) -> int:
     command = getattr(args, "command_line", None) or "wary eval " + " ".join(
         shlex.quote(a) for a in sys.argv[2:]
     )
+    if getattr(args, "crossings", None) is not None:
+        return run_crossings(args, settings, command)
     if args.monte_carlo is not None or args.mc_replay is not None:
         from tools.montecarlo_eval import run_cli as run_monte_carlo
 
@@ -184,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
             jobs = paper_jobs(args.walkers, settings, seed0=args.seed)
         else:
             scenario = load_scenario(args.scenario)
-            methods = _methods(args.methods)
+            methods = _methods(args.methods or "infer,fixed:0.05,fixed:10")
             jobs = []
             for f in _walk_files(args.walks):
                 check_in_room(load_walk_spec(str(f), scenario), scenario.room)
