@@ -78,7 +78,7 @@ class CrossingTask:
     her_heading: tuple[float, float]  # unit
     her_speed_mps: float  # at the crossing (over the heading window)
     direction: tuple[float, float]  # unit, the robot's, from start to goal
-    angle_deg: float  # between her heading and the robot's direction (90 = perpendicular)
+    angle_deg: float  # between her path and the robot's line, 0-90 (90: perpendicular)
     start_m: tuple[float, float, float]
     goal_m: tuple[float, float, float]
     speed_along_mps: float  # the straight-line drone's speed along direction
@@ -212,7 +212,7 @@ def crossing_task(
         start = c - a * u
         goal = c + b * u
         delay = max(0.0, tc - a / v_u - r.lag_s)
-        cosang = float(np.clip(np.dot(h, u), -1.0, 1.0))
+        cosang = float(np.clip(abs(np.dot(h, u)), 0.0, 1.0))
         return CrossingTask(
             person_id=walk.person_id,
             fraction=frac,
