@@ -100,9 +100,15 @@ def test_walks_are_chosen_by_the_rule_every_kth_and_short_or_cornered_ones_are_l
     walks.append(_line_walk((0.0, 0.0), (0.0, 4.4), 1.0, pid="fast"))  # 4.4 m in 4.4 s: < 5 s
     # along the wall, 0.3 m from it: no 2 m leg fits on its wall side
     walks.append(_line_walk((-5.0, 4.7), (5.0, 4.7), 1.0, pid="wall"))
+    # 1.6 s without a sample (3.9 to 5.5 s): her "truth" there would be made up
+    gap = _line_walk((-5.0, -2.0), (5.0, -2.0), 1.0, pid="gap")
+    keep = (gap.t_s < 4.0) | (gap.t_s > 5.45)
+    walks.append(Walk("gap", gap.t_s[keep], gap.xy_m[keep], None, "synthetic"))
     ch = choose_tasks(walks, sc, "synthetic", CrossingRule(max_per_file=3))
-    assert (ch.persons, ch.eligible, ch.buildable) == (10, 8, 7)
-    assert ch.skipped == {"too short": 2, "no room for a 2 m leg either side": 1}
+    assert (ch.persons, ch.eligible, ch.buildable) == (11, 8, 7)
+    assert ch.skipped == {"too short": 2, "no room for a 2 m leg either side": 1,
+                          "a gap in the recording": 1}  # fmt: skip
+    assert crossing_task(walks[-1], sc) == "a gap in the recording (1.6 s without a sample)"
     assert ch.every == 3  # ceil(7 / 3)
     assert [t.person_id for t in ch.tasks] == ["p0", "p3", "north"]
     # her middle comes too early for a 2 m leg (3.5 s: 1.56 m at 0.5 m/s, less the lag), and

@@ -4,7 +4,11 @@ For every person of a scene file (THÖR, ETH/UCY, ...) whose walk is long enough
 crosses her path where and when she passes:
 
 * **eligible walk**: after dropping repeated samples, at least ``min_travel_m`` (4 m) of path
-  (sum of sample-to-sample steps) over at least ``min_duration_s`` (5 s);
+  (sum of sample-to-sample steps) over at least ``min_duration_s`` (5 s), with no gap between
+  samples longer than ``max_gap_s`` (1 s, the tracker's ``lost_after_s``): where the recording
+  has no sample the harness's "truth" is a straight line between the samples either side, and a
+  keep-out entry measured against it is not a measurement (THÖR exp 3 person 32048 has a 5 s gap
+  and reappears 0.27 m from the drone);
 * **crossing point**: the point of her path at ``fraction`` (0.5, else 0.6, 0.7) of its length,
   and the time t_c she is there;
 * **her direction**: her displacement over t_c +- ``heading_window_s`` / 2 (1 s either side);
@@ -52,6 +56,7 @@ class CrossingRule:
 
     min_travel_m: float = 4.0
     min_duration_s: float = 5.0
+    max_gap_s: float = 1.0
     max_per_file: int = 12  # flights per scene file: every k-th buildable walk
     fractions: tuple[float, ...] = (0.5, 0.6, 0.7)
     heading_window_s: float = 2.0
@@ -127,9 +132,20 @@ def travel_m(walk: Walk) -> float:
     return float(np.sum(np.hypot(*np.diff(w.xy_m, axis=0).T))) if len(w) > 1 else 0.0
 
 
-def eligible(walk: Walk, rule: CrossingRule) -> bool:
+def longest_gap_s(walk: Walk) -> float:
+    """The longest time between two distinct samples."""
     w = drop_repeats(walk)
-    return w.duration_s >= rule.min_duration_s and travel_m(w) >= rule.min_travel_m
+    return float(np.max(np.diff(w.t_s))) if len(w) > 1 else 0.0
+
+
+def eligible(walk: Walk, rule: CrossingRule) -> bool:
+    """Long enough (travel and duration) and without a gap in the recording (module docstring)."""
+    w = drop_repeats(walk)
+    return (
+        w.duration_s >= rule.min_duration_s
+        and travel_m(w) >= rule.min_travel_m
+        and longest_gap_s(w) <= rule.max_gap_s
+    )
 
 
 def _at(t: FloatArray, xy: FloatArray, ts: float) -> FloatArray:
@@ -170,6 +186,8 @@ def crossing_task(
     """The crossing task for this walk in this scene, or why there is none (a short reason)."""
     r = rule or CrossingRule()
     w = drop_repeats(walk)
+    if longest_gap_s(w) > r.max_gap_s:
+        return f"a gap in the recording ({longest_gap_s(w):.1f} s without a sample)"
     if not eligible(w, r):
         return (f"too short ({travel_m(w):.1f} m in {w.duration_s:.1f} s; needs "
                 f"{r.min_travel_m:g} m and {r.min_duration_s:g} s)")  # fmt: skip
@@ -286,7 +304,8 @@ def choose_tasks(walks: Sequence[Walk], scenario: Scenario, source: str,
     n_eligible = 0
     for w in walks:
         if not eligible(w, r):
-            skipped["too short"] = skipped.get("too short", 0) + 1
+            key = "too short" if longest_gap_s(w) <= r.max_gap_s else "a gap in the recording"
+            skipped[key] = skipped.get(key, 0) + 1
             continue
         n_eligible += 1
         task = crossing_task(w, scenario, r)
@@ -298,7 +317,8 @@ def choose_tasks(walks: Sequence[Walk], scenario: Scenario, source: str,
     if not built:
         raise InputError(
             f"{source}: no crossing task: {len(walks)} persons, {n_eligible} with at least "
-            f"{r.min_travel_m:g} m in {r.min_duration_s:g} s, none with room for a crossing "
+            f"{r.min_travel_m:g} m in {r.min_duration_s:g} s (no gap over {r.max_gap_s:g} s), "
+            "none with room for a crossing "
             f"({', '.join(f'{k}: {v}' for k, v in skipped.items()) or 'none'})"
         )
     k = max(1, math.ceil(len(built) / r.max_per_file))
@@ -390,7 +410,7 @@ def crossing_report(results: Sequence[dict[str, Any]], choices: Sequence[SceneCh
         tt = r["travel_time_s"]
         poses = r.get("poses", {})
         lines.append(
-            f"| {r['env']}/{r['walk']} | {r['method']} | {c['her_speed_mps']:.2f} | "
+            f"| {r['walk']} | {r['method']} | {c['her_speed_mps']:.2f} | "
             f"{c['angle_deg']:.0f} | {c['delay_s']:.1f} | {_num(r, 'min_distance_m'):.2f} | "
             f"{r['violations']} | {'yes' if r['reached_goal'] else 'NO'} | "
             f"{'-' if tt is None else f'{float(tt):.1f}'} | {r['fallbacks']} | "
