@@ -1,14 +1,22 @@
 """Zenoh in, for the daemon: poses and goals received, validated, logged, handed on.
 
-The zenoh thread only queues ``(key, payload, receive_time_s)``; the daemon's own loop calls
-:meth:`PoseIntake.poll`, which validates each payload with the time it *arrived* (so a slow
-loop does not age messages), logs it to the flight log (``/poses`` or ``/poses_dropped`` with the
-reason) and calls ``on_pose(person_id, t_s, xy_m)`` for the accepted ones.  The pipeline is thus
-only ever called from one thread, and nothing a sender does can raise out of ``poll``.
+The zenoh thread only queues ``(key, payload, receive_time_s)`` (and the sample's source);
+the daemon's own loop calls :meth:`PoseIntake.poll`, which validates each payload with the time
+it *arrived* (so a slow loop does not age messages), logs it to the flight log (``/poses`` or
+``/poses_dropped`` with the reason) and calls ``on_pose(person_id, t_s, xy_m)`` for the accepted
+ones.  The pipeline is thus only ever called from one thread, and nothing a sender does can raise
+out of ``poll``.
+
+An id's poses reach the pipeline once it has become a person (``confirm_poses`` accepted, see
+:class:`~companion.messages.ValidatorSettings`); the first ones are held back until then and
+handed on together, in order, so a throwaway id never becomes a track.  A new id refused because
+the table is full is an unknown person, and an unknown person is a dangerous one:
+:attr:`PoseIntake.hold_cause` then says why the drone must hold (the daemon holds on it).
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -20,6 +28,7 @@ from companion.grid import Room
 from companion.messages import (
     POSE_KEY_EXPR,
     Drop,
+    DropReason,
     GoalMessage,
     MessageError,
     PoseMessage,
@@ -31,6 +40,7 @@ from companion.messages import (
 from companion.zenoh_io import ReceiveQueue, Subscriber
 
 OnPose = Callable[[str, float, np.ndarray], None]
+logger = logging.getLogger(__name__)
 
 
 def _ns(t_s: float) -> int:
@@ -54,51 +64,85 @@ class PoseIntake:
         self._on_pose = on_pose
         self._log = log
         self.last_accepted: dict[str, PoseMessage] = {}
+        self._held: dict[str, list[PoseMessage]] = {}  # poses of ids not yet a person
+        self.hold_cause: str | None = None  # set (and kept) once an unknown person is refused
         self._sub = Subscriber(session, POSE_KEY_EXPR, self.queue)
 
     def poll(self) -> int:
         """Handle everything queued; returns how many poses were accepted."""
         accepted = 0
-        for key, payload, rx_s in self.queue.drain():
-            out = self.validator.validate(payload, rx_s, key)
+        for item in self.queue.drain():
+            key, payload, rx_s = item
+            takeovers = self.validator.takeovers
+            out = self.validator.validate(payload, rx_s, key, getattr(item, "source", None))
             if isinstance(out, Drop):
-                if self._log is not None:
-                    self._log.log(
-                        "/poses_dropped",
-                        {
-                            "reason": out.reason.value,
-                            "detail": out.detail,
-                            "id": out.person_id,
-                            "key": key,
-                            "bytes": len(payload),
-                        },
-                        _ns(rx_s),
-                    )
+                self._dropped(out, key, payload, rx_s)
                 continue
-            if self._log is not None:
-                self._log.log(
-                    "/poses",
-                    {
-                        "id": out.person_id,
-                        "t": out.t_s,
-                        "seq": out.seq,
-                        "p": out.p_room_m,
-                        "q": out.q_wxyz,
-                        "rx": rx_s,
-                    },  # fmt: skip
-                    _ns(rx_s),
-                    _ns(out.t_s),
-                )
+            self._log_pose(out, rx_s)
             self.last_accepted[out.person_id] = out
-            self._on_pose(out.person_id, out.t_s, np.array(out.p_room_m[:2]))
+            if self.validator.takeovers != takeovers:  # a new stream: the held poses are not hers
+                self._held.pop(out.person_id, None)
+            self._hand_on(out)
             accepted += 1
         return accepted
+
+    def _hand_on(self, msg: PoseMessage) -> None:
+        """To the pipeline once the id is a person (with the poses held back till then)."""
+        pid = msg.person_id
+        state = self.validator.people.get(pid)
+        if state is None or not state.person:
+            if len(self._held) >= 2 * self.validator.settings.max_people:
+                self._held = {k: v for k, v in self._held.items() if k in self.validator.people}
+            held = self._held.setdefault(pid, [])
+            held.append(msg)
+            # only the poses of the id's current stream (it may have been forgotten since)
+            del held[: -(state.stream.poses if state is not None else 1)]
+            return
+        for m in [*self._held.pop(pid, []), msg]:
+            self._on_pose(m.person_id, m.t_s, np.array(m.p_room_m[:2]))
+
+    def _dropped(self, out: Drop, key: str, payload: bytes, rx_s: float) -> None:
+        if out.reason is DropReason.TOO_MANY_PEOPLE and self.hold_cause is None:
+            self.hold_cause = (
+                f"an unknown person: id {out.person_id!r} refused, the table of "
+                f"{self.validator.settings.max_people} ids is full"
+            )
+            logger.warning("pose intake: %s; the drone must hold", self.hold_cause)
+        if self._log is not None:
+            self._log.log(
+                "/poses_dropped",
+                {
+                    "reason": out.reason.value,
+                    "detail": out.detail,
+                    "id": out.person_id,
+                    "key": key,
+                    "bytes": len(payload),
+                },
+                _ns(rx_s),
+            )
+
+    def _log_pose(self, out: PoseMessage, rx_s: float) -> None:
+        if self._log is not None:
+            self._log.log(
+                "/poses",
+                {
+                    "id": out.person_id,
+                    "t": out.t_s,
+                    "seq": out.seq,
+                    "p": out.p_room_m,
+                    "q": out.q_wxyz,
+                    "rx": rx_s,
+                },  # fmt: skip
+                _ns(rx_s),
+                _ns(out.t_s),
+            )
 
     def counters(self) -> dict[str, int]:
         """Accepted and per-reason drop counts, plus queue overflow and receive totals."""
         c = self.validator.counters()
         c["queue_overflow"] = self.queue.overflowed
         c["received"] = self._sub.received
+        c["held_back"] = sum(len(v) for v in self._held.values())
         return c
 
     def close(self) -> None:

@@ -17,9 +17,13 @@ Decoding is split in two so that every rule is testable without a clock:
 * :func:`decode_pose` checks what the bytes alone decide (JSON, schema, version, frame, finite
   numbers) and raises :class:`MessageError` carrying a :class:`DropReason`.
 * :func:`check_pose` checks what depends on the receiver (room bounds, time against ``now_s``,
-  time order, speed against the person's last accepted pose, rate) given that state as arguments.
+  time order, speed against the person's last accepted pose) given that state as arguments;
+  :func:`check_stream` adds the stream's clock (a pose stamped ahead of it is ``time_ahead``).
 * :class:`PoseValidator` keeps the per-person state and the per-reason counters, and is what a
-  daemon calls with each payload and the time it arrived.
+  daemon calls with each payload, the time it arrived and the source it came from.  Each
+  person's accepted poses form a *stream* (:class:`Stream`: later, within reach, on the stream's
+  clock); a pose that does not continue it (a future stamp, an old one, a far place) cannot evict
+  it, and rate tokens are taken only by valid poses, per source (:class:`ValidatorSettings`).
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ import enum
 import json
 import math
 import re
-from collections import Counter
+import statistics
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,6 +90,7 @@ class DropReason(enum.Enum):
     OUTSIDE_ROOM = "outside_room"
     TIME_FAR_FROM_NOW = "time_far_from_now"
     TIME_BACKWARDS = "time_backwards"
+    TIME_AHEAD = "time_ahead"
     DUPLICATE = "duplicate"
     TELEPORT = "teleport"
     RATE_LIMIT = "rate_limit"
@@ -262,17 +268,30 @@ def decode_goal(data: bytes, room: Room | None = None) -> GoalMessage:
 
 @dataclass(frozen=True)
 class ValidatorSettings:
-    """Thresholds of :func:`check_pose`.
+    """Thresholds of :func:`check_pose` and of :class:`PoseValidator`'s per-person state.
 
     ``room_margin_m``: how far outside the room's floor (or its z range) a pose may be (mocap
     volumes overhang walls).  ``max_time_offset_s``: |t - now| allowed (clock skew between the
     bridge's and the receiver's machines plus transport delay).  ``max_speed_mps`` and
     ``jump_allowance_m``: a pose is a teleport when it is further than
     ``max_speed_mps * dt + jump_allowance_m`` from the person's last accepted pose (the allowance
-    absorbs mocap noise on tiny dt).  ``max_rate_hz``/``burst``: per-person token bucket on the
-    receiver's clock.  ``max_people``: distinct ids tracked (a flood of fresh ids cannot grow
-    memory); when the table is full, ids with no message for ``forget_after_s`` (receiver clock)
-    are forgotten to make room, so people who left long ago do not lock out new ones.
+    absorbs mocap noise on tiny dt).  ``max_rate_hz``/``burst``: token bucket per person and per
+    source (receiver clock), taken only by poses that passed every check, so a flood of invalid
+    poses spends nobody's tokens; ``max_sources`` buckets per person (more sources share one).
+
+    A person's accepted poses form a *stream*: each one later than the last, within reach of it
+    and no more than ``ahead_tol_s`` ahead of the stream's clock (the median of ``t - arrival``
+    over its latest poses).  A pose that does not continue her stream (stamped in the future,
+    out of order, elsewhere) is dropped and starts or continues a *rival* stream, which replaces
+    hers only once it has ``confirm_poses`` poses and hers has had none for ``takeover_after_s``
+    (a restarted bridge, a re-acquired marker): a peer cannot take over a track that is being
+    confirmed by consistent poses.
+
+    ``max_people``: distinct ids kept (a flood of fresh ids cannot grow memory).  An id becomes a
+    *person* after ``confirm_poses`` accepted poses; to make room for a new id, ids that never
+    became a person are forgotten after ``unconfirmed_forget_after_s`` of silence, people after
+    ``forget_after_s`` (receiver clock).  A new id refused for want of room is counted
+    (``PoseValidator.refused_people``): an unknown person, which the intake turns into a hold.
     """
 
     room_margin_m: float = 1.0
@@ -283,54 +302,108 @@ class ValidatorSettings:
     burst: float = 40.0
     max_people: int = 32
     forget_after_s: float = 30.0
+    ahead_tol_s: float = 0.1
+    takeover_after_s: float = 0.25
+    confirm_poses: int = 3
+    unconfirmed_forget_after_s: float = 0.5
+    max_sources: int = 4
 
     def __post_init__(self) -> None:
         for name in ("room_margin_m", "max_time_offset_s", "max_speed_mps", "jump_allowance_m",
-                     "forget_after_s"):  # fmt: skip
+                     "forget_after_s", "ahead_tol_s", "takeover_after_s",
+                     "unconfirmed_forget_after_s"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise InputError(f"validator {name} must be finite and >= 0, got {v}")
         if not (self.max_rate_hz > 0 and self.burst >= 1 and self.max_people >= 1):
             raise InputError("validator max_rate_hz > 0, burst >= 1, max_people >= 1 required")
+        if not (self.confirm_poses >= 1 and self.max_sources >= 1):
+            raise InputError(
+                f"validator confirm_poses and max_sources must be >= 1, got "
+                f"{self.confirm_poses}, {self.max_sources}"
+            )
+
+
+OFFSET_WINDOW = 32  # poses of a stream whose median t - arrival is its clock
+
+
+@dataclass
+class Stream:
+    """A self-consistent run of one id's poses: the last one, when it arrived, and the stream's
+    clock offsets ``t - arrival`` (s) over its latest poses."""
+
+    last_t_s: float | None = None
+    last_p_room_m: tuple[float, float, float] | None = None
+    last_rx_s: float | None = None
+    poses: int = 0
+    offsets_s: deque[float] = field(default_factory=lambda: deque(maxlen=OFFSET_WINDOW))
+
+    def clock_offset_s(self) -> float:
+        """The stream's ``t - arrival``: the median over its latest poses."""
+        if not self.offsets_s:
+            raise ValueError("an empty stream has no clock")
+        return float(statistics.median(self.offsets_s))
+
+    def extend(self, msg: PoseMessage, rx_s: float) -> None:
+        self.last_t_s, self.last_p_room_m, self.last_rx_s = msg.t_s, msg.p_room_m, rx_s
+        self.offsets_s.append(msg.t_s - rx_s)
+        self.poses += 1
+
+
+@dataclass
+class Bucket:
+    """A token bucket on the receiver's clock."""
+
+    tokens: float = 0.0
+    now_s: float | None = None
 
 
 @dataclass
 class PersonState:
-    """What the receiver remembers of one person: last accepted pose and the rate bucket."""
+    """What the receiver remembers of one id: her stream, a rival one, the rate buckets (one per
+    source) and when a pose for her last arrived."""
 
-    last_t_s: float | None = None
-    last_p_room_m: tuple[float, float, float] | None = None
-    tokens: float = 0.0
-    bucket_now_s: float | None = None
+    stream: Stream = field(default_factory=Stream)
+    rival: Stream | None = None
+    buckets: dict[str, Bucket] = field(default_factory=dict)
+    heard_rx_s: float | None = None
+    person: bool = False  # confirm_poses accepted: a person, no longer a throwaway id
+
+    @property
+    def last_t_s(self) -> float | None:
+        return self.stream.last_t_s
+
+    @property
+    def last_p_room_m(self) -> tuple[float, float, float] | None:
+        return self.stream.last_p_room_m
+
+    def bucket(self, source: str | None, max_sources: int) -> Bucket:
+        """The bucket of this source (``""`` when the sample names none; beyond ``max_sources``
+        sources the rest share ``"*"``)."""
+        name = source or ""
+        if name not in self.buckets and len(self.buckets) >= max_sources:
+            name = "*"
+        return self.buckets.setdefault(name, Bucket())
 
 
-def take_token(state: PersonState, now_s: float, settings: ValidatorSettings) -> bool:
+def take_token(bucket: Bucket, now_s: float, settings: ValidatorSettings) -> bool:
     """Token bucket: refill ``max_rate_hz`` per receiver second, up to ``burst``; take one."""
-    if state.bucket_now_s is None:
-        state.tokens = settings.burst
+    if bucket.now_s is None:
+        bucket.tokens = settings.burst
     else:
-        dt_s = max(0.0, now_s - state.bucket_now_s)
-        state.tokens = min(settings.burst, state.tokens + dt_s * settings.max_rate_hz)
-    state.bucket_now_s = now_s
-    if state.tokens >= 1.0:
-        state.tokens -= 1.0
+        dt_s = max(0.0, now_s - bucket.now_s)
+        bucket.tokens = min(settings.burst, bucket.tokens + dt_s * settings.max_rate_hz)
+    bucket.now_s = now_s
+    if bucket.tokens >= 1.0:
+        bucket.tokens -= 1.0
         return True
     return False
 
 
-def check_pose(
-    msg: PoseMessage,
-    room: Room,
-    now_s: float,
-    last_t_s: float | None,
-    last_p_room_m: tuple[float, float, float] | None,
-    settings: ValidatorSettings = ValidatorSettings(),
+def check_static(
+    msg: PoseMessage, room: Room, now_s: float, settings: ValidatorSettings = ValidatorSettings()
 ) -> Drop | None:
-    """The receiver-dependent checks; None when the pose is acceptable.
-
-    Order: outside_room, time_far_from_now, duplicate / time_backwards (against ``last_t_s``),
-    teleport (speed from the last accepted pose: |p - p_last| > v_max * (t - t_last) + allowance).
-    """
+    """What needs no per-person state: outside_room, then time_far_from_now."""
     x, y, z = msg.p_room_m
     m = settings.room_margin_m
     if not (room.contains_xy(x, y, m) and room.z_min_m - m <= z <= room.z_max_m + m):
@@ -341,34 +414,100 @@ def check_pose(
             f"t - now = {msg.t_s - now_s:+.3f} s (limit {settings.max_time_offset_s} s)",
             msg.person_id,
         )
-    if last_t_s is not None:
-        if msg.t_s == last_t_s:
-            return Drop(DropReason.DUPLICATE, f"t = {msg.t_s} repeats", msg.person_id)
-        if msg.t_s < last_t_s:
-            return Drop(
-                DropReason.TIME_BACKWARDS,
-                f"t went back {last_t_s - msg.t_s:.3f} s",
-                msg.person_id,
-            )
-        if last_p_room_m is not None:
-            dt_s = msg.t_s - last_t_s
-            dist_m = math.dist(msg.p_room_m[:2], last_p_room_m[:2])
-            allowed_m = settings.max_speed_mps * dt_s + settings.jump_allowance_m
-            if dist_m > allowed_m:
-                return Drop(
-                    DropReason.TELEPORT,
-                    f"moved {dist_m:.2f} m in {dt_s:.3f} s (allowed {allowed_m:.2f} m)",
-                    msg.person_id,
-                )
     return None
+
+
+def check_order(
+    msg: PoseMessage,
+    last_t_s: float | None,
+    last_p_room_m: tuple[float, float, float] | None,
+    settings: ValidatorSettings = ValidatorSettings(),
+) -> Drop | None:
+    """Against the last accepted pose: duplicate / time_backwards, then teleport
+    (|p - p_last| > v_max * (t - t_last) + allowance)."""
+    if last_t_s is None:
+        return None
+    if msg.t_s == last_t_s:
+        return Drop(DropReason.DUPLICATE, f"t = {msg.t_s} repeats", msg.person_id)
+    if msg.t_s < last_t_s:
+        return Drop(
+            DropReason.TIME_BACKWARDS, f"t went back {last_t_s - msg.t_s:.3f} s", msg.person_id
+        )
+    if last_p_room_m is None:
+        return None
+    dt_s = msg.t_s - last_t_s
+    dist_m = math.dist(msg.p_room_m[:2], last_p_room_m[:2])
+    allowed_m = settings.max_speed_mps * dt_s + settings.jump_allowance_m
+    if dist_m > allowed_m:
+        return Drop(
+            DropReason.TELEPORT,
+            f"moved {dist_m:.2f} m in {dt_s:.3f} s (allowed {allowed_m:.2f} m)",
+            msg.person_id,
+        )
+    return None
+
+
+def check_pose(
+    msg: PoseMessage,
+    room: Room,
+    now_s: float,
+    last_t_s: float | None,
+    last_p_room_m: tuple[float, float, float] | None,
+    settings: ValidatorSettings = ValidatorSettings(),
+) -> Drop | None:
+    """The receiver-dependent checks against one last pose (:func:`check_static` then
+    :func:`check_order`); None when the pose is acceptable."""
+    return check_static(msg, room, now_s, settings) or check_order(
+        msg, last_t_s, last_p_room_m, settings
+    )
+
+
+def check_stream(
+    stream: Stream, msg: PoseMessage, rx_s: float, settings: ValidatorSettings
+) -> Drop | None:
+    """Whether ``msg``, arrived at ``rx_s``, continues ``stream``: not stamped more than
+    ``ahead_tol_s`` ahead of the stream's clock (time_ahead), then :func:`check_order`."""
+    if not stream.offsets_s:
+        return None
+    ahead_s = (msg.t_s - rx_s) - stream.clock_offset_s()
+    if ahead_s > settings.ahead_tol_s:
+        return Drop(
+            DropReason.TIME_AHEAD,
+            f"stamped {ahead_s:.3f} s ahead of this person's stream (limit "
+            f"{settings.ahead_tol_s} s)",
+            msg.person_id,
+        )
+    return check_order(msg, stream.last_t_s, stream.last_p_room_m, settings)
+
+
+def rival_takes_over(
+    state: PersonState, msg: PoseMessage, rx_s: float, settings: ValidatorSettings
+) -> Stream | None:
+    """A pose her stream refused: add it to the rival stream (or start one, unless a live rival
+    refuses it too).  The rival when it now replaces her stream (``confirm_poses`` poses, and
+    hers silent for ``takeover_after_s``), else None.  Changes only ``state.rival``."""
+    rival = state.rival
+    if rival is not None and check_stream(rival, msg, rx_s, settings) is not None:
+        rival_rx_s = rival.last_rx_s if rival.last_rx_s is not None else -math.inf
+        if rx_s - rival_rx_s <= settings.takeover_after_s:
+            return None
+        rival = None
+    if rival is None:
+        rival = state.rival = Stream()
+    rival.extend(msg, rx_s)
+    last = state.stream.last_rx_s
+    silent = last is None or rx_s - last >= settings.takeover_after_s
+    return rival if rival.poses >= settings.confirm_poses and silent else None
 
 
 @dataclass
 class PoseValidator:
     """Decode + check payloads for a daemon; keeps per-person state and per-reason counters.
 
-    Call :meth:`validate` with each payload and the receiver's time when it arrived.  A dropped
-    message changes no per-person state except the rate bucket, so garbage cannot move a person.
+    Call :meth:`validate` with each payload, the receiver's time when it arrived and the key and
+    source it came on.  A dropped message never changes a person's stream (it may feed her rival
+    stream, see :class:`ValidatorSettings`), so garbage cannot move a person, and it takes no
+    rate tokens, so garbage cannot crowd her out.
     """
 
     room: Room
@@ -376,9 +515,14 @@ class PoseValidator:
     people: dict[str, PersonState] = field(default_factory=dict)
     dropped: Counter[str] = field(default_factory=Counter)
     accepted: int = 0
-    forgotten: int = 0  # ids forgotten after forget_after_s of silence (to admit new ones)
+    forgotten: int = 0  # ids forgotten after their silence (to admit new ones)
+    takeovers: int = 0  # rival streams that replaced a silent one
+    refused_people: int = 0  # new ids refused for want of room: unknown people
+    last_refused: tuple[str, float] | None = None  # (id, arrival) of the latest refused
 
-    def validate(self, data: bytes, now_s: float, key: str | None = None) -> PoseMessage | Drop:
+    def validate(
+        self, data: bytes, now_s: float, key: str | None = None, source: str | None = None
+    ) -> PoseMessage | Drop:
         """One payload -> the accepted pose, or a :class:`Drop` (also counted in ``dropped``)."""
         if not math.isfinite(now_s):
             raise ValueError(f"receiver time must be finite, got {now_s}")
@@ -390,46 +534,79 @@ class PoseValidator:
             return self._drop(
                 Drop(DropReason.BAD_SCHEMA, f"id {msg.person_id!r} does not match key {key!r}")
             )
-        state = self.people.get(msg.person_id)
+        drop = check_static(msg, self.room, now_s, self.settings)
+        if drop is not None:
+            return self._drop(drop)
+        state = self._admit(msg.person_id, now_s)
         if state is None:
-            if len(self.people) >= self.settings.max_people:
-                self._forget_silent(now_s)
-            if len(self.people) >= self.settings.max_people:
-                return self._drop(
-                    Drop(
-                        DropReason.TOO_MANY_PEOPLE,
-                        f"already tracking {len(self.people)} people",
-                        msg.person_id,
-                    )
-                )
-            state = self.people[msg.person_id] = PersonState()
-        if not take_token(state, now_s, self.settings):
             return self._drop(
                 Drop(
-                    DropReason.RATE_LIMIT,
-                    f"over {self.settings.max_rate_hz:g} Hz for {msg.person_id}",
+                    DropReason.TOO_MANY_PEOPLE,
+                    f"already tracking {len(self.people)} ids: an unknown person",
                     msg.person_id,
                 )
             )
-        drop = check_pose(msg, self.room, now_s, state.last_t_s, state.last_p_room_m, self.settings)
-        if drop is not None:
+        state.heard_rx_s = now_s
+        return self._against_streams(state, msg, now_s, source)
+
+    def _against_streams(
+        self, state: PersonState, msg: PoseMessage, now_s: float, source: str | None
+    ) -> PoseMessage | Drop:
+        drop = check_stream(state.stream, msg, now_s, self.settings)
+        rival = None if drop is None else rival_takes_over(state, msg, now_s, self.settings)
+        if drop is not None and rival is None:
             return self._drop(drop)
-        state.last_t_s = msg.t_s
-        state.last_p_room_m = msg.p_room_m
+        if not take_token(state.bucket(source, self.settings.max_sources), now_s, self.settings):
+            return self._drop(
+                Drop(
+                    DropReason.RATE_LIMIT,
+                    f"over {self.settings.max_rate_hz:g} Hz for {msg.person_id} from "
+                    f"{source or 'its key'}",
+                    msg.person_id,
+                )
+            )
+        if rival is not None:  # her stream fell silent: the rival, confirmed, is hers now
+            state.stream, state.rival = rival, None
+            self.takeovers += 1
+        else:
+            state.stream.extend(msg, now_s)
+        state.person = state.person or state.stream.poses >= self.settings.confirm_poses
         self.accepted += 1
         return msg
+
+    def is_person(self, person_id: str) -> bool:
+        """Whether the id has become a person (``confirm_poses`` accepted poses)."""
+        state = self.people.get(person_id)
+        return state is not None and state.person
+
+    def _admit(self, person_id: str, now_s: float) -> PersonState | None:
+        """The id's state, made now if new; None when the table is full (counted)."""
+        state = self.people.get(person_id)
+        if state is not None:
+            return state
+        if len(self.people) >= self.settings.max_people:
+            self._forget_silent(now_s)
+        if len(self.people) >= self.settings.max_people:
+            self.refused_people += 1
+            self.last_refused = (person_id, now_s)
+            return None
+        state = self.people[person_id] = PersonState()
+        return state
 
     def _drop(self, drop: Drop) -> Drop:
         self.dropped[drop.reason.value] += 1
         return drop
 
     def _forget_silent(self, now_s: float) -> None:
-        """Forget the ids with no message (accepted or not) for ``forget_after_s``."""
-        horizon_s = now_s - self.settings.forget_after_s
+        """Forget the ids silent for ``forget_after_s`` (people) or ``unconfirmed_forget_after_s``
+        (ids that never became a person)."""
+        s = self.settings
         silent = [
             pid
             for pid, st in self.people.items()
-            if st.bucket_now_s is None or st.bucket_now_s < horizon_s
+            if st.heard_rx_s is None
+            or now_s - st.heard_rx_s
+            >= (s.forget_after_s if st.person else s.unconfirmed_forget_after_s)
         ]
         for pid in silent:
             del self.people[pid]
@@ -439,4 +616,6 @@ class PoseValidator:
         """Accepted count and every reason's count (zeros included), for logs and summaries."""
         out = {"accepted": self.accepted}
         out.update({r.value: self.dropped.get(r.value, 0) for r in DropReason})
+        out["takeovers"] = self.takeovers
+        out["refused_people"] = self.refused_people
         return out

@@ -9,7 +9,10 @@ see docs/companion.md.  :func:`open_session` first checks the TLS certificate fi
 (:func:`check_tls`); the lab setup with mutual TLS and an ACL is docs/zenoh-security.md.
 
 The subscriber stamps each sample with the receiver's clock on arrival and hands
-``(key, payload_bytes, receive_time_s)`` to a callback or a bounded :class:`ReceiveQueue`.
+``(key, payload_bytes, receive_time_s)`` to a callback or a bounded :class:`ReceiveQueue`; the
+queue's items (:class:`Received`) also carry the publisher's zenoh id when the sample names one
+(``source_info``, which a publisher may set; None otherwise), so that rate limits can be kept per
+source.
 """
 
 from __future__ import annotations
@@ -261,6 +264,29 @@ class Publisher:
         self._publishers.clear()
 
 
+class Received(tuple[str, bytes, float]):
+    """``(key, payload, receive_time_s)``, and ``source``: the publisher's zenoh id
+    ``"<zid>/<eid>"`` when the sample carries ``source_info``, else None."""
+
+    source: str | None
+
+    def __new__(
+        cls, key: str, payload: bytes, receive_time_s: float, source: str | None = None
+    ) -> Received:
+        item = super().__new__(cls, (key, payload, receive_time_s))
+        item.source = source
+        return item
+
+
+def sample_source(sample: zenoh.Sample) -> str | None:
+    """The publisher's id a sample names (``source_info``, set by the publisher), or None."""
+    try:
+        info = sample.source_info
+        return None if info is None else f"{info.source_id.zid}/{info.source_id.eid}"
+    except (AttributeError, zenoh.ZError):  # (an unstable API in zenoh 1.x)
+        return None
+
+
 class ReceiveQueue:
     """A bounded, thread-safe queue of ``(key, payload, receive_time_s)``.
 
@@ -271,27 +297,33 @@ class ReceiveQueue:
     def __init__(self, maxlen: int = 4096) -> None:
         if maxlen < 1:
             raise ValueError(f"queue length must be >= 1, got {maxlen}")
-        self._items: deque[tuple[str, bytes, float]] = deque()
+        self._items: deque[Received] = deque()
         self._maxlen = maxlen
         self._cond = threading.Condition()
         self.overflowed = 0
 
     def __call__(self, key: str, payload: bytes, receive_time_s: float) -> None:
+        self.put(key, payload, receive_time_s)
+
+    def put(
+        self, key: str, payload: bytes, receive_time_s: float, source: str | None = None
+    ) -> None:
+        """Queue one sample (the oldest is discarded, and counted, when full)."""
         with self._cond:
             if len(self._items) >= self._maxlen:
                 self._items.popleft()
                 self.overflowed += 1
-            self._items.append((key, payload, receive_time_s))
+            self._items.append(Received(key, payload, receive_time_s, source))
             self._cond.notify()
 
-    def get(self, timeout_s: float | None = None) -> tuple[str, bytes, float] | None:
+    def get(self, timeout_s: float | None = None) -> Received | None:
         """The oldest entry, waiting up to ``timeout_s``; None on timeout."""
         with self._cond:
             if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout_s):
                 return None
             return self._items.popleft()
 
-    def drain(self) -> list[tuple[str, bytes, float]]:
+    def drain(self) -> list[Received]:
         """Everything queued now, oldest first, without waiting."""
         with self._cond:
             out = list(self._items)
@@ -307,15 +339,16 @@ class Subscriber:
     """Subscribes to a key expression; each sample -> ``handler(key, payload, receive_time_s)``.
 
     ``clock`` (seconds) stamps arrival; default wall time, the clock pose ``t`` is compared with.
-    The handler runs on zenoh's thread: it must be quick (a :class:`ReceiveQueue` is).  An
-    exception in it is counted in ``handler_errors`` and the last one kept, never propagated.
+    The handler runs on zenoh's thread: it must be quick (a :class:`ReceiveQueue` is, and gets
+    the sample's source too).  An exception in it is counted in ``handler_errors`` and the last
+    one kept, never propagated.
     """
 
     def __init__(
         self,
         session: zenoh.Session,
         key_expr: str,
-        handler: Handler,
+        handler: Handler | ReceiveQueue,
         clock: Callable[[], float] = time.time,
     ) -> None:
         self._handler = handler
@@ -329,7 +362,11 @@ class Subscriber:
         now_s = self._clock()
         self.received += 1
         try:
-            self._handler(str(sample.key_expr), sample.payload.to_bytes(), now_s)
+            if isinstance(self._handler, ReceiveQueue):
+                key, payload = str(sample.key_expr), sample.payload.to_bytes()
+                self._handler.put(key, payload, now_s, sample_source(sample))
+            else:
+                self._handler(str(sample.key_expr), sample.payload.to_bytes(), now_s)
         except Exception as exc:  # noqa: BLE001 - a bad handler must not kill zenoh's thread
             self.handler_errors += 1
             self.last_error = exc

@@ -55,7 +55,8 @@ def test_garbage_flood_dropped_counted_logged_and_good_poses_pass(sessions, tmp_
         ROOM,
         lambda pid, t, xy: got.append((pid, t, (float(xy[0]), float(xy[1])))),
         log,
-        ValidatorSettings(max_rate_hz=400.0, burst=40.0, max_time_offset_s=30.0),
+        # the poses below are published in a burst, stamped up to 1 s ahead of their arrival
+        ValidatorSettings(max_rate_hz=400.0, burst=40.0, max_time_offset_s=30.0, ahead_tol_s=30.0),
     )
     pub = Publisher(sender)
     key = pose_key("h0")

@@ -195,11 +195,13 @@ def test_validator_too_many_people_and_key_mismatch():
 
 
 def test_ids_silent_for_forget_after_s_make_room_for_new_people():
-    """A full table does not lock out new people for good: ids that sent nothing for
-    forget_after_s are forgotten when a new one arrives; within that time a flood is refused."""
+    """A full table does not lock out new people for good: people who sent nothing for
+    forget_after_s are forgotten when a new one arrives; within that time a new id is refused."""
     v = PoseValidator(ROOM, ValidatorSettings(max_people=3, forget_after_s=10.0))
     for i in range(3):
-        assert not isinstance(v.validate(raw(id=f"p{i}"), NOW_S), Drop)
+        for k in range(3):  # confirm_poses: a person, not a throwaway id
+            t = NOW_S - 0.02 + 0.01 * k
+            assert not isinstance(v.validate(raw(id=f"p{i}", t=t), t), Drop)
     # p2 keeps talking; 5 s later the table is still full and nobody has been silent 10 s
     assert not isinstance(v.validate(raw(id="p2", t=NOW_S + 5.0), NOW_S + 5.0), Drop)
     out = v.validate(raw(id="new1", t=NOW_S + 5.0), NOW_S + 5.0)
