@@ -1,0 +1,353 @@
+"""A hostile Zenoh peer against one person's track (issue 14, finding 4).
+
+Each attack is played twice: at the pure level (``PoseValidator`` feeding the pipeline's own
+``PersonTracker``, with receive times made up) and through real Zenoh on 127.0.0.1 into a
+``PoseIntake``.  The person ("h0") walks at 0.8 m/s and publishes at 100 Hz; the attacker
+publishes on her key from the same machine, as any peer on the bus can.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from companion.grid import Room
+from companion.intake import PoseIntake
+from companion.messages import (
+    Drop,
+    DropReason,
+    PoseMessage,
+    PoseValidator,
+    ValidatorSettings,
+    encode_pose,
+    pose_key,
+)
+from companion.tracker import PersonTracker
+from companion.zenoh_io import Publisher, ZenohSettings, open_session
+from tests.netutil import free_port, wait_until
+
+ROOM = Room(-2.0, 1.66, -1.04, 2.62, 0.0, 2.0)
+T0_S = 1_700_000_000.0
+RATE_HZ = 100.0
+FAKE_XY_M = (1.2, 2.2)  # where the attacker puts her: 2.5-2.9 m from her walk, inside the room
+
+
+def her_xy_m(t_rel_s: float) -> tuple[float, float]:
+    """Her true position (room frame ENU, m) t_rel_s after she started."""
+    return (-1.5 + 0.8 * t_rel_s, 0.5)
+
+
+def pose(pid: str, t_s: float, xy_m: tuple[float, float], seq: int = 0) -> bytes:
+    return encode_pose(PoseMessage(pid, t_s, seq, (xy_m[0], xy_m[1], 1.7)))
+
+
+def validate(v: PoseValidator, data: bytes, rx_s: float, source: str | None):
+    return v.validate(data, rx_s) if source is None else v.validate(data, rx_s, source=source)
+
+
+@dataclass
+class Run:
+    """Her poses and the attacker's through one validator; her accepted ones feed the
+    pipeline's tracker, whose error against her true position is recorded."""
+
+    validator: PoseValidator = field(default_factory=lambda: PoseValidator(ROOM))
+    tracker: PersonTracker = field(default_factory=PersonTracker)
+    hers: list[PoseMessage | Drop] = field(default_factory=list)
+    theirs: list[PoseMessage | Drop] = field(default_factory=list)
+    errors_m: list[float] = field(default_factory=list)
+
+    def her(self, t_rel_s: float, rx_s: float, seq: int, source: str | None = None) -> None:
+        xy = her_xy_m(t_rel_s)
+        out = validate(self.validator, pose("h0", T0_S + t_rel_s, xy, seq), rx_s, source)
+        self.hers.append(out)
+        if isinstance(out, PoseMessage):
+            self.tracker.update(out.t_s, np.array(out.p_room_m[:2]))
+            est, _ = self.tracker.estimate(out.t_s)
+            self.errors_m.append(float(np.hypot(*(est - np.array(xy)))))
+
+    def attacker(self, data: bytes, rx_s: float, source: str | None = None) -> None:
+        out = validate(self.validator, data, rx_s, source)
+        self.theirs.append(out)
+        if isinstance(out, PoseMessage) and out.person_id == "h0":
+            self.tracker.update(out.t_s, np.array(out.p_room_m[:2]))
+
+    def her_refusals(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for o in self.hers:
+            if isinstance(o, Drop):
+                out[o.reason.value] = out.get(o.reason.value, 0) + 1
+        return out
+
+
+def walk(run: Run, duration_s: float, attack, seed: int = 0) -> None:
+    """Her walk at 100 Hz, 2-5 ms in transit; ``attack(run, t_rel_s, rx_s)`` after each pose."""
+    rng = random.Random(seed)
+    for k in range(int(duration_s * RATE_HZ)):
+        t_rel = k / RATE_HZ
+        rx = T0_S + t_rel + 0.002 + 0.003 * rng.random()
+        run.her(t_rel, rx, k)
+        attack(run, t_rel, rx)
+
+
+def assert_she_is_followed(run: Run, n_poses: int) -> None:
+    assert run.her_refusals() == {}, run.her_refusals()
+    assert sum(isinstance(o, PoseMessage) for o in run.hers) == n_poses
+    assert max(run.errors_m) < 0.02  # the tracker follows her within 2 cm throughout
+    assert all(isinstance(o, Drop) for o in run.theirs), run.theirs
+
+
+def test_one_future_pose_at_a_fake_place_cannot_hide_her():
+    """Today: the pose 1.9 s ahead was accepted and her next 190 poses read time_backwards."""
+    run = Run()
+
+    def attack(run: Run, t_rel_s: float, rx_s: float) -> None:
+        if t_rel_s == 1.0:
+            run.attacker(pose("h0", rx_s + 1.9, FAKE_XY_M), rx_s)
+
+    walk(run, 3.0, attack)
+    assert len(run.theirs) == 1
+    refused = run.theirs[0]
+    assert isinstance(refused, Drop) and refused.reason is DropReason.TIME_AHEAD
+    assert "1.9" in refused.detail
+    assert_she_is_followed(run, 300)
+    est, _ = run.tracker.estimate(T0_S + 2.99)
+    assert np.hypot(*(est - np.array(her_xy_m(2.99)))) < 0.01
+
+
+def test_future_poses_every_half_second_and_old_ones_cannot_take_her_track():
+    """A future pose every 0.5 s (today: her track taken over) and, every 50 ms, one stamped
+    0.6 s in the past at another fake place."""
+    run = Run()
+
+    def attack(run: Run, t_rel_s: float, rx_s: float) -> None:
+        k = round(t_rel_s * RATE_HZ)
+        if k % 50 == 25:
+            run.attacker(pose("h0", rx_s + 1.9, FAKE_XY_M, k), rx_s)
+        if k % 5 == 0 and t_rel_s >= 0.6:
+            run.attacker(pose("h0", rx_s - 0.6, (1.0, -0.5), k), rx_s)
+
+    walk(run, 4.0, attack)
+    assert len(run.theirs) == 8 + 68
+    reasons = {o.reason for o in run.theirs if isinstance(o, Drop)}
+    assert reasons == {DropReason.TIME_AHEAD, DropReason.TIME_BACKWARDS}
+    assert_she_is_followed(run, 400)
+    assert run.validator.takeovers == 0
+
+
+def test_a_restarted_bridge_behind_her_old_clock_is_her_again_within_takeover_after_s():
+    """The other side of the rule: when her stream falls silent because her bridge restarted
+    with a clock 1 s behind (every new pose reads time_backwards), the new stream is hers once it
+    has confirm_poses poses and the old one has been silent takeover_after_s (today: refused for
+    the whole second)."""
+    run = Run()
+    s = run.validator.settings
+    for k in range(300):
+        t_rel = k / RATE_HZ
+        rx = T0_S + t_rel + 0.003
+        stamp_rel = t_rel if k < 100 else t_rel - 1.0  # the restart at 1 s: its clock is behind
+        out = run.validator.validate(pose("h0", T0_S + stamp_rel, her_xy_m(t_rel), k), rx)
+        run.hers.append(out)
+    refused = [k for k, o in enumerate(run.hers) if isinstance(o, Drop)]
+    assert refused, "the restart must cost something"
+    assert refused[0] == 100 and refused[-1] - 100 <= s.takeover_after_s * RATE_HZ
+    assert set(run.her_refusals()) == {"time_backwards"}
+    assert run.validator.takeovers == 1
+    assert all(isinstance(o, PoseMessage) for o in run.hers[refused[-1] + 1 :])
+
+
+def test_throwaway_ids_age_out_and_a_new_person_is_tracked():
+    """32 ids that sent one pose each filled the table for 30 s (today: a new person refused as
+    too_many_people); ids that never became a person age out after unconfirmed_forget_after_s."""
+    v = PoseValidator(ROOM)
+    s = v.settings
+    for i in range(32):
+        out = v.validate(pose(f"junk{i}", T0_S, (0.1 * i - 1.6, 2.0)), T0_S + 0.001)
+        assert isinstance(out, PoseMessage)
+    assert not any(v.is_person(f"junk{i}") for i in range(32))
+    outs = []
+    for k in range(100):  # she walks in 0.6 s later
+        t = T0_S + s.unconfirmed_forget_after_s + 0.1 + k / RATE_HZ
+        outs.append(v.validate(pose("new", t, her_xy_m(k / RATE_HZ), k), t + 0.003))
+    assert all(isinstance(o, PoseMessage) for o in outs), outs[:3]
+    assert v.is_person("new") and v.counters()["too_many_people"] == 0
+    assert v.forgotten == 32 and v.hold_cause() is None
+
+
+def test_a_table_full_of_people_refuses_a_new_id_and_sets_a_hold_cause():
+    """When the ids are people (confirmed, still talking), a new id is refused, counted and
+    turned into a hold cause that names it: an unknown person is a dangerous person."""
+    v = PoseValidator(ROOM, ValidatorSettings(max_people=4))
+    for k in range(5):
+        t = T0_S + k / RATE_HZ
+        for i in range(4):
+            assert isinstance(v.validate(pose(f"p{i}", t, (0.5 * i - 1.0, 0.0)), t), PoseMessage)
+    assert all(v.is_person(f"p{i}") for i in range(4)) and v.hold_cause() is None
+    t = T0_S + 0.2
+    out = v.validate(pose("stranger", t, (0.0, 1.0)), t)
+    assert isinstance(out, Drop) and out.reason is DropReason.TOO_MANY_PEOPLE
+    cause = v.hold_cause()
+    assert cause is not None and "'stranger'" in cause and "4 ids" in cause
+    assert v.refused_people == 1 and v.counters()["refused_people"] == 1
+
+
+def invalid_flood(t_s: float, rx_s: float, j: int) -> bytes:
+    """Well-formed poses for her id that fail a check: outside the room, far from now, a
+    teleport (a later stamp 2.9 m away), time going back."""
+    kind = j % 4
+    if kind == 0:
+        return pose("h0", t_s + 0.001, (9.0, 0.0), j)
+    if kind == 1:
+        return pose("h0", rx_s - 5.0, her_xy_m(0.0), j)
+    if kind == 2:
+        return pose("h0", t_s + 0.001, FAKE_XY_M, j)
+    return pose("h0", t_s - 0.5, her_xy_m(0.0), j)
+
+
+def test_invalid_flood_for_her_id_does_not_spend_her_rate_tokens():
+    """150 real poses at 100 Hz, each followed by 20 invalid ones for her id (2 kHz): today only
+    38 got through, the invalid ones having spent her tokens; now every one of hers does."""
+    run = Run()
+
+    def attack(run: Run, t_rel_s: float, rx_s: float) -> None:
+        for j in range(20):
+            run.attacker(invalid_flood(T0_S + t_rel_s, rx_s, j), rx_s + 1e-5 * j)
+
+    walk(run, 1.5, attack)
+    assert len(run.theirs) == 3000 and all(isinstance(o, Drop) for o in run.theirs)
+    assert_she_is_followed(run, 150)
+    assert run.validator.counters()["rate_limit"] == 0
+
+
+def test_rate_tokens_are_per_source():
+    """A second source pouring valid poses for her id at 2 kHz is rate limited on its own
+    bucket; hers, from her source, all pass (today: about 1 in 5 of hers got through)."""
+    run = Run()
+
+    def attack(run: Run, t_rel_s: float, rx_s: float) -> None:
+        for j in range(20):  # her place, stamped just after her pose: valid
+            t = T0_S + t_rel_s + 1e-4 * (j + 1)
+            run.attacker(pose("h0", t, her_xy_m(t_rel_s), j), rx_s + 1e-5 * j, "flooder/1")
+
+    walk_src(run, 1.5, attack)
+    assert run.her_refusals() == {}
+    limited = sum(isinstance(o, Drop) and o.reason is DropReason.RATE_LIMIT for o in run.theirs)
+    assert 3000 - limited <= 40 + 400 * 1.5 + 1  # the flooder's own burst and rate
+
+
+def walk_src(run: Run, duration_s: float, attack) -> None:
+    for k in range(int(duration_s * RATE_HZ)):
+        t_rel = k / RATE_HZ
+        rx = T0_S + t_rel + 0.003
+        run.her(t_rel, rx, k, source="bridge/7")
+        attack(run, t_rel, rx)
+
+
+# -- through real Zenoh on 127.0.0.1 ----------------------------------------------------------
+
+
+@pytest.fixture
+def sessions():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    daemon = open_session(ZenohSettings.listening(ep))
+    bridge = open_session(ZenohSettings.connecting(ep))
+    attacker = open_session(ZenohSettings.connecting(ep))
+    yield daemon, bridge, attacker
+    attacker.close()
+    bridge.close()
+    daemon.close()
+
+
+def _route_up(pub: Publisher, intake: PoseIntake, key: str, payload: bytes) -> None:
+    def seen() -> bool:
+        pub.put(key, payload)
+        return len(intake.queue) > 0
+
+    assert wait_until(seen, 10.0, 0.05)
+    intake.queue.drain()
+
+
+@pytest.mark.network
+def test_zenoh_future_poses_and_an_invalid_flood_do_not_touch_her_track(sessions):
+    """Real Zenoh: her 150 poses at 100 Hz; from another peer on her key, a pose 1.9 s ahead
+    at a fake place every 0.5 s and 20 invalid poses after each of hers.  Today she was hidden
+    (time_backwards) and most of her poses were rate limited; now all 150 reach the pipeline."""
+    daemon, bridge, attacker = sessions
+    got: list[tuple[str, float, tuple[float, float]]] = []
+    intake = PoseIntake(daemon, ROOM, lambda pid, t, xy: got.append((pid, t, tuple(xy))))
+    her_pub, their_pub = Publisher(bridge), Publisher(attacker)
+    key = pose_key("ready")
+    _route_up(her_pub, intake, key, pose("ready", time.time(), (0.0, 0.0)))
+    _route_up(their_pub, intake, key, pose("ready", time.time(), (0.0, 0.0)))
+    key = pose_key("h0")
+    base = intake.counters()["received"]
+    start_s = time.time()
+    sent: list[tuple[float, tuple[float, float]]] = []
+    for k in range(150):
+        t_rel = k / RATE_HZ
+        time.sleep(max(0.0, start_s + t_rel - time.time()))
+        now = time.time()
+        xy = her_xy_m(t_rel)
+        her_pub.put(key, pose("h0", now, xy, k))
+        sent.append((now, xy))
+        if k % 50 == 25:
+            their_pub.put(key, pose("h0", now + 1.9, FAKE_XY_M, k))
+        for j in range(20):
+            their_pub.put(key, invalid_flood(now, now, j))
+        if k % 10 == 0:
+            intake.poll()
+    assert wait_until(lambda: intake.counters()["received"] >= base + 150 * 21 + 3, 10.0)
+    intake.poll()
+    hers = [(t, xy) for pid, t, xy in got if pid == "h0"]
+    assert len(hers) == 150, intake.counters()
+    assert all(
+        abs(t - ts) < 1e-6 and np.allclose(xy, xs)
+        for (t, xy), (ts, xs) in zip(hers, sent, strict=True)
+    )
+    c = intake.counters()
+    assert c["time_ahead"] == 3 and c["rate_limit"] == 0 and c["time_backwards"] >= 750
+    assert intake.hold_cause is None
+    intake.close()
+
+
+@pytest.mark.network
+def test_zenoh_throwaway_ids_never_reach_the_pipeline_and_a_full_table_holds(sessions):
+    """Real Zenoh: 32 one-pose ids never reach on_pose; she, arriving 0.6 s later, does.  Then
+    with 32 ids talking (people), one more is refused and the intake gives the hold cause."""
+    daemon, bridge, attacker = sessions
+    got: list[str] = []
+    intake = PoseIntake(daemon, ROOM, lambda pid, t, xy: got.append(pid))
+    her_pub, their_pub = Publisher(bridge), Publisher(attacker)
+    _route_up(their_pub, intake, pose_key("ready"), pose("ready", time.time(), (0.0, 0.0)))
+    _route_up(her_pub, intake, pose_key("ready"), pose("ready", time.time(), (0.0, 0.0)))
+    time.sleep(0.6)  # any late "ready" pose: a throwaway id by now, to be forgotten
+    intake.poll()
+    base = intake.counters()["received"]
+    now = time.time()
+    for i in range(32):
+        their_pub.put(pose_key(f"junk{i}"), pose(f"junk{i}", now, (0.1 * i - 1.6, 2.0)))
+    assert wait_until(lambda: intake.counters()["received"] >= base + 32, 5.0)
+    intake.poll()
+    time.sleep(0.6)
+    for k in range(10):
+        her_pub.put(pose_key("h0"), pose("h0", time.time(), her_xy_m(k / RATE_HZ), k))
+        time.sleep(1.0 / RATE_HZ)
+    assert wait_until(lambda: intake.counters()["received"] >= base + 42, 5.0)
+    intake.poll()
+    assert got == ["h0"] * 10 and intake.hold_cause is None
+    # 31 more ids that keep talking: with her, 32 people; one more is an unknown person
+    for k in range(3):
+        now = time.time()
+        for i in range(31):
+            their_pub.put(pose_key(f"p{i}"), pose(f"p{i}", now, (0.1 * i - 1.6, -0.5), k))
+        time.sleep(0.01)
+    their_pub.put(pose_key("stranger"), pose("stranger", time.time(), (0.0, 1.0)))
+    assert wait_until(lambda: intake.counters()["received"] >= base + 42 + 94, 5.0)
+    intake.poll()
+    assert intake.counters()["too_many_people"] == 1
+    assert intake.hold_cause is not None and "'stranger'" in intake.hold_cause
+    assert "stranger" not in got and got.count("p0") == 3
+    intake.close()
