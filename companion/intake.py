@@ -65,7 +65,6 @@ class PoseIntake:
         self._log = log
         self.last_accepted: dict[str, PoseMessage] = {}
         self._held: dict[str, list[PoseMessage]] = {}  # poses of ids not yet a person
-        self.hold_cause: str | None = None  # set (and kept) once an unknown person is refused
         self._sub = Subscriber(session, POSE_KEY_EXPR, self.queue)
 
     def poll(self) -> int:
@@ -102,11 +101,7 @@ class PoseIntake:
             self._on_pose(m.person_id, m.t_s, np.array(m.p_room_m[:2]))
 
     def _dropped(self, out: Drop, key: str, payload: bytes, rx_s: float) -> None:
-        if out.reason is DropReason.TOO_MANY_PEOPLE and self.hold_cause is None:
-            self.hold_cause = (
-                f"an unknown person: id {out.person_id!r} refused, the table of "
-                f"{self.validator.settings.max_people} ids is full"
-            )
+        if out.reason is DropReason.TOO_MANY_PEOPLE and self.validator.refused_people == 1:
             logger.warning("pose intake: %s; the drone must hold", self.hold_cause)
         if self._log is not None:
             self._log.log(
@@ -136,6 +131,12 @@ class PoseIntake:
                 _ns(rx_s),
                 _ns(out.t_s),
             )
+
+    @property
+    def hold_cause(self) -> str | None:
+        """Why the drone must hold (an unknown person was refused), or None: kept for the flight
+        from the first refusal on (:meth:`PoseValidator.hold_cause`)."""
+        return self.validator.hold_cause()
 
     def counters(self) -> dict[str, int]:
         """Accepted and per-reason drop counts, plus queue overflow and receive totals."""

@@ -518,7 +518,7 @@ class PoseValidator:
     forgotten: int = 0  # ids forgotten after their silence (to admit new ones)
     takeovers: int = 0  # rival streams that replaced a silent one
     refused_people: int = 0  # new ids refused for want of room: unknown people
-    last_refused: tuple[str, float] | None = None  # (id, arrival) of the latest refused
+    first_refused: tuple[str, float] | None = None  # (id, arrival) of the first one refused
 
     def validate(
         self, data: bytes, now_s: float, key: str | None = None, source: str | None = None
@@ -574,6 +574,17 @@ class PoseValidator:
         self.accepted += 1
         return msg
 
+    def hold_cause(self) -> str | None:
+        """Why the drone must hold, from the first new id refused for want of room on (an
+        unknown person is a dangerous person); None while every id has been admitted."""
+        if self.first_refused is None:
+            return None
+        pid, rx_s = self.first_refused
+        return (
+            f"an unknown person: id {pid!r} refused at {rx_s:.3f} s, the table of "
+            f"{self.settings.max_people} ids is full ({self.refused_people} refused)"
+        )
+
     def is_person(self, person_id: str) -> bool:
         """Whether the id has become a person (``confirm_poses`` accepted poses)."""
         state = self.people.get(person_id)
@@ -588,7 +599,8 @@ class PoseValidator:
             self._forget_silent(now_s)
         if len(self.people) >= self.settings.max_people:
             self.refused_people += 1
-            self.last_refused = (person_id, now_s)
+            if self.first_refused is None:
+                self.first_refused = (person_id, now_s)
             return None
         state = self.people[person_id] = PersonState()
         return state
