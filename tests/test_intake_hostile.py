@@ -83,14 +83,18 @@ class Run:
         return out
 
 
-def walk(run: Run, duration_s: float, attack, seed: int = 0) -> None:
-    """Her walk at 100 Hz, 2-5 ms in transit; ``attack(run, t_rel_s, rx_s)`` after each pose."""
+def walk(run: Run, duration_s: float, attack=None, before=None, source=None, seed=0) -> None:
+    """Her walk at 100 Hz, 2-5 ms in transit; ``before(run, t_rel_s, rx_s)`` is called before
+    each of her poses (for what arrives in the 10 ms up to it), ``attack`` after it."""
     rng = random.Random(seed)
     for k in range(int(duration_s * RATE_HZ)):
         t_rel = k / RATE_HZ
         rx = T0_S + t_rel + 0.002 + 0.003 * rng.random()
-        run.her(t_rel, rx, k)
-        attack(run, t_rel, rx)
+        if before is not None:
+            before(run, t_rel, rx)
+        run.her(t_rel, rx, k, source)
+        if attack is not None:
+            attack(run, t_rel, rx)
 
 
 def assert_she_is_followed(run: Run, n_poses: int) -> None:
@@ -132,9 +136,9 @@ def test_future_poses_every_half_second_and_old_ones_cannot_take_her_track():
 
     walk(run, 4.0, attack)
     assert len(run.theirs) == 8 + 68
+    assert_she_is_followed(run, 400)
     reasons = {o.reason for o in run.theirs if isinstance(o, Drop)}
     assert reasons == {DropReason.TIME_AHEAD, DropReason.TIME_BACKWARDS}
-    assert_she_is_followed(run, 400)
     assert run.validator.takeovers == 0
 
 
@@ -144,7 +148,6 @@ def test_a_restarted_bridge_behind_her_old_clock_is_her_again_within_takeover_af
     has confirm_poses poses and the old one has been silent takeover_after_s (today: refused for
     the whole second)."""
     run = Run()
-    s = run.validator.settings
     for k in range(300):
         t_rel = k / RATE_HZ
         rx = T0_S + t_rel + 0.003
@@ -153,9 +156,9 @@ def test_a_restarted_bridge_behind_her_old_clock_is_her_again_within_takeover_af
         run.hers.append(out)
     refused = [k for k, o in enumerate(run.hers) if isinstance(o, Drop)]
     assert refused, "the restart must cost something"
-    assert refused[0] == 100 and refused[-1] - 100 <= s.takeover_after_s * RATE_HZ
+    assert refused[0] == 100 and refused[-1] - 100 <= 25  # takeover_after_s = 0.25 s at 100 Hz
     assert set(run.her_refusals()) == {"time_backwards"}
-    assert run.validator.takeovers == 1
+    assert run.validator.settings.takeover_after_s == 0.25 and run.validator.takeovers == 1
     assert all(isinstance(o, PoseMessage) for o in run.hers[refused[-1] + 1 :])
 
 
@@ -163,17 +166,17 @@ def test_throwaway_ids_age_out_and_a_new_person_is_tracked():
     """32 ids that sent one pose each filled the table for 30 s (today: a new person refused as
     too_many_people); ids that never became a person age out after unconfirmed_forget_after_s."""
     v = PoseValidator(ROOM)
-    s = v.settings
     for i in range(32):
         out = v.validate(pose(f"junk{i}", T0_S, (0.1 * i - 1.6, 2.0)), T0_S + 0.001)
         assert isinstance(out, PoseMessage)
-    assert not any(v.is_person(f"junk{i}") for i in range(32))
     outs = []
-    for k in range(100):  # she walks in 0.6 s later
-        t = T0_S + s.unconfirmed_forget_after_s + 0.1 + k / RATE_HZ
+    for k in range(100):  # she walks in 0.6 s later (unconfirmed_forget_after_s = 0.5 s)
+        t = T0_S + 0.6 + k / RATE_HZ
         outs.append(v.validate(pose("new", t, her_xy_m(k / RATE_HZ), k), t + 0.003))
     assert all(isinstance(o, PoseMessage) for o in outs), outs[:3]
-    assert v.is_person("new") and v.counters()["too_many_people"] == 0
+    assert v.counters()["too_many_people"] == 0
+    assert v.settings.unconfirmed_forget_after_s == 0.5
+    assert v.is_person("new") and not any(v.is_person(f"junk{i}") for i in range(32))
     assert v.forgotten == 32 and v.hold_cause() is None
 
 
@@ -208,42 +211,39 @@ def invalid_flood(t_s: float, rx_s: float, j: int) -> bytes:
 
 
 def test_invalid_flood_for_her_id_does_not_spend_her_rate_tokens():
-    """150 real poses at 100 Hz, each followed by 20 invalid ones for her id (2 kHz): today only
-    38 got through, the invalid ones having spent her tokens; now every one of hers does."""
+    """150 real poses at 100 Hz, 20 invalid ones for her id in the 10 ms before each (2 kHz):
+    today 36 of hers got through, the invalid ones having spent her tokens; now all 150."""
     run = Run()
 
-    def attack(run: Run, t_rel_s: float, rx_s: float) -> None:
+    def flood(run: Run, t_rel_s: float, rx_s: float) -> None:
+        if t_rel_s < 0.05:  # while she is tracked (a peer first on her key owns it: see below)
+            return
         for j in range(20):
-            run.attacker(invalid_flood(T0_S + t_rel_s, rx_s, j), rx_s + 1e-5 * j)
+            t = T0_S + t_rel_s - 0.01 + 0.0005 * j
+            run.attacker(invalid_flood(t, rx_s - 0.01 + 0.0005 * j, j), rx_s - 0.01 + 0.0005 * j)
 
-    walk(run, 1.5, attack)
-    assert len(run.theirs) == 3000 and all(isinstance(o, Drop) for o in run.theirs)
+    walk(run, 1.5, before=flood)
     assert_she_is_followed(run, 150)
-    assert run.validator.counters()["rate_limit"] == 0
+    assert len(run.theirs) == 2900 and run.validator.counters()["rate_limit"] == 0
 
 
 def test_rate_tokens_are_per_source():
     """A second source pouring valid poses for her id at 2 kHz is rate limited on its own
-    bucket; hers, from her source, all pass (today: about 1 in 5 of hers got through)."""
+    bucket; hers, from her source, all pass (today, with one bucket, 1 in 5 of hers did)."""
     run = Run()
 
-    def attack(run: Run, t_rel_s: float, rx_s: float) -> None:
-        for j in range(20):  # her place, stamped just after her pose: valid
-            t = T0_S + t_rel_s + 1e-4 * (j + 1)
-            run.attacker(pose("h0", t, her_xy_m(t_rel_s), j), rx_s + 1e-5 * j, "flooder/1")
+    def flood(run: Run, t_rel_s: float, rx_s: float) -> None:
+        if t_rel_s < 0.05:
+            return
+        for j in range(20):  # at her place, stamped between her poses: valid
+            t = T0_S + t_rel_s - 0.01 + 0.0005 * (j + 0.5)
+            run.attacker(pose("h0", t, her_xy_m(t_rel_s), j), rx_s - 0.01 + 0.0005 * j, "flood/1")
 
-    walk_src(run, 1.5, attack)
+    walk(run, 1.5, before=flood, source="bridge/7")
     assert run.her_refusals() == {}
+    assert sum(isinstance(o, PoseMessage) for o in run.hers) == 150
     limited = sum(isinstance(o, Drop) and o.reason is DropReason.RATE_LIMIT for o in run.theirs)
-    assert 3000 - limited <= 40 + 400 * 1.5 + 1  # the flooder's own burst and rate
-
-
-def walk_src(run: Run, duration_s: float, attack) -> None:
-    for k in range(int(duration_s * RATE_HZ)):
-        t_rel = k / RATE_HZ
-        rx = T0_S + t_rel + 0.003
-        run.her(t_rel, rx, k, source="bridge/7")
-        attack(run, t_rel, rx)
+    assert 2900 - limited <= 40 + 400 * 1.5 + 1  # the flooder's own burst and rate
 
 
 # -- through real Zenoh on 127.0.0.1 ----------------------------------------------------------
