@@ -372,6 +372,9 @@ class Daemon:
         core = self.core
         assert core is not None
         self._poll_poses()
+        if self.mission_active and self.intake.hold_cause is not None:  # unknown = dangerous
+            self.say(f"holding: {self.intake.hold_cause}")
+            self._put_plan(static_plan(self.cell.get()[0].sample(self.mono())[0], self.mono()))
         goal = self.goal_intake.poll()
         if goal is not None:
             self.goal_enu_m = np.asarray(goal.p_room_m, dtype=np.float64)

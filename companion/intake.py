@@ -143,7 +143,6 @@ class PoseIntake:
         c = self.validator.counters()
         c["queue_overflow"] = self.queue.overflowed
         c["received"] = self._sub.received
-        c["held_back"] = sum(len(v) for v in self._held.values())
         return c
 
     def close(self) -> None:

@@ -628,6 +628,4 @@ class PoseValidator:
         """Accepted count and every reason's count (zeros included), for logs and summaries."""
         out = {"accepted": self.accepted}
         out.update({r.value: self.dropped.get(r.value, 0) for r in DropReason})
-        out["takeovers"] = self.takeovers
-        out["refused_people"] = self.refused_people
         return out

@@ -9,6 +9,7 @@ publishes on her key from the same machine, as any peer on the bus can.
 from __future__ import annotations
 
 import random
+import signal
 import time
 from dataclasses import dataclass, field
 
@@ -194,7 +195,7 @@ def test_a_table_full_of_people_refuses_a_new_id_and_sets_a_hold_cause():
     assert isinstance(out, Drop) and out.reason is DropReason.TOO_MANY_PEOPLE
     cause = v.hold_cause()
     assert cause is not None and "'stranger'" in cause and "4 ids" in cause
-    assert v.refused_people == 1 and v.counters()["refused_people"] == 1
+    assert v.refused_people == 1 and v.counters()["too_many_people"] == 1
 
 
 def invalid_flood(t_s: float, rx_s: float, j: int) -> bytes:
@@ -351,3 +352,47 @@ def test_zenoh_throwaway_ids_never_reach_the_pipeline_and_a_full_table_holds(ses
     assert intake.hold_cause is not None and "'stranger'" in intake.hold_cause
     assert "stranger" not in got and got.count("p0") == 3
     intake.close()
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_daemon_holds_when_an_unknown_person_finds_the_table_full(tmp_path):
+    """The demo flight (SITL, bridge, companion on 127.0.0.1): mid-mission, 31 more ids that
+    talk fill the table of 32 with her; one more id is an unknown person, and the daemon says so
+    and holds where its reference is (today: refused silently, the mission flew on)."""
+    from tools.demo import fly_demo
+
+    seen: dict[str, float] = {}
+
+    def during(rig) -> None:
+        assert rig.wait_phase("mission", 60.0), rig.companion.lines
+        session = open_session(ZenohSettings.connecting(rig.zenoh_endpoint))
+        try:
+            time.sleep(1.0)  # connected
+            for k in range(3):
+                now = time.time()
+                for i in range(31):  # along the far wall, away from her and the drone's line
+                    session.put(pose_key(f"p{i}"), pose(f"p{i}", now, (0.1 * i - 1.8, 2.5), k))
+                time.sleep(0.02)
+            for k in range(3):
+                session.put(pose_key("stranger"), pose("stranger", time.time(), (0.0, 2.0), k))
+                time.sleep(0.02)
+            seen["stranger_wall_s"] = time.time()
+        finally:
+            session.close()
+        line = rig.companion.wait_line(lambda s: "holding: an unknown person" in s, 5.0)
+        seen["held"] = float(line is not None and "'stranger'" in line)
+        time.sleep(4.0)
+        seen["stop_wall_s"] = time.time()
+        rig.companion.signal(signal.SIGTERM)
+
+    s = fly_demo(tmp_path, tail_s=8.0, during=during)
+    assert seen["held"] == 1.0
+    assert s["companion_exit"] == 0 and not s["reached_goal"]
+    f = s["_flight"]
+    t, p = f["robot_t_s"], f["robot_p_m"]
+    held = (t > seen["stranger_wall_s"] + 1.0) & (t < seen["stop_wall_s"])
+    assert held.sum() > 50
+    # holding: within a few centimetres of one point for the 3 s before the stop
+    assert np.ptp(p[held], axis=0).max() < 0.05, np.ptp(p[held], axis=0)
+    assert p[held][0][2] > 1.0 and p[-1, 2] < 0.1  # held in the air, then landed
