@@ -360,6 +360,7 @@ def test_daemon_holds_when_an_unknown_person_finds_the_table_full(tmp_path):
     """The demo flight (SITL, bridge, companion on 127.0.0.1): mid-mission, 31 more ids that
     talk fill the table of 32 with her; one more id is an unknown person, and the daemon says so
     and holds where its reference is (today: refused silently, the mission flew on)."""
+    from companion.flightlog import read_log
     from tools.demo import fly_demo
 
     seen: dict[str, float] = {}
@@ -374,10 +375,10 @@ def test_daemon_holds_when_an_unknown_person_finds_the_table_full(tmp_path):
                 for i in range(31):  # along the far wall, away from her and the drone's line
                     session.put(pose_key(f"p{i}"), pose(f"p{i}", now, (0.1 * i - 1.8, 2.5), k))
                 time.sleep(0.02)
+            seen["stranger_wall_s"] = time.time()
             for k in range(3):
                 session.put(pose_key("stranger"), pose("stranger", time.time(), (0.0, 2.0), k))
                 time.sleep(0.02)
-            seen["stranger_wall_s"] = time.time()
         finally:
             session.close()
         line = rig.companion.wait_line(lambda s: "holding: an unknown person" in s, 5.0)
@@ -388,6 +389,10 @@ def test_daemon_holds_when_an_unknown_person_finds_the_table_full(tmp_path):
 
     s = fly_demo(tmp_path, tail_s=8.0, during=during)
     assert seen["held"] == 1.0
+    held_at = [r.log_time_ns * 1e-9 for r in read_log(s["_rig"].log_path) if r.topic == "/events"
+               and r.data.get("text", "").startswith("holding: an unknown person")]  # fmt: skip
+    print(f"\nheld {held_at[0] - seen['stranger_wall_s']:.3f} s after the stranger's first pose")
+    assert len(held_at) == 1 and 0.0 < held_at[0] - seen["stranger_wall_s"] < 1.0
     assert s["companion_exit"] == 0 and not s["reached_goal"]
     f = s["_flight"]
     t, p = f["robot_t_s"], f["robot_p_m"]
