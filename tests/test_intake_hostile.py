@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+import zenoh
 
 from companion.grid import Room
 from companion.intake import PoseIntake
@@ -311,6 +312,47 @@ def test_zenoh_future_poses_and_an_invalid_flood_do_not_touch_her_track(sessions
     c = intake.counters()
     assert c["time_ahead"] == 3 and c["rate_limit"] == 0 and c["time_backwards"] >= 750
     assert intake.hold_cause is None
+    intake.close()
+
+
+@pytest.mark.network
+def test_zenoh_a_valid_flood_from_a_named_source_is_limited_on_its_own_bucket(sessions):
+    """Real Zenoh: a peer naming itself (``source_info``) pours 20 valid poses for her id before
+    each of hers (2 kHz); it is rate limited on its own bucket and (nearly) all 150 of hers pass
+    (today, one bucket per person: most of hers were rate limited)."""
+    daemon, bridge, attacker = sessions
+    got: list[tuple[str, float]] = []
+    intake = PoseIntake(daemon, ROOM, lambda pid, t, xy: got.append((pid, t)))
+    her_pub = Publisher(bridge)
+    key = pose_key("h0")
+    raw_pub = attacker.declare_publisher(key)
+    _route_up(her_pub, intake, pose_key("ready"), pose("ready", time.time(), (0.0, 0.0)))
+    _route_up(Publisher(attacker), intake, pose_key("ready"), pose("ready", time.time(), (0, 0)))
+    base = intake.counters()["received"]
+    start_s, sn = time.time(), 0
+    sent: list[float] = []
+    for k in range(150):
+        time.sleep(max(0.0, start_s + k / RATE_HZ - time.time()))
+        for j in range(20 if k > 0 else 0):  # stamped when sent, just before hers: valid
+            sn += 1
+            data = pose("h0", time.time(), her_xy_m((k - 1) / RATE_HZ), j)
+            raw_pub.put(data, source_info=zenoh.SourceInfo(raw_pub.id, sn))
+        now = time.time()
+        her_pub.put(key, pose("h0", now, her_xy_m(k / RATE_HZ), k))
+        sent.append(now)
+        if k % 10 == 0:
+            intake.poll()
+    assert wait_until(lambda: intake.counters()["received"] >= base + 150 * 21 - 20, 10.0)
+    intake.poll()
+    c = intake.counters()
+    hers = [t for pid, t in got if pid == "h0" and t in set(sent)]
+    # nearly all: a flood pose sent after one of hers may overtake it between the two peers,
+    # and hers then reads as time_backwards (rare; never rate_limit)
+    assert len(hers) >= 145, c
+    # the flooder: its own burst and 400 Hz over the 1.5 s (the rest rate limited, or older
+    # than one of hers that overtook it between the two peers)
+    assert c["accepted"] - len(hers) <= 40 + 400 * 1.6 and c["rate_limit"] > 1000, c
+    raw_pub.undeclare()
     intake.close()
 
 
