@@ -26,7 +26,7 @@ from sitl.factory import (
     make_autopilot,
     parse_vec3,
 )
-from sitl.mavlink_endpoint import MavlinkEndpoint, parse_url
+from sitl.mavlink_endpoint import DEFAULT_BIND_HOST, MavlinkEndpoint, check_bind
 from sitl.reference import PAPER_ROOM, Geofence
 from sitl.runner import RealTimeClock, run_realtime
 from sitl.signing import load_key
@@ -50,6 +50,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="URL",
         help="udpout:HOST:PORT (send to a listening client, e.g. MAVSDK udpin://0.0.0.0:14540) "
         "or udpin:HOST:PORT (listen); default udpout:127.0.0.1:14540",
+    )
+    parser.add_argument(
+        "--bind",
+        default=DEFAULT_BIND_HOST,
+        metavar="ADDRESS",
+        help="the address the SITL's socket binds (default %(default)s: reachable from this "
+        "machine only); udpin:HOST needs --bind HOST, udpout to another machine needs this "
+        "machine's address there or 0.0.0.0",
     )
     parser.add_argument(
         "--disturbance", default="none", metavar="SPEC", help=f"disturbance: {DISTURBANCE_HELP}"
@@ -103,7 +111,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    parse_url(args.mavlink)
+    check_bind(args.mavlink, args.bind)
     key = load_key(args.sign_key) if args.sign_key else None
     vehicle, cert = load_vehicle_and_certificate(args.vehicle, args.calibration)
     settings = AutopilotSettings(failsafe_land_after_s=float(args.failsafe_land_after))
@@ -122,13 +130,14 @@ def run(args: argparse.Namespace) -> int:
 
     old = signal.signal(signal.SIGTERM, on_signal)
     out = sys.stdout
-    with MavlinkEndpoint(ap, args.mavlink, sign_key=key) as ep:
+    with MavlinkEndpoint(ap, args.mavlink, sign_key=key, bind_host=args.bind) as ep:
         clock = RealTimeClock(args.speedup, start_s=ap.t_s)
         print(
             f"wary sitl: vehicle {vehicle.name}, bound E = "
             f"{', '.join(f'{b:.3f}' for b in ap.sim.bound_m)} m, disturbance "
             f"{ap.sim.disturbance.describe()}, MAVLink {args.mavlink}"
-            f"{' (signed)' if key else ''}, speedup {args.speedup:g}",
+            f"{' (signed)' if key else ' (UNSIGNED: anyone who reaches it can command it)'}, "
+            f"bound to {ep.local_address}, speedup {args.speedup:g}",
             file=out,
             flush=True,
         )

@@ -14,7 +14,9 @@ The pieces live in one module per capability, as MAVSDK has one plugin per capab
 
 Connection URLs are pymavlink's: ``udpin:127.0.0.1:PORT`` listens (clients send to us first; we
 answer every client that has sent), ``udpout:127.0.0.1:14540`` sends to a client that listens there
-(MAVSDK's ``udpin://0.0.0.0:14540``, the PX4 SITL convention).
+(MAVSDK's ``udpin://0.0.0.0:14540``, the PX4 SITL convention).  The socket binds ``bind_host``,
+127.0.0.1 unless told otherwise (``wary sitl --bind``): pymavlink's ``udpout`` socket would
+otherwise take 0.0.0.0 at its first send and hear anyone on the network (issue 14).
 
 Time is simulated time, passed in: ``step_to(t_s)`` reads what has arrived, advances the autopilot
 to ``t_s`` and sends the telemetry due on the way.  A real-time runner (``sitl.runner``) calls it
@@ -28,8 +30,10 @@ counted in ``counters``.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
+import socket
 from typing import Any
 
 from sitl import commands, signing, telemetry
@@ -41,6 +45,7 @@ from sitl.px4_modes import decode, mode_from_request
 from sitl.telemetry import Home, StreamScheduler
 
 MAX_DATAGRAMS_PER_POLL = 2000
+DEFAULT_BIND_HOST = "127.0.0.1"  # the SITL is reachable from this machine only unless told
 
 
 def mavutil_v2() -> Any:
@@ -71,6 +76,34 @@ def parse_url(url: str) -> tuple[str, str, int]:
     return scheme, host, port
 
 
+def _is_loopback(host: str) -> bool:
+    """True if ``host`` (an address or a name) is this machine's loopback; SitlError if unknown."""
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, UnicodeError, ValueError):
+        raise SitlError(f"MAVLink host {host!r}: not an address this machine can resolve") from None
+
+
+def check_bind(url: str, bind_host: str) -> None:
+    """Refuse a URL that would expose the SITL beyond ``bind_host`` (the ``--bind`` address).
+
+    ``udpin:HOST:PORT`` listens on HOST: it must be ``bind_host``.  ``udpout:HOST:PORT`` sends from
+    ``bind_host``: a loopback source cannot reach another machine, so that needs ``--bind``."""
+    scheme, host, _ = parse_url(url)
+    bind_loopback = _is_loopback(bind_host)
+    if scheme == "udpin" and host != bind_host and not (bind_loopback and _is_loopback(host)):
+        raise SitlError(
+            f"MAVLink {url}: listens on {host}, but the SITL binds {bind_host}; to listen there, "
+            f"say so with --bind {host}"
+        )
+    if scheme == "udpout" and bind_loopback and not _is_loopback(host):
+        raise SitlError(
+            f"MAVLink {url}: {host} is not reachable from {bind_host} (the SITL binds the loopback "
+            "address unless told otherwise); give --bind ADDRESS (this machine's address on that "
+            "network, or 0.0.0.0)"
+        )
+
+
 class MavlinkEndpoint:
     """One MAVLink link to one autopilot (see module docstring)."""
 
@@ -83,8 +116,9 @@ class MavlinkEndpoint:
         system_id: int = 1,
         component_id: int = 1,
         home: Home | None = None,
+        bind_host: str = DEFAULT_BIND_HOST,
     ) -> None:
-        parse_url(url)
+        check_bind(url, bind_host)
         self.ap = autopilot
         self.url = url
         self.system_id = int(system_id)
@@ -102,6 +136,14 @@ class MavlinkEndpoint:
             )
         except OSError as exc:
             raise SitlError(f"MAVLink {url}: cannot open ({exc.strerror or exc})") from None
+        if not self.conn.udp_server:  # udpout: send from bind_host, not from every interface
+            try:
+                self.conn.port.bind((bind_host, 0))
+            except OSError as exc:
+                self.conn.close()
+                raise SitlError(
+                    f"MAVLink {url}: cannot bind {bind_host} ({exc.strerror or exc})"
+                ) from None
         self.mav = self.conn.mav
         self.mav.robust_parsing = True
         if sign_key is not None:
@@ -125,6 +167,12 @@ class MavlinkEndpoint:
     @property
     def local_port(self) -> int:
         return int(self.conn.port.getsockname()[1])
+
+    @property
+    def local_address(self) -> str:
+        """``HOST:PORT`` the socket is bound to (getsockname)."""
+        host, port = self.conn.port.getsockname()[:2]
+        return f"{host}:{port}"
 
     # ------------------------------------------------------------------ time
     def step_to(self, t_s: float) -> None:
