@@ -234,7 +234,8 @@ class Daemon:
         self._ref_at_goal_since_s: float | None = None
         # MAVLink
         self.link = Link(LinkSettings(url=cfg.mavlink.url, source_system=cfg.mavlink.system_id,
-                                      sign_key=cfg.mavlink.sign_key))  # fmt: skip
+                                      sign_key=cfg.mavlink.sign_key,
+                                      relock_after_s=cfg.mavlink.heartbeat_timeout_s))  # fmt: skip
         self.link.subscribe("LOCAL_POSITION_NED", self._on_local_position)
         self.link.subscribe("STATUSTEXT", self._on_statustext)
         self.telemetry = Telemetry(self.link)
@@ -1062,6 +1063,7 @@ class Daemon:
                 **{k: self.tracking.get(k, 0) for k in TRACKING_COUNTS},
             },
         }
+        out["mavlink_refused"] = dict(self.link.peer.refused)  # not the autopilot's (peer.py)
         if self.cfg.mavlink.sign_key is not None:
             out["signing"] = {"bad_signature": self.link.bad_signature,
                               **self.link.signing_refused}  # fmt: skip

@@ -6,6 +6,8 @@ with hostile field values never raise inside a receive callback (``callback_erro
 never make the link reopen its socket (``reopened`` stays 0: a reopen deafens the link for
 ``reopen_delay_s``), and never become vehicle state that is not finite or not a known landed
 state.  Afterwards the link still hears: a genuine LOCAL_POSITION_NED sent next is the state.
+The fuzzer sends from the autopilot's address, after an autopilot heartbeat (the link takes frames
+only from the peer it locked on, ``companion.mavlink.peer``).
 """
 
 from __future__ import annotations
@@ -67,6 +69,11 @@ def companion_link():
     heard: set[int] = set()  # time_boot_ms of every LOCAL_POSITION_NED the link delivered
     link.subscribe("LOCAL_POSITION_NED", lambda m: heard.add(int(m.time_boot_ms)))
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender.sendto(SEEDS[0], ("127.0.0.1", port))  # the autopilot's heartbeat locks the link on it
+    deadline = time.monotonic() + 5.0
+    while not link.peer.locked and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert link.peer.locked, link.peer.refused
     yield link, telemetry, sender, port, heard
     sender.close()
     telemetry.close()

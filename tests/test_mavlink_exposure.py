@@ -90,3 +90,98 @@ def test_sitl_cli_bind_errors_are_one_line(capsys):
     rc = main(["sitl", "--mavlink", f"udpin:0.0.0.0:{free_udp_port()}", "--duration", "0.1"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--bind 0.0.0.0" in err[0], err
+
+
+# -- the companion's link: the autopilot it locked on, nobody else -------------------------------
+
+SPOOF_NED_M = (9.0, -7.0, -3.0)  # where the spoofer says the vehicle is
+
+
+def _spoof_positions(conn, n: int, src_system: int = 1) -> None:
+    mav = mavutil_v2().mavlink.MAVLink(conn, srcSystem=src_system, srcComponent=1)
+    for k in range(n):
+        mav.heartbeat_send(2, 12, 0x81, 6 << 16, 4)  # a PX4 quadrotor, armed, offboard
+        mav.local_position_ned_send(10_000 + k, *SPOOF_NED_M, 0.0, 0.0, 0.0)
+        time.sleep(0.01)
+
+
+def _heard_anything(conn, wait_s: float) -> int:
+    conn.port.settimeout(wait_s)
+    n = 0
+    try:
+        while True:
+            conn.port.recvfrom(65535)
+            n += 1
+            conn.port.settimeout(0.05)
+    except OSError:
+        return n
+
+
+def test_link_refuses_a_spoofer_on_another_port_and_another_system_and_sends_it_nothing():
+    from tests.mavpeer import AutopilotPeer
+
+    port = free_udp_port()
+    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
+    telemetry = Telemetry(link)
+    positions: list[tuple[float, float, float]] = []
+    link.subscribe("LOCAL_POSITION_NED", lambda m: positions.append((m.x, m.y, m.z)))
+    beat = Heartbeat(link, rate_hz=20.0)  # ours, 20 Hz: a spoofer that hears us hears it soon
+    autopilot = AutopilotPeer(f"udpout:127.0.0.1:{port}", heartbeat_hz=20.0)
+    spoofer = mavutil_v2().mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1)
+    try:
+        beat.wait_autopilot(5.0)
+        assert wait_until(lambda: len(positions) > 5, 5.0)
+        own = autopilot.conn.port.getsockname()[1]
+        _spoof_positions(spoofer, 50)  # the autopilot's ids, another port
+        _spoof_positions(autopilot.conn, 50, src_system=2)  # the autopilot's port, system 2
+        time.sleep(0.3)
+        heard_by_spoofer = _heard_anything(spoofer, 1.0)  # our heartbeat beats at 20 Hz
+        got = list(positions)
+        print(
+            f"\n{len(got)} positions heard; the spoofer heard {heard_by_spoofer} datagrams; "
+            f"the autopilot {len(autopilot.heartbeats_in)}"
+        )
+        assert SPOOF_NED_M not in got and got[-1] == tuple(autopilot.pos_ned)
+        st = telemetry.state()
+        assert st.pos_enu_m is not None and abs(st.pos_enu_m[0] - SPOOF_NED_M[1]) > 1.0
+        assert heard_by_spoofer == 0 and len(autopilot.heartbeats_in) >= 10
+        refused = dict(link.peer.refused)
+        print("refused", refused)
+        assert link.peer.address == ("127.0.0.1", own) and link.peer.system_id == 1
+        assert refused["foreign_address"] == 100  # 50 heartbeats + 50 positions, per datagram
+        assert refused["foreign_system"] == 100
+        assert link.peer.locks == 1
+    finally:
+        spoofer.close()
+        autopilot.close()
+        beat.close()
+        telemetry.close()
+        link.close()
+
+
+def test_lock_moves_only_after_the_autopilot_fell_silent_and_only_for_its_system():
+    from tests.mavpeer import AutopilotPeer
+
+    port = free_udp_port()
+    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}", relock_after_s=0.5))
+    beat = Heartbeat(link, timeout_s=0.5, rate_hz=5.0)
+    first = AutopilotPeer(f"udpout:127.0.0.1:{port}", heartbeat_hz=10.0)
+    other = None
+    try:
+        beat.wait_autopilot(5.0)
+        other = AutopilotPeer(f"udpout:127.0.0.1:{port}", heartbeat_hz=10.0, system_id=2)
+        time.sleep(0.3)
+        first.close()  # the autopilot restarts: silent, then beats from a new port
+        time.sleep(1.0)  # past relock_after_s: system 2 beats all along, and is refused
+        assert link.peer.system_id == 1 and link.peer.refused.get("foreign_system", 0) > 5
+        first = AutopilotPeer(f"udpout:127.0.0.1:{port}", heartbeat_hz=10.0)
+        new_port = first.conn.port.getsockname()[1]
+        assert wait_until(lambda: link.peer.address == ("127.0.0.1", new_port), 3.0)
+        assert link.peer.locks == 2 and beat.alive
+        assert wait_until(lambda: len(first.heartbeats_in) >= 2, 3.0)  # we answer the new port
+    finally:
+        if other is not None:
+            other.close()
+        first.close()
+        beat.close()
+        link.close()

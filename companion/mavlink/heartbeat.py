@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from companion.mavlink.link import Link, Message, mavlink2
+from companion.mavlink.peer import is_autopilot_heartbeat
 
 HEARTBEAT_TIMEOUT_S = 3.0  # no autopilot heartbeat this long = link lost (module docstring)
 
@@ -60,21 +61,6 @@ class AutopilotInfo:
     @property
     def armed(self) -> bool:
         return bool(self.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
-
-
-def is_autopilot_heartbeat(msg: Message) -> bool:
-    """A heartbeat from a flight controller (not from a GCS, camera or another companion)."""
-    return (
-        msg.get_type() == "HEARTBEAT"
-        and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
-        and msg.type
-        not in (
-            mavlink2.MAV_TYPE_GCS,
-            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
-            mavlink2.MAV_TYPE_GIMBAL,
-            mavlink2.MAV_TYPE_CAMERA,
-        )
-    )
 
 
 def parse_heartbeat(msg: Message) -> AutopilotInfo:

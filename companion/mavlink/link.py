@@ -14,10 +14,16 @@ valid signature with that key are accepted (pymavlink's signing, with the signat
 the stream's timestamp as the specification says: ``companion.mavlink.signing``).  Refused frames
 count as ``bad_data`` and, among them, ``bad_signature`` (unsigned or wrongly signed); why a signed
 frame was refused is in ``signing_refused`` (bad_signature, replayed, stale_stream).
+
+Peer lock (``companion.mavlink.peer``): the first autopilot heartbeat locks the link on its address
+and system id; frames from any other address or system are refused before they reach a
+subscriber (counted in ``peer.refused``), and a listening (``udpin``) link sends only to the
+locked address, where pymavlink would answer every address that ever sent to it.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import threading
 import time
@@ -34,12 +40,15 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from companion.errors import InputError  # noqa: E402
 from companion.mavlink import signing  # noqa: E402
+from companion.mavlink.peer import Address, PeerLock  # noqa: E402
 
 Message = Any  # a pymavlink MAVLink_message; pymavlink ships no type stubs
 Callback = Callable[[Message], None]
 
 COMPANION_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 URL_PREFIXES = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")
+UDP_MAX_DATAGRAM_BYTES = 65535
+QUIET_ERRNOS = (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED)  # as pymavlink's mavudp
 
 
 @dataclass(frozen=True)
@@ -52,6 +61,7 @@ class LinkSettings:
     recv_timeout_s: float = 0.05
     reopen_delay_s: float = 0.5
     sign_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing secret
+    relock_after_s: float = 3.0  # the peer lock may move after this much autopilot silence
 
     def __post_init__(self) -> None:
         if self.sign_key is not None and len(self.sign_key) != 32:
@@ -75,29 +85,48 @@ def load_sign_key(path: str | Path) -> bytes:
     return signing.load_key_file(path)
 
 
-def _frame_per_datagram(conn: Any) -> None:
-    """Parse each UDP datagram on its own: a UDP datagram carries whole frames, so bytes left
-    over from the previous one are a truncated frame.  pymavlink keeps them and lets them swallow
-    the start of the next datagram, so one garbage datagram from anyone on the port would cost
-    the autopilot's next frame (a heartbeat, a position).  The SITL endpoint does the same."""
+def _recvfrom(conn: Any) -> tuple[bytes, Address] | None:
+    """One datagram and its source, or None if none is waiting (pymavlink's quiet errnos)."""
+    try:
+        data, addr = conn.port.recvfrom(UDP_MAX_DATAGRAM_BYTES)
+    except OSError as exc:
+        if exc.errno in QUIET_ERRNOS:
+            return None
+        raise
+    return (data, (str(addr[0]), int(addr[1]))) if data else None
+
+
+def _frame_per_datagram(conn: Any, peer: PeerLock) -> None:
+    """Parse each UDP datagram on its own, and only from the locked peer.
+
+    A UDP datagram carries whole frames, so bytes left over from the previous one are a truncated
+    frame.  pymavlink keeps them and lets them swallow the start of the next datagram, so one
+    garbage datagram from anyone on the port would cost the autopilot's next frame (a heartbeat,
+    a position).  The SITL endpoint does the same.  Every datagram and message is put to ``peer``
+    first; a listening socket's replies go to the locked address only (``conn.clients``)."""
     mav = conn.mav
-    queue: deque[Message] = deque()
+    queue: deque[tuple[Address, Message]] = deque()
+    conn.clients = set()  # nobody hears us before the autopilot's heartbeat has locked the link
 
     def recv_msg() -> Message | None:
         conn.pre_message()
         if not queue:
-            data = conn.recv()
-            if not data:
+            got = _recvfrom(conn)
+            if got is None or not peer.admits_address(got[1], time.monotonic()):
                 return None
             if mav.buf_len() > 0:  # a truncated frame: drop it, wait for a header again
                 mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, 8
                 mav.have_prefix_error = False
-            queue.extend(mav.parse_buffer(bytearray(data)) or ())
-            if not queue:
-                return None
-        msg = queue.popleft()
-        conn.post_message(msg)
-        return msg
+            queue.extend((got[1], m) for m in mav.parse_buffer(bytearray(got[0])) or ())
+        while queue:
+            addr, msg = queue.popleft()
+            if not peer.admits(addr, msg, time.monotonic()):
+                continue
+            if conn.udp_server and peer.address == addr and conn.clients != {addr}:
+                conn.clients = {addr}
+            conn.post_message(msg)
+            return msg
+        return None
 
     conn.recv_msg = recv_msg
 
@@ -118,6 +147,7 @@ class Link:
         self._subs: dict[str, list[Callback]] = {}
         self._stop = threading.Event()
         self.signing_refused: dict[str, int] = {}  # why signed frames were refused
+        self.peer = PeerLock(settings.relock_after_s)  # kept across reopens
         self._conn: Any = self._open()
         self.target_system = 1
         self.target_component = 1
@@ -144,7 +174,7 @@ class Link:
             # sign all we send; accept only correctly signed messages (no unsigned callback)
             signing.install(conn, s.sign_key, self.signing_refused)
         if isinstance(conn, mavutil.mavudp):
-            _frame_per_datagram(conn)
+            _frame_per_datagram(conn, self.peer)
         return conn
 
     # -- subscriptions ------------------------------------------------------------------------
@@ -213,6 +243,10 @@ class Link:
                 if "signature" in str(getattr(msg, "reason", "")).lower():
                     self.bad_signature += 1
                 continue
+            if not isinstance(self._conn, mavutil.mavudp) and not self.peer.admits(
+                None, msg, time.monotonic()
+            ):
+                continue  # a stream link: the system id only (UDP was checked per datagram)
             self.received += 1
             with self._subs_lock:
                 cbs = [*self._subs.get(msg_type, ()), *self._subs.get("*", ())]

@@ -16,8 +16,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.mavlink.action import FlightMode, mode_of
-from companion.mavlink.heartbeat import is_autopilot_heartbeat, parse_heartbeat
+from companion.mavlink.heartbeat import parse_heartbeat
 from companion.mavlink.link import Link, Message, mavlink2
+from companion.mavlink.peer import is_autopilot_heartbeat
 from frames import ned_to_enu
 
 

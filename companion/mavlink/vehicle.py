@@ -20,7 +20,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from companion.mavlink.action import Action, CommandError, offboard_flight
 from companion.mavlink.heartbeat import HEARTBEAT_TIMEOUT_S, AutopilotInfo, Heartbeat, LinkEvent
@@ -69,7 +69,7 @@ class Vehicle:
         self._work: queue.Queue[Callable[[], None] | None] = queue.Queue()
         self._worker = threading.Thread(target=self._work_loop, name="vehicle", daemon=True)
         self._worker.start()
-        self.link = Link(settings.link)
+        self.link = Link(replace(settings.link, relock_after_s=settings.heartbeat_timeout_s))
         self.telemetry = Telemetry(self.link)
         self.streamer = SetpointStreamer(
             self.link, source, settings.setpoint_rate_hz, settings.yaw_ned_rad
