@@ -2,8 +2,9 @@
 
 Example (a SITL sending to 14540, a bridge connecting to 7447)::
 
-    wary sitl --mavlink udpout:127.0.0.1:14540 &
-    wary companion --config demo
+    wary companion --make-key wary.key
+    wary sitl --mavlink udpout:127.0.0.1:14540 --sign-key wary.key &
+    wary companion --config demo --sign-key wary.key     # demo.toml: signing = "required"
     wary mocap-bridge --generate straight --connect tcp/127.0.0.1:7447
 
 Ctrl-C (or SIGTERM) lands the vehicle, then exits; a second one exits without waiting for the
@@ -14,14 +15,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import signal
 import sys
 from pathlib import Path
 from typing import Any
 
-from companion.config import CONFIG_DIR, load_config, with_signing_key
+from companion.config import CONFIG_DIR, load_config, unsigned_problem, with_signing_key
 from companion.errors import InputError
 from companion.zenoh_io import ZenohSettings
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="MAVLink 2 signing key file, 64 hex characters (override [mavlink] signing_key_file;"
         " the file wary sitl --sign-key reads; docs/signing.md)",
+    )
+    parser.add_argument(
+        "--allow-unsigned",
+        action="store_true",
+        help='fly over an unsigned MAVLink link although the config says signing = "required" '
+        "(warned: any process that reaches the link can then command the vehicle)",
     )
     parser.add_argument(
         "--make-key",
@@ -148,6 +158,9 @@ def run(args: argparse.Namespace) -> int:
     from companion.daemon import Daemon
 
     cfg = build_config(args)
+    unsigned = unsigned_problem(cfg.mavlink, args.config, bool(args.allow_unsigned))
+    if unsigned:
+        log.warning("wary companion: %s", unsigned)
     if cfg.mavlink.signing_key_file:
         warning = permission_warning(cfg.mavlink.signing_key_file)
         if warning:

@@ -18,6 +18,9 @@
     autopilot_timeout_s = 60.0      # wait this long for the first autopilot heartbeat
     telemetry_rate_hz = 50.0        # LOCAL_POSITION_NED rate asked of the autopilot
     signing_key_file = "wary.key"   # MAVLink 2 signing (docs/signing.md); relative to this file
+    signing = "required"            # no key (file or --sign-key): refuse to start, unless
+                                    # --allow-unsigned; "off": unsigned on purpose (warned);
+                                    # absent: unsigned if no key, warned
 
     [flight]
     arm = true                      # arm (after >= 1 s of setpoints and offboard/GUIDED)
@@ -73,6 +76,9 @@ _TOP = {"drone_id", "scenario", "zenoh", "mavlink", "flight", "failsafe", "pipel
         "foxglove", *_SCENARIO_TABLES}  # fmt: skip
 
 
+SIGNING_MODES = ("required", "off")
+
+
 @dataclass(frozen=True)
 class MavlinkConfig:
     url: str = "udpin:127.0.0.1:14540"
@@ -83,6 +89,7 @@ class MavlinkConfig:
     system_id: int = 1
     signing_key_file: str | None = None  # MAVLink 2 signing key (64 hex characters), or none
     sign_key: bytes | None = field(default=None, repr=False)  # its secret, read at load time
+    signing: str | None = None  # "required" | "off" | None (not said): see unsigned_problem
 
 
 @dataclass(frozen=True)
@@ -206,7 +213,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     mt = _table(data, "mavlink", source)
     w = f"{source} [mavlink]"
     _only(mt, {"url", "setpoint_rate_hz", "heartbeat_timeout_s", "autopilot_timeout_s",
-               "telemetry_rate_hz", "system_id", "signing_key_file"}, w)  # fmt: skip
+               "telemetry_rate_hz", "system_id", "signing_key_file", "signing"}, w)  # fmt: skip
     url = mt.get("url", MavlinkConfig.url)
     if not isinstance(url, str):
         raise InputError(f"{w} url: expected a string like udpin:127.0.0.1:14540, got {url!r}")
@@ -217,8 +224,13 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     sysid = mt.get("system_id", 1)
     if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 < sysid < 256:
         raise InputError(f"{w} system_id: expected 1-255, got {sysid!r}")
+    signing_mode = mt.get("signing")
+    if signing_mode is not None and signing_mode not in SIGNING_MODES:
+        raise InputError(f"{w} signing: expected one of {list(SIGNING_MODES)}, "
+                         f"got {signing_mode!r}")  # fmt: skip
     mav = MavlinkConfig(
         url=url,
+        signing=signing_mode,
         setpoint_rate_hz=_pos(mt, "setpoint_rate_hz", 50.0, w, 1.0 - 1e-9, 1000.0),
         heartbeat_timeout_s=_pos(mt, "heartbeat_timeout_s", HEARTBEAT_TIMEOUT_S, w, 0.0, 60.0),
         autopilot_timeout_s=_pos(mt, "autopilot_timeout_s", 60.0, w, 0.0, 3600.0),
@@ -328,6 +340,23 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         foxglove_port=port,
         source=source,
     )
+
+
+def unsigned_problem(mav: MavlinkConfig, source: str, allow_unsigned: bool) -> str | None:
+    """None if the link is signed; otherwise the warning to give (unsigned allowed), or an
+    InputError when the config requires signing and ``--allow-unsigned`` was not given."""
+    if mav.sign_key is not None:
+        return None
+    if mav.signing == "required" and not allow_unsigned:
+        raise InputError(
+            f'{source} [mavlink] signing = "required" but no key: give --sign-key FILE (wary '
+            "companion --make-key FILE writes one; the vehicle needs the same: wary sitl "
+            "--sign-key FILE, docs/signing.md), or fly unsigned with --allow-unsigned"
+        )
+    why = "--allow-unsigned" if allow_unsigned else (
+        'signing = "off"' if mav.signing == "off" else "no signing key")  # fmt: skip
+    return (f"warning: MAVLink is unsigned ({why}): any process that reaches the link can "
+            "command the vehicle (docs/signing.md)")  # fmt: skip
 
 
 def with_signing_key(mav: MavlinkConfig, key_file: str) -> MavlinkConfig:

@@ -45,6 +45,7 @@ from companion.daemon_core import GRID_DT_S, CoreProcess, PoseItem, TickResult, 
 from companion.flightlog import FlightLog
 from companion.intake import GoalIntake, PoseIntake
 from companion.mavlink.action import Action, CommandError, FlightMode
+from companion.mavlink.authority import Authority, Override
 from companion.mavlink.heartbeat import AutopilotInfo, AutopilotKind, Heartbeat, LinkEvent
 from companion.mavlink.link import Link, LinkSettings, Message, mavlink2
 from companion.mavlink.offboard import SetpointStreamer
@@ -70,6 +71,11 @@ class Stop(Exception):
 
 class LinkLost(Exception):
     """The autopilot's heartbeat was lost during a wait."""
+
+
+class Overridden(Exception):
+    """A disarm, mode change or failsafe the daemon did not command (companion.mavlink.authority):
+    the mission stops, and the vehicle is left to whoever took it."""
 
 
 def state_key(drone_id: str, what: str) -> str:
@@ -239,6 +245,9 @@ class Daemon:
         self.link.subscribe("LOCAL_POSITION_NED", self._on_local_position)
         self.link.subscribe("STATUSTEXT", self._on_statustext)
         self.telemetry = Telemetry(self.link)
+        self.override: Override | None = None  # the first change the daemon did not command
+        self._overridden = threading.Event()
+        self.authority = Authority(self.link, on_override=self._on_override)
         self._link_lost = threading.Event()
         self._link_regained = threading.Event()
         self.kind = AutopilotKind.PX4
@@ -300,12 +309,19 @@ class Daemon:
         # heartbeat thread (LOST) or receive thread (FIRST/REGAINED): flags only, never commands
         if event is LinkEvent.LOST:
             self.streamer.pause()
+            self.authority.forget()  # its failsafe for a lost companion is ours to handle
             self._link_regained.clear()
             self._link_lost.set()
         elif event is LinkEvent.REGAINED:
             self._link_regained.set()
         if self.log is not None:
             self.log.log("/events", {"text": f"autopilot heartbeat {event.value}"}, time.time_ns())
+
+    def _on_override(self, override: Override) -> None:
+        # receive thread: flags only; the main thread stops the mission (_check)
+        if self.override is None:
+            self.override = override
+        self._overridden.set()
 
     def _setpoint_source(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """Streamer thread: the latest plan's setpoint at now (its position then, its mean
@@ -611,6 +627,7 @@ class Daemon:
                 pid: {"t": m.t_s, "seq": m.seq, "p": list(m.p_room_m)}
                 for pid, m in list(self.intake.last_accepted.items())
             },
+            "override": None if self.override is None else self.override.describe(),
             **self._tracking_obj(),
         }
 
@@ -657,6 +674,8 @@ class Daemon:
     def _check(self) -> None:
         if self.stop_event.is_set():
             raise Stop()
+        if self._overridden.is_set():
+            raise Overridden()
         if self._link_lost.is_set():
             raise LinkLost()
 
@@ -697,6 +716,8 @@ class Daemon:
         except LinkLost:  # only while starting: _fly recovers from it later
             self.say("error: autopilot heartbeat lost while starting")
             code = 1
+        except Overridden:
+            code = self._after_override()
         finally:
             self._shutdown()
         return code
@@ -706,6 +727,9 @@ class Daemon:
         self._set_phase("waiting_autopilot")
         if cfg.mavlink.sign_key is not None:
             self.say(f"MAVLink 2 signing on (key {cfg.mavlink.signing_key_file})")
+        else:
+            self.say("warning: MAVLink unsigned: any process that reaches the link can command "
+                     "the vehicle")  # fmt: skip
         deadline = self.mono() + cfg.mavlink.autopilot_timeout_s
         while True:
             try:
@@ -720,7 +744,7 @@ class Daemon:
                         f"{cfg.mavlink.autopilot_timeout_s:g} s{self._signing_hint()}"
                     ) from None
         self.kind = info.kind if info.kind is not AutopilotKind.OTHER else AutopilotKind.PX4
-        self.action = Action(self.link, self.kind)
+        self.action = Action(self.link, self.kind, watch=self.authority)
         self.say(f"autopilot {info.kind.value} system {info.system_id}")
         self._link_lost.clear()
         try:
@@ -817,6 +841,8 @@ class Daemon:
         ``stop_event.wait()`` here left the streamer paused for good after a link blip (found by
         the soak, docs/bench.md)."""
         while not self.stop_event.wait(0.1):
+            if self._overridden.is_set():
+                raise Overridden()
             if self._link_lost.is_set():
                 raise LinkLost()
         raise Stop()
@@ -986,6 +1012,8 @@ class Daemon:
             s = self.telemetry.state()
             if s.landed is LandedState.ON_GROUND and (s.pos_enu_m is None or s.pos_enu_m[2] < 0.1):
                 break
+            if self._overridden.is_set():
+                raise Overridden()
             if self._link_lost.is_set():
                 self.say("link lost while landing (the autopilot's own failsafe lands it)")
                 if not self.stop_event.is_set():
@@ -998,6 +1026,22 @@ class Daemon:
             self.action.disarm()
         except CommandError:
             pass  # PX4 disarms by itself after landing
+        self.authority.forget()  # on the ground, done: what others do now is theirs
+
+    def _after_override(self) -> int:
+        """Main thread: a change the daemon did not command.  Stop the mission (no more plans,
+        no more setpoints), say so, and leave the vehicle to whoever took it: never arm, take off,
+        switch to offboard or land on our own again.  Waits for Ctrl-C/SIGTERM; exit status 1."""
+        with self._mission_lock:
+            self._start_on_pose = self._start_request = False
+            self.mission_active = False
+        self.streamer.pause()
+        self._set_phase("overridden")
+        text = self.override.describe() if self.override is not None else "overridden"
+        self.say(f"{text}: mission stopped; the companion will not arm, take off or take control "
+                 "again by itself (Ctrl-C/SIGTERM exits)")  # fmt: skip
+        self.stop_event.wait()
+        return 1
 
     def _shutdown(self) -> None:
         """Land if flying (Ctrl-C / SIGTERM / error), then close everything and print a summary."""
@@ -1008,7 +1052,7 @@ class Daemon:
                 flying
                 and self.heartbeat.alive
                 and self.action is not None
-                and self.phase not in ("landed",)
+                and self.phase not in ("landed", "overridden")
             ):
                 self._land()
         except Exception as exc:  # noqa: BLE001 - shutting down regardless
@@ -1064,6 +1108,7 @@ class Daemon:
             },
         }
         out["mavlink_refused"] = dict(self.link.peer.refused)  # not the autopilot's (peer.py)
+        out["override"] = None if self.override is None else self.override.describe()
         if self.cfg.mavlink.sign_key is not None:
             out["signing"] = {"bad_signature": self.link.bad_signature,
                               **self.link.signing_refused}  # fmt: skip

@@ -233,7 +233,7 @@ def test_restart_finds_the_vehicle_landing_by_its_failsafe_and_leaves_it_to_land
         r = subprocess.run(
             [sys.executable, "-m", "tools.cli", "companion", "--config", "demo", "--mavlink",
              f"udpin:127.0.0.1:{port}", "--listen", f"tcp/127.0.0.1:{free_port()}", "--log",
-             str(tmp_path / "late.mcap")],
+             str(tmp_path / "late.mcap"), "--allow-unsigned"],
             capture_output=True, text=True, env=env, timeout=90.0,
         )  # fmt: skip
     finally:
@@ -270,7 +270,7 @@ def test_link_blip_at_the_goal_is_recovered_and_streaming_goes_on(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "companion", "--config", str(cfg), "--mavlink",
          f"udpin:127.0.0.1:{port}", "--listen", f"tcp/127.0.0.1:{free_port()}", "--log",
-         str(tmp_path / "blip.mcap"), "--wait-for-person", "0"],
+         str(tmp_path / "blip.mcap"), "--wait-for-person", "0", "--allow-unsigned"],
         stdout=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     lines: list[str] = []

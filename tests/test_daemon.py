@@ -241,7 +241,8 @@ def test_no_autopilot_is_a_clear_error_and_sigterm_while_waiting_exits_cleanly(t
 
     udp, tcp = ports()
     r = _wary("companion", "--config", str(cfg), "--mavlink", f"udpin:127.0.0.1:{udp}",
-              "--listen", f"tcp/127.0.0.1:{tcp}", "--log", str(tmp_path / "a.mcap"))  # fmt: skip
+              "--listen", f"tcp/127.0.0.1:{tcp}", "--log", str(tmp_path / "a.mcap"),
+              "--allow-unsigned")  # fmt: skip
     assert r.returncode == 1
     assert "no autopilot heartbeat" in r.stdout and "summary" in r.stdout
     # SIGTERM while waiting for the autopilot: a clean exit with the summary
@@ -249,7 +250,8 @@ def test_no_autopilot_is_a_clear_error_and_sigterm_while_waiting_exits_cleanly(t
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "companion", "--config", "demo", "--mavlink",
-         f"udpin:127.0.0.1:{udp}", "--listen", f"tcp/127.0.0.1:{tcp}", "--log", ""],
+         f"udpin:127.0.0.1:{udp}", "--listen", f"tcp/127.0.0.1:{tcp}", "--log", "",
+         "--allow-unsigned"],
         stdout=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     lines: list[str] = []

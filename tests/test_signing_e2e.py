@@ -151,7 +151,7 @@ def test_signed_flight_refuses_forged_unsigned_wrong_key_and_replayed_messages(t
     key = csigning.load_key_file(key_file)
     assert ssigning.load_key(key_file) == key  # the SITL reads the same file
     sc = load_scenario(SCENARIO)
-    rig = Rig(sc, tmp_path, config=str(_config(tmp_path, "wary.key")))
+    rig = Rig(sc, tmp_path, config=str(_config(tmp_path, "wary.key")), signed=False)  # its key
     port = rig.mav_port
     seen: dict[str, Any] = {}
     observer = None
@@ -220,7 +220,8 @@ def test_companion_with_another_key_cannot_fly_the_vehicle(tmp_path):
     csigning.make_key_file(tmp_path / "theirs.key")
     (tmp_path / "ours.key").chmod(0o644)  # readable by everyone: the companion warns
     rig = Rig(load_scenario(SCENARIO), tmp_path,
-              config=str(_config(tmp_path, "ours.key", autopilot_timeout_s=3.0)))  # fmt: skip
+              config=str(_config(tmp_path, "ours.key", autopilot_timeout_s=3.0)),
+              signed=False)  # fmt: skip
     try:
         rig.start_sitl("--sign-key", str(tmp_path / "theirs.key"))
         comp = rig.start_companion()

@@ -8,7 +8,9 @@
    (scenario ``demo-crossing``: a generated walk, or ``--walk FILE``) on Zenoh.
 
 The companion flies to its goal round her and lands; the demo then prints a summary and draws
-the flight.  Free ports are picked, so several demos can run side by side.
+the flight.  Free ports are picked, so several demos can run side by side.  The MAVLink link is
+signed: the demo writes a fresh key (``companion.mavlink.signing.make_key_file``, mode 0600) into
+its work dir and gives it to both the SITL and the companion (``Rig(signed=False)`` for unsigned).
 
 Where the numbers come from (all from the companion's MCAP flight log, ``flight.mcap``):
 
@@ -53,6 +55,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEMO_SCENARIO = "demo-crossing"
 DEMO_CONFIG = "demo"
 ARRIVE_TOL_M = 0.1  # as tools.evaluate.EvalSettings.arrive_tol_m
+DEMO_KEY_NAME = "mavlink.key"
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -186,6 +189,7 @@ class Rig:
     config: str = DEMO_CONFIG
     mav_port: int = 0
     zenoh_port: int = 0
+    signed: bool = True  # a fresh key in work_dir for the SITL and the companion
 
     def __post_init__(self) -> None:
         self.work_dir.mkdir(parents=True, exist_ok=True)
@@ -195,6 +199,21 @@ class Rig:
         self.companion: Proc | None = None
         self.bridge: Proc | None = None
         self.log_path = self.work_dir / "flight.mcap"
+        self.key_file: Path | None = self._key() if self.signed else None
+
+    def _key(self) -> Path:
+        """The demo's signing key: written once per work dir (mode 0600), reused after."""
+        from companion.mavlink.signing import load_key_file, make_key_file
+
+        path = self.work_dir / DEMO_KEY_NAME
+        if path.exists():
+            load_key_file(path)  # a key left by an earlier run here: still a key
+        else:
+            make_key_file(path)
+        return path
+
+    def _sign_args(self) -> list[str]:
+        return [] if self.key_file is None else ["--sign-key", str(self.key_file)]
 
     @property
     def zenoh_endpoint(self) -> str:
@@ -205,7 +224,7 @@ class Rig:
         self.sitl = Proc(
             "sitl",
             ["sitl", "--mavlink", f"udpout:127.0.0.1:{self.mav_port}", f"--start={x},{y},0",
-             "--quiet", *extra],
+             "--quiet", *self._sign_args(), *extra],
             self.work_dir,
         )  # fmt: skip
         return self.sitl
@@ -215,7 +234,8 @@ class Rig:
             "companion",
             ["companion", "--config", self.config, "--mavlink",
              f"udpin:127.0.0.1:{self.mav_port}", "--listen", self.zenoh_endpoint,
-             "--log", str(self.log_path), *extra],
+             "--log", str(self.log_path),
+             *(self._sign_args() or ["--allow-unsigned"]), *extra],
             self.work_dir,
         )  # fmt: skip
         return self.companion
@@ -399,8 +419,9 @@ def fly_demo(
     rig = Rig(scenario, work_dir)
     t_start = time.monotonic()
     try:
-        say(f"wary demo: SITL (MAVLink udp 127.0.0.1:{rig.mav_port}), companion (Zenoh "
-            f"{rig.zenoh_endpoint}), work dir {work_dir}")  # fmt: skip
+        say(f"wary demo: SITL (MAVLink udp 127.0.0.1:{rig.mav_port}, signed with "
+            f"{rig.key_file}), companion (Zenoh {rig.zenoh_endpoint}), work dir "
+            f"{work_dir}")  # fmt: skip
         rig.start_sitl()
         rig.start_companion(*companion_args)
         if not rig.wait_phase("waiting_person", 240.0):  # (first run: numba compiles)

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Protocol
 
 from companion.mavlink.heartbeat import AutopilotKind
 from companion.mavlink.link import Link, Message, mavlink2
@@ -108,6 +109,15 @@ class CommandTimeout(CommandError):
 ACCEPTED = (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS)
 
 
+class CommandWatch(Protocol):
+    """Told what is being commanded (``companion.mavlink.authority.Authority``), so that a change
+    nobody here commanded can be told from ours."""
+
+    def begin(self, what: str, value: object) -> None: ...
+
+    def end(self, what: str, accepted: bool | None) -> None: ...
+
+
 @dataclass
 class Action:
     """Vehicle commands over a link to an autopilot of a known kind (from its heartbeat)."""
@@ -116,9 +126,26 @@ class Action:
     kind: AutopilotKind = AutopilotKind.PX4
     ack_timeout_s: float = 1.0
     retries: int = 3
+    watch: CommandWatch | None = None  # told of every arm, disarm and mode command
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()  # one command in flight at a time
+
+    def _watched(self, what: str, value: object, command: int, *params: float) -> None:
+        """``command_long``, with the watch told before it is sent and of its outcome."""
+        if self.watch is None:
+            self.command_long(command, *params)
+            return
+        self.watch.begin(what, value)
+        accepted: bool | None = None  # no answer (or an error here): it may or may not have acted
+        try:
+            self.command_long(command, *params)
+            accepted = True
+        except CommandRejected:
+            accepted = False
+            raise
+        finally:
+            self.watch.end(what, accepted)
 
     def command_long(self, command: int, *params: float) -> int:
         """Send COMMAND_LONG (up to 7 params) and wait for its ACK; retry on silence.
@@ -162,13 +189,14 @@ class Action:
         )
 
     def arm(self) -> None:
-        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        self._watched("armed", True, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
 
     def disarm(self, force: bool = False) -> None:
-        self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0 if force else 0.0)
+        self._watched("armed", False, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0,
+                      21196.0 if force else 0.0)  # fmt: skip
 
     def set_mode(self, mode: FlightMode) -> None:
-        self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, *set_mode_params(self.kind, mode))
+        self._watched("mode", mode, mavlink2.MAV_CMD_DO_SET_MODE, *set_mode_params(self.kind, mode))
 
     def hold(self) -> None:
         self.set_mode(FlightMode.HOLD)
