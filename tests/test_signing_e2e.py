@@ -388,7 +388,7 @@ def test_provision_key_on_a_vehicle_then_change_it_only_with_the_current_key(cap
     k1, k2 = tmp_path / "k1.key", tmp_path / "k2.key"
     csigning.make_key_file(k1)
     csigning.make_key_file(k2)
-    rig = Rig(load_scenario(SCENARIO), tmp_path)
+    rig = Rig(load_scenario(SCENARIO), tmp_path, signed=False)  # a vehicle without a key
     url = f"udpin:127.0.0.1:{rig.mav_port}"
     steps: list[tuple[int, str]] = []
     try:
