@@ -185,3 +185,33 @@ def test_lock_moves_only_after_the_autopilot_fell_silent_and_only_for_its_system
         first.close()
         beat.close()
         link.close()
+
+
+# -- signed by default: the shipped configs need a key, unsigned is said out loud ------------------
+
+
+def test_shipped_config_without_a_key_is_refused_with_one_line(capsys):
+    from companion.config import CONFIG_DIR
+
+    for name in ("demo", "secure-companion"):
+        assert 'signing = "required"' in (CONFIG_DIR / f"{name}.toml").read_text()
+    rc = main(["companion", "--config", "demo", "--mavlink", f"udpin:127.0.0.1:{free_udp_port()}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert 'signing = "required" but no key' in err[0] and "--allow-unsigned" in err[0]
+
+
+def test_allow_unsigned_flies_unsigned_with_a_warning(tmp_path, capsys, caplog):
+    from companion.config import CONFIG_DIR
+    from tests.netutil import free_port
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text((CONFIG_DIR / "demo.toml").read_text().replace(
+        "autopilot_timeout_s = 60.0", "autopilot_timeout_s = 0.5"))  # fmt: skip
+    rc = main(["companion", "--config", str(cfg), "--allow-unsigned", "--log", "",
+               "--mavlink", f"udpin:127.0.0.1:{free_udp_port()}",
+               "--listen", f"tcp/127.0.0.1:{free_port()}"])  # fmt: skip
+    out, _ = capsys.readouterr()
+    assert rc == 1 and "no autopilot heartbeat" in out  # it started, unsigned, and found nobody
+    assert "warning: MAVLink is unsigned (--allow-unsigned)" in caplog.text  # stderr in a process
+    assert "warning: MAVLink unsigned" in out
