@@ -32,7 +32,7 @@ from frames import enu_to_ned
 from sitl.mavlink_endpoint import mavutil_v2
 from sitl.px4_modes import MAIN_AUTO, SUB_AUTO_LAND, SUB_AUTO_LOITER, FlightMode
 from tests.gcs_observer import GcsObserver
-from tests.netutil import free_port
+from tests.netutil import free_port, wait_until
 from tools.demo import Rig
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
@@ -226,3 +226,46 @@ def test_a_spoofed_position_from_another_port_is_refused_and_the_flight_goes_on(
     tel = [np.asarray(r.data["p"]) for r in read_log(rig.log_path) if r.topic == "/telemetry"
            and seen["t0"] <= r.log_time_ns * 1e-9 <= seen["t1"]]  # fmt: skip
     assert len(tel) > 50 and min(abs(p[2] - SPOOF_ENU_M[2]) for p in tel) > 0.3
+
+
+def test_an_autopilot_failsafe_it_did_not_command_stops_the_mission(tmp_path):
+    """The companion frozen for 1.8 s (SIGSTOP; its heartbeat timeout is 3 s, so the link is not
+    lost) misses the autopilot's offboard-loss timeout (1 s): the SITL's failsafe holds, then
+    lands.  The companion, running again, finds the failsafe on the next heartbeat, stops its
+    mission and leaves the landing to the autopilot."""
+    rig = Rig(load_scenario(SCENARIO), tmp_path, config=str(_config(tmp_path)))
+    seen: dict[str, Any] = {}
+    observer = None
+    try:
+        port = _start(rig)
+        observer = GcsObserver(port, system_id=250)
+        assert rig.wait_phase("mission", 120.0), rig.companion.lines  # type: ignore[union-attr]
+        time.sleep(1.0)
+        rig.companion.proc.send_signal(signal.SIGSTOP)  # type: ignore[union-attr]
+        time.sleep(1.8)
+        rig.companion.proc.send_signal(signal.SIGCONT)  # type: ignore[union-attr]
+        seen["t_cont"] = time.time()
+        seen["line"] = rig.companion.wait_line(  # type: ignore[union-attr]
+            lambda s: "failsafe changed the mode" in s, 5.0
+        )
+        seen["t_said"] = time.time()
+        landed = wait_until(lambda: not observer.last().armed, 20.0)  # its own failsafe lands
+        seen["phase_lines"] = [s for s in rig.companion.lines if "phase" in s]  # type: ignore
+        rig.companion.signal(signal.SIGTERM)  # type: ignore[union-attr]
+        seen["exit"] = rig.companion.wait(30.0)  # type: ignore[union-attr]
+        rig.sitl.stop()  # type: ignore[union-attr]
+        counters = rig.sitl_counters()
+    finally:
+        if observer is not None:
+            observer.close()
+        rig.close()
+    summary = rig.companion_summary()
+    after = observer.heartbeats(seen["t_cont"])
+    print(f"\nfailsafe: said {seen['t_said'] - seen['t_cont']:.2f} s after SIGCONT: "
+          f"{seen['line']!r}; SITL offboard_loss {counters.get('offboard_loss')}")  # fmt: skip
+    assert counters.get("offboard_loss", 0) >= 1  # the SITL's failsafe acted
+    assert seen["line"] is not None and seen["t_said"] - seen["t_cont"] < 3.0
+    assert "phase overridden" in seen["phase_lines"][-1] and summary["phase"] == "overridden"
+    assert landed and seen["exit"] == 1 and not summary["reached_goal"]
+    assert not any(h.custom_mode == FlightMode.OFFBOARD.custom_mode for h in after)
+    assert summary["heartbeat_losses"] == 0
