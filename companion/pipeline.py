@@ -101,11 +101,14 @@ class PipelineSettings:
     reinit_ghost_s: float = 2.0  # after a track restart the old track stays a lost person this long
     # kinematic near-field (companion/nearfield.py): over the first nearfield_horizon_s she is
     # within a_max t^2/2 (+ n_sigma tracker std + a cell) of p + v t, mass 1; 0 disables it.
-    # Off in the defaults; on in the cautious preset (2 s, 0.3 m/s^2, 1 sigma), where a_max is a
-    # tuned margin, not her physical limit (people accelerate faster than that)
-    nearfield_horizon_s: float = 0.0
-    nearfield_accel_mps2: float = 1.0
-    nearfield_n_sigma: float = 3.0
+    # Defaults: 1 s, the time the drone needs to get out of her way (0.2 m sideways at 0.25 m/s
+    # plus a replan), and 0.5 m/s^2, the middle of the generated walkers' 0.4-0.6 m/s^2 set-off
+    # (tools/walkgen.py): without it the forecast of a person who sets off from a stand, or
+    # turns, is a second late, and the drone had waited at P_th beside her (docs/montecarlo.md,
+    # "The near-field by default").  The cautious preset: 2 s, 0.3 m/s^2
+    nearfield_horizon_s: float = 1.0
+    nearfield_accel_mps2: float = 0.5
+    nearfield_n_sigma: float = 1.0
     # a track whose position is this uncertain (largest std, m) is forecast by reach, not by the
     # model: a fresh track coasting on repeated mocap samples (its velocity std is 1 m/s), or a
     # dropout.  The model's forecast from so wide a start costs 40-80 ms (every cell of the room
@@ -134,7 +137,7 @@ class PipelineSettings:
 
     @staticmethod
     def paper() -> PipelineSettings:
-        """The defaults: the paper predictor preset, no near-field (``--preset paper``)."""
+        """The defaults: the paper predictor preset and the 1 s near-field (``--preset paper``)."""
         return PipelineSettings()
 
     @staticmethod

@@ -110,7 +110,8 @@ def test_config_pipeline_preset_reaches_the_daemons_pipeline_settings():
 
     data = _demo_data()
     default = _pipeline_settings(parse_config(data))
-    assert default.nearfield_horizon_s == 0.0 and default.predictor.forecast_speed_margin == 1.1
+    dnf = (default.nearfield_horizon_s, default.nearfield_accel_mps2, default.nearfield_n_sigma)
+    assert dnf == (1.0, 0.5, 1.0) and default.predictor.forecast_speed_margin == 1.1
     data["pipeline"] = {**data.get("pipeline", {}), "preset": "cautious"}
     cfg = parse_config(data)
     ps = _pipeline_settings(cfg)
