@@ -41,7 +41,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import DaemonConfig
-from companion.daemon_core import GRID_DT_S, CoreProcess, PoseItem, TickResult, TrackItem
+from companion.daemon_core import (
+    GRID_DT_S,
+    CoreLost,
+    CoreProcess,
+    PoseItem,
+    TickResult,
+    TrackItem,
+)
 from companion.flightlog import FlightLog
 from companion.intake import GoalIntake, PoseIntake
 from companion.mavlink.action import Action, CommandError, FlightMode
@@ -51,6 +58,14 @@ from companion.mavlink.offboard import SetpointStreamer
 from companion.mavlink.telemetry import LandedState, Telemetry, local_position_enu
 from companion.pipeline import PipelineSettings, hold_plan
 from companion.planner import Plan
+from companion.supervision import (
+    DEADLINES_S,
+    Beat,
+    Fault,
+    ReferenceGate,
+    Supervisor,
+    stall_fault,
+)
 from companion.tracker import TrackerSettings
 from companion.tracking import TRACKING_TOL_M, TrackingMatcher
 from companion.zenoh_io import Publisher, open_session
@@ -62,6 +77,9 @@ CORE_PERIOD_S = 0.01
 SETTLE_S = 0.05  # the core runs this far behind now, so that late poses are not reordered
 STATE_PERIOD_S = 0.2
 TRACKING_COUNTS = ("tracking_escapes", "widenings", "landings")
+PLAN_AHEAD_S = 0.15  # plans reach the streamer 56-91 ms after their grid time (measured)
+CORE_PARTS = ("core_process", "core_pipe", "core_loop")  # restarted: a fresh core process
+RESTARTABLE = (*CORE_PARTS, "streamer")  # the others (zenoh, log_writer): hold, then land
 
 
 class Stop(Exception):
@@ -70,6 +88,14 @@ class Stop(Exception):
 
 class LinkLost(Exception):
     """The autopilot's heartbeat was lost during a wait."""
+
+
+class PartFailed(Exception):
+    """A part of the daemon died or stalled (the supervisor holds; the main thread recovers)."""
+
+    def __init__(self, fault: Fault) -> None:
+        super().__init__(f"{fault.part}: {fault.cause}")
+        self.fault = fault
 
 
 def state_key(drone_id: str, what: str) -> str:
@@ -115,6 +141,7 @@ class _PlanMeta:
     pose_t_wall_s: float | None  # stamp of the newest pose the plan was made with
     pose_rx_wall_s: float | None
     made_wall_s: float
+    from_core: bool = False  # a core plan (checked by the gate); else a hold, ramp or landing
 
 
 class PlanCell:
@@ -195,7 +222,6 @@ class Daemon:
         self.publisher = Publisher(self.session)
         self._pose_lock = threading.Lock()
         self.core: CoreProcess | None = None
-        self._core_dead = False
         self._pending: list[PoseItem] = []
         self._goal_sent = False
         self.last_status: dict[str, Any] = {}
@@ -257,6 +283,25 @@ class Daemon:
         self._core_thread: threading.Thread | None = None
         self.core_errors = 0
         self.core_last_error: str | None = None
+        self._init_supervision()
+
+    def _init_supervision(self) -> None:
+        """The supervisor and its checks, the reference gate (companion/supervision.py)."""
+        self.gate = ReferenceGate(self.cfg.scenario.robot_speed_mps)
+        self._flown: tuple[Plan, _PlanMeta] = self.cell.get()  # what the streamer samples
+        self._rejected_id = -1
+        self._late: deque[tuple[float, float, float, int]] = deque(maxlen=100)
+        self.late_plans_discarded = 0
+        self._loop_beat = Beat()
+        self._sp_beat = Beat()
+        self._fault: Fault | None = None
+        self.part_restarts: dict[str, int] = {}
+        self.supervisor = Supervisor(
+            [("core_process", self._check_core), ("core_loop", self._check_core_loop),
+             ("streamer", self._check_streamer), ("zenoh", self._check_zenoh),
+             ("log_writer", self._check_log)],
+            self._on_fault,
+        )  # fmt: skip
 
     # ---------------------------------------------------------------- helpers
     def mono(self) -> float:
@@ -267,8 +312,18 @@ class Daemon:
         line = f"wary companion: {text}"
         print(line, file=self.out, flush=True)
         self.events.append(text)
-        if self.log is not None:
-            self.log.log("/events", {"text": text, "phase": self.phase}, time.time_ns())
+        self._log("/events", {"text": text, "phase": self.phase})
+
+    def _log(self, topic: str, obj: dict[str, Any]) -> None:
+        """One log record; a failing log writer is its fault (reported once), never a crash."""
+        log = self.log
+        if log is None:
+            return
+        try:
+            log.log(topic, obj, time.time_ns())
+        except (OSError, ValueError) as exc:
+            self.supervisor.report(Fault("log_writer", f"the flight log writer failed: "
+                                         f"{type(exc).__name__}: {exc}", self.mono()))  # fmt: skip
 
     def _set_phase(self, phase: str) -> None:
         self.phase = phase
@@ -309,11 +364,13 @@ class Daemon:
     def _setpoint_source(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """Streamer thread: the latest plan's setpoint at now (its position then, its mean
         velocity over the next setpoint period: ``Plan.setpoint``).  Only reads."""
+        self._sp_beat.beat()
         if not self._streaming_enabled:
             return None
-        plan, meta = self.cell.get()
         now_s = time.monotonic()
+        plan, meta = self._take_over(now_s)
         pos, vel = plan.setpoint(max(now_s, float(plan.times_s[0])), self._setpoint_period_s)
+        self.gate.sent(now_s, pos)
         self._ref_q.append((now_s, pos, self.mission_active))
         if meta.plan_id != self._last_used_plan:
             self._last_used_plan = meta.plan_id
@@ -324,6 +381,106 @@ class Daemon:
                     self.latency.transit_s.append(meta.pose_rx_wall_s - meta.pose_t_wall_s)
         self._sp_log.append((time.time_ns(), pos.tolist(), vel.tolist(), meta.plan_id))
         return pos, vel
+
+    def _take_over(self, now_s: float) -> tuple[Plan, _PlanMeta]:
+        """Streamer thread: the plan to sample now.  A new core plan takes over only where the
+        reference could be by now (:class:`ReferenceGate`); a late one (the vehicle has passed
+        its start) is discarded, kept for the core loop to report, and the flown plan goes on.
+        A hold, ramp or landing from the main thread starts where the vehicle is: taken."""
+        plan, meta = self.cell.get()
+        flown = self._flown
+        if meta.plan_id == flown[1].plan_id or meta.plan_id == self._rejected_id:
+            return flown
+        if meta.from_core:
+            t_s = max(now_s, float(plan.times_s[0]))
+            pos, _ = plan.setpoint(t_s, self._setpoint_period_s)
+            excess_m = self.gate.step_excess_m(now_s, pos)
+            if excess_m > 0.0:
+                self._rejected_id = meta.plan_id
+                self._late.append((now_s, now_s - float(plan.times_s[0]), excess_m, meta.plan_id))
+                return flown
+        else:
+            self.gate.forget()
+        self._flown = (plan, meta)
+        return self._flown
+
+    def reference_now(self) -> NDArray[np.float64]:
+        """Where the streamed reference is now (the flown plan at now)."""
+        plan = self._flown[0]
+        return plan.sample(max(self.mono(), float(plan.times_s[0])))[0]
+
+    # ---------------------------------------------------------------- supervision
+    def _check_core(self, now_s: float) -> Fault | None:
+        core = self.core
+        if core is None:
+            return None
+        if not core.alive:
+            return Fault("core_process", core.death_cause(), now_s)
+        since = core.in_flight_since_s
+        if since is not None and now_s - since > DEADLINES_S["core_process"]:
+            return Fault("core_process", f"the core process (pid {core.proc.pid}) has not "
+                         f"answered a tick for {now_s - since:.2f} s (deadline "
+                         f"{DEADLINES_S['core_process']:g} s)", now_s)  # fmt: skip
+        return None
+
+    def _check_core_loop(self, now_s: float) -> Fault | None:
+        th = self._core_thread
+        if th is None:
+            return None
+        if not th.is_alive() and not self._core_stop.is_set():
+            return Fault("core_loop", f"the core loop thread died (last error: "
+                         f"{self.core_last_error})", now_s)  # fmt: skip
+        return stall_fault("core_loop", self._loop_beat, now_s, "the core loop thread")
+
+    def _check_streamer(self, now_s: float) -> Fault | None:
+        sp = self.streamer
+        if not sp.alive and not self._core_stop.is_set():
+            return Fault("streamer", f"the setpoint streamer thread died (last error: "
+                         f"{sp.last_error!r})", now_s)  # fmt: skip
+        if sp.paused:  # (link lost, landed): nothing is due
+            self._sp_beat.beat()
+        return stall_fault("streamer", self._sp_beat, now_s, "the setpoint streamer")
+
+    def _check_zenoh(self, now_s: float) -> Fault | None:
+        if self.session.is_closed() and not self._core_stop.is_set():
+            return Fault("zenoh", "the Zenoh session is closed: no poses, no goals", now_s)
+        return None
+
+    def _check_log(self, now_s: float) -> Fault | None:
+        log = self.log
+        flusher = None if log is None else getattr(log, "_flusher", None)
+        if flusher is not None and not flusher.is_alive() and not self._core_stop.is_set():
+            return Fault("log_writer", "the flight log's writer thread died (the file failed)",
+                         now_s)  # fmt: skip
+        return None
+
+    def _on_fault(self, fault: Fault) -> None:
+        """Supervisor thread, the first fault of an episode: hold at the streamed reference at
+        once (a fresh streamer if it was the streamer), then tell the main thread."""
+        if fault.part == "log_writer":
+            self.log = None  # no more writes to a failed file (the events still go to stdout)
+            self.intake._log = None  # (PoseIntake logs every pose it takes)
+        held = None
+        if self._streaming_enabled and self.phase not in ("landing", "landed", "link_lost"):
+            held = self.reference_now()
+            with self._mission_lock:
+                self._start_on_pose = self._start_request = False
+                self.mission_active = False
+                self.cell.put(static_plan(held, self.mono()),
+                              _PlanMeta(next(self._plan_ids), None, None, time.time()))  # fmt: skip
+        if fault.part == "streamer":
+            self._replace_streamer()
+        self._fault = fault
+        where = "" if held is None else f"; holding at {np.round(held, 3).tolist()} m"
+        self.say(f"fault: {fault.part}: {fault.cause}{where}")
+
+    def _replace_streamer(self) -> None:
+        old = self.streamer
+        old.retire()
+        self._sp_beat.beat()
+        self.streamer = SetpointStreamer(self.link, self._setpoint_source,
+                                         rate_hz=self.cfg.mavlink.setpoint_rate_hz)  # fmt: skip
+        self.part_restarts["streamer"] = self.part_restarts.get("streamer", 0) + 1
 
     # ---------------------------------------------------------------- the core loop
     def _start_core(self, start_enu_m: NDArray[np.float64]) -> None:
@@ -340,33 +497,55 @@ class Daemon:
             start_enu_m,
             warm_goal_enu_m=self.goal_enu_m,
         )
-        self._core_thread = threading.Thread(target=self._core_loop, name="core", daemon=True)
-        self._core_thread.start()
+        self._start_core_loop()
 
-    def _core_loop(self) -> None:
+    def _start_core_loop(self) -> None:
+        self._loop_beat.beat()
+        th = threading.Thread(target=self._core_loop, args=(self._core_stop,), name="core",
+                              daemon=True)  # fmt: skip
+        th.start()  # (then published: the supervisor takes a thread not yet started as dead)
+        self._core_thread = th
+
+    def _core_loop(self, stop: threading.Event) -> None:
+        """The core loop thread (module docstring); ``stop`` is its own (a replaced loop that
+        wakes from a stall must not run beside its successor)."""
         next_state_s = 0.0
-        while not self._core_stop.is_set():
+        while not stop.is_set():
             t_loop = self.mono()
+            self._loop_beat.beat()
             try:
                 self._core_once()
                 if t_loop >= next_state_s:
                     next_state_s = t_loop + STATE_PERIOD_S
                     self._publish_state()
+                self._poll_core(t_loop)
+            except CoreLost as exc:  # the pipe broke: the core is gone (supervised)
+                self.supervisor.report(self._pipe_fault(exc))
             except Exception as exc:  # noqa: BLE001 - the loop must survive; counted and logged
                 self.core_errors += 1
                 self.core_last_error = f"{type(exc).__name__}: {exc}"
-                if self.log is not None:
-                    self.log.log("/events", {"text": f"core error {self.core_last_error}"},
-                                 time.time_ns())  # fmt: skip
-            core = self.core
+                self._log("/events", {"text": f"core error {self.core_last_error}"})
             left = CORE_PERIOD_S - (self.mono() - t_loop)
-            if core is not None and core.in_flight:
-                res = core.poll(max(0.0, left))
-                if res is not None:
-                    self._on_result(res)
-                left = CORE_PERIOD_S - (self.mono() - t_loop)
             if left > 0:
-                self._core_stop.wait(left)
+                stop.wait(left)
+
+    def _pipe_fault(self, exc: CoreLost) -> Fault:
+        """The pipe broke: a killed process (its end closed first: reaped within ~0.1 s) is
+        a core_process fault with its signal, else the pipe's own."""
+        core = self.core
+        if core is not None:
+            core.proc.join(timeout=0.2)
+            if not core.alive:
+                return Fault("core_process", f"{core.death_cause()} ({exc})", self.mono())
+        return Fault("core_pipe", str(exc), self.mono())
+
+    def _poll_core(self, t_loop: float) -> None:
+        core = self.core
+        left = CORE_PERIOD_S - (self.mono() - t_loop)
+        if core is not None and core.in_flight:
+            res = core.poll(max(0.0, left))
+            if res is not None:
+                self._on_result(res)
 
     def _core_once(self) -> None:
         core = self.core
@@ -380,16 +559,11 @@ class Daemon:
             self.say(f"goal from zenoh {list(goal.p_room_m)}")
         self._drain_logs()
         self._match_tracking()
-        if not core.alive:
-            if not self._core_dead:
-                self._core_dead = True
-                self.core_errors += 1
-                self.core_last_error = "core process died"
-                self.say("error: the pipeline core process died; holding")
-                self._put_plan(static_plan(self.cell.get()[0].sample(self.mono())[0], self.mono()))
-            return
+        if self._fault is not None and self._fault.part in CORE_PARTS:
+            return  # (the main thread replaces the core)
         if core.in_flight:
             return
+        self._report_late_plans(core)
         now = self.mono()
         if self.anchor_mono_s is None:
             if self._pending:
@@ -436,6 +610,21 @@ class Daemon:
         ]
         self._track_pending = []
         core.tick(k_to, poses, send_goal, goal_at - anchor, track)
+
+    def _report_late_plans(self, core: CoreProcess) -> None:
+        """Core loop: late plans the streamer discarded are said, and the core carries on from
+        the plan actually flown (it replans at its next grid point)."""
+        if not self._late or self.anchor_mono_s is None:
+            return
+        while self._late:
+            now_s, late_s, excess_m, plan_id = self._late.popleft()
+            self.late_plans_discarded += 1
+            self.say(f"discarded late plan {plan_id}: it came in {late_s:.2f} s after its start, "
+                     f"{excess_m:.3f} m beyond where the reference could be by now "
+                     f"({self.cfg.scenario.robot_speed_mps:g} m/s per axis); flying on the "
+                     "current plan, replanning from it")  # fmt: skip
+        flown = self._flown[0]
+        core.adopt(replace(flown, times_s=flown.times_s - self.anchor_mono_s))
 
     def _match_tracking(self) -> None:
         """Core loop, every pass: the telemetry samples since the last pass paired with the
@@ -498,7 +687,8 @@ class Daemon:
             with self._mission_lock:
                 if self.mission_active:
                     meta = _PlanMeta(next(self._plan_ids), res.newest_pose_t_wall_s,
-                                     res.newest_pose_rx_wall_s, time.time())  # fmt: skip
+                                     res.newest_pose_rx_wall_s, time.time(),
+                                     from_core=True)  # fmt: skip
                     self.cell.put(res.plan, meta)
             self.last_status = res.status
             self._publish_plan(res)
@@ -658,6 +848,8 @@ class Daemon:
             raise Stop()
         if self._link_lost.is_set():
             raise LinkLost()
+        if self._fault is not None:
+            raise PartFailed(self._fault)
 
     def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
         deadline = self.mono() + timeout_s
@@ -685,6 +877,7 @@ class Daemon:
     def run(self) -> int:
         """The whole flight; returns the exit status (0 clean, 1 on a failure to start)."""
         code = 0
+        self.supervisor.start()
         try:
             self._connect()
             self._fly()
@@ -695,6 +888,9 @@ class Daemon:
             code = 1
         except LinkLost:  # only while starting: _fly recovers from it later
             self.say("error: autopilot heartbeat lost while starting")
+            code = 1
+        except PartFailed as exc:  # (one the main thread could not recover from)
+            self.say(f"error: {exc}")
             code = 1
         finally:
             self._shutdown()
@@ -795,6 +991,9 @@ class Daemon:
                 return
             except LinkLost:
                 pass
+            except PartFailed as exc:
+                self._recover_part(exc.fault)  # a restart (the mission again), else it lands
+                continue
             while True:  # until the mission can go on (or a stop); every loss is recovered
                 self._recover()
                 if self.cfg.failsafe.resume_offboard_after_regain and self._airborne():
@@ -818,13 +1017,47 @@ class Daemon:
         while not self.stop_event.wait(0.1):
             if self._link_lost.is_set():
                 raise LinkLost()
+            if self._fault is not None:
+                raise PartFailed(self._fault)
         raise Stop()
 
-    def _restart_core_here(self) -> None:
+    def _recover_part(self, fault: Fault) -> None:
+        """Main thread, holding (the supervisor put the hold): restart the failed part where
+        that is safe - a fresh core process from the held reference, or the streamer (already
+        replaced) - and go on with the mission from there; otherwise land (docs/daemon.md)."""
+        self._set_phase("fault_hold")
+        if fault.part not in RESTARTABLE or not self.cfg.failsafe.resume_offboard_after_regain:
+            self._land()
+            raise RuntimeError(f"{fault.part} failed ({fault.cause}): landed") from None
+        held = self.reference_now()
+        if fault.part in CORE_PARTS:
+            self._replace_core(held)
+        self.part_restarts[fault.part] = self.part_restarts.get(fault.part, 0) + 1
+        self._restart_core_here(held)
+        self._fault = None
+        self.supervisor.clear()
+        self.say(f"{fault.part} restarted; the mission goes on from {np.round(held, 3).tolist()} m")
+
+    def _replace_core(self, start_enu_m: NDArray[np.float64]) -> None:
+        """A fresh core process (its warm-up: seconds, the streamer holds meanwhile) and core loop
+        thread; the old ones are stopped (killed if they do not answer)."""
+        self._core_stop.set()
+        if self._core_thread is not None:
+            self._core_thread.join(timeout=2.0)
+        old = self.core
+        self.core = None
+        if old is not None:
+            old.kill()
+        self._core_stop = threading.Event()
+        self._start_core(start_enu_m)
+
+    def _restart_core_here(self, here: NDArray[np.float64] | None = None) -> None:
         """Main thread, in hold: the core loop makes a fresh pipeline at the held position when
         the mission starts again (its old one followed its own plans while the vehicle held)."""
-        here = self.telemetry.state().pos_enu_m
-        assert here is not None
+        if here is None:
+            here = self.telemetry.state().pos_enu_m
+        if here is None:
+            raise RuntimeError("no vehicle position to restart the core from")
         with self._mission_lock:
             self.start_enu_m = here.copy()
             self._goal_sent = False
@@ -1013,6 +1246,7 @@ class Daemon:
         except Exception as exc:  # noqa: BLE001 - shutting down regardless
             self.say(f"landing on shutdown failed: {exc}")
         self._core_stop.set()
+        self.supervisor.close()
         if self._core_thread is not None:
             self._core_thread.join(timeout=5.0)
         self.streamer.close()
@@ -1051,6 +1285,9 @@ class Daemon:
             "latency": self.latency.summary(),
             "heartbeat_losses": self.heartbeat.watch.losses,
             "core_errors": self.core_errors,
+            "faults": [f"{f.part}: {f.cause}" for f in self.supervisor.faults[-10:]],
+            "part_restarts": dict(self.part_restarts),
+            "late_plans_discarded": self.late_plans_discarded,
             "core_last_error": self.core_last_error,
             "wall_minus_mono_s": self.wall_minus_mono_s,
             "core_process_errors": [] if self.core is None else self.core.errors[-3:],
@@ -1079,6 +1316,7 @@ def _pipeline_settings(cfg: DaemonConfig) -> PipelineSettings:
         replan_period_s=cfg.replan_period_s,
         lost_speed_mps=cfg.failsafe.lost_speed_mps,
         escape_tol_m=TRACKING_TOL_M,  # measured, not simulated: docs/daemon.md "Tracking"
+        plan_ahead_s=PLAN_AHEAD_S,  # a plan in by then takes over where the reference is
         tracker=replace(TrackerSettings(), lost_after_s=cfg.failsafe.person_lost_after_s),
         planner=replace(
             base.planner,

@@ -20,6 +20,9 @@ child process (``spawn``) and talks to it over a pipe:
   replanned, and every tick the tracking state (``tracking``: ``guarantee_holds``,
   ``effective_bound_m``, ``max_observed_error_m``, the escape counters, ``landing``) and the
   pipeline's new notes (``notes``: a person lost, outside the room, faster than the model);
+- ``("adopt", plan)`` (core time; no answer): the daemon discarded a late plan (the vehicle had
+  passed its start, ``companion.supervision.ReferenceGate``) and flies ``plan``; the pipeline
+  carries on from it and replans at its next grid point (``Pipeline.adopt_flown``);
 - tracking samples ``(tau_s, pos_enu_m, ref_enu_m)`` (telemetry matched to the streamed
   reference by :mod:`companion.tracking`) come with the tick too and are fed to
   ``observe_tracking`` at the first grid point at or after their time, before its ``step``.
@@ -32,6 +35,8 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import signal
+import time
 import traceback
 from dataclasses import dataclass, field, replace
 from multiprocessing.connection import Connection
@@ -51,6 +56,10 @@ GRID_DT_S = 0.02  # tools.evaluate.EvalSettings.control_dt_s
 MAX_CATCH_UP = 25  # grid points (0.5 s)
 STAMP_TOL_S = 1e-6  # wall-clock stamps carry ~2e-7 s of rounding
 ERRORS_KEPT = 20  # the latest core error reports (tracebacks) kept by CoreProcess
+
+
+class CoreLost(RuntimeError):
+    """The pipe to the core process broke (the process died, or its end was closed)."""
 
 
 @dataclass
@@ -161,6 +170,10 @@ def _worker(conn: Connection, init: dict[str, Any]) -> None:
                 k_next, queue, goal, goal_at_s, newest = 0, [], None, math.inf, None
                 tq, observed, actions, notes_seen = [], 0, {}, 0
                 continue
+            if kind == "adopt":
+                if p is not None:
+                    p.adopt_flown(msg[1])
+                continue
             assert p is not None, "tick before reset"
             _, k_to, poses, new_goal, new_goal_at_s, track = msg
             queue.extend(poses)
@@ -255,6 +268,7 @@ class CoreProcess:
         self.proc.start()
         child.close()
         self.in_flight = False
+        self.in_flight_since_s: float | None = None  # monotonic: when the tick in flight was sent
         self.errors: list[str] = []  # the latest ERRORS_KEPT reports (one can come every tick)
         self.error_count = 0
         if not self._conn.poll(ready_timeout_s):
@@ -269,11 +283,37 @@ class CoreProcess:
     def alive(self) -> bool:
         return self.proc.is_alive()
 
+    def death_cause(self) -> str:
+        """Why the process is gone, in words (its exit code; a signal by name)."""
+        code = self.proc.exitcode
+        if code is None:
+            return "the core process is running"
+        if code < 0:
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            return f"the core process (pid {self.proc.pid}) was killed by {name}"
+        return f"the core process (pid {self.proc.pid}) exited with code {code}"
+
+    def _send(self, msg: tuple[Any, ...]) -> None:
+        try:
+            self._conn.send(msg)
+        except (OSError, EOFError, ValueError) as exc:  # ValueError: the connection is closed
+            raise CoreLost(f"pipe to the core process: {type(exc).__name__}: {exc}") from None
+
     def reset(self, start_enu_m: Any, anchor_mono_s: float) -> None:
         """A fresh pipeline at ``start_enu_m``; core time 0 is ``anchor_mono_s``."""
-        assert not self.in_flight
+        if self.in_flight:
+            raise RuntimeError("reset while a tick is in flight")
         start = np.asarray(start_enu_m, dtype=np.float64).reshape(3)
-        self._conn.send(("reset", start, float(anchor_mono_s)))
+        self._send(("reset", start, float(anchor_mono_s)))
+
+    def adopt(self, plan_core_time: Plan) -> None:
+        """The daemon flies ``plan_core_time`` (core time) instead of the core's late plan."""
+        if self.in_flight:
+            raise RuntimeError("adopt while a tick is in flight")
+        self._send(("adopt", plan_core_time))
 
     def tick(
         self,
@@ -285,23 +325,31 @@ class CoreProcess:
     ) -> None:
         """Run the grid up to ``k_to`` (call only when not :attr:`in_flight`); ``tracking``:
         matched telemetry samples in core time, oldest first."""
-        assert not self.in_flight
+        if self.in_flight:
+            raise RuntimeError("tick while a tick is in flight")
         g = None if goal_enu_m is None else np.asarray(goal_enu_m, dtype=np.float64)
-        self._conn.send(("tick", int(k_to), poses, g, float(goal_at_s), list(tracking or [])))
+        self._send(("tick", int(k_to), poses, g, float(goal_at_s), list(tracking or [])))
         self.in_flight = True
+        self.in_flight_since_s = time.monotonic()
 
     def poll(self, timeout_s: float) -> TickResult | None:
-        """The answer to the tick in flight, waiting up to ``timeout_s``; None if not yet."""
-        if not self.in_flight or not self._conn.poll(timeout_s):
-            return None
-        kind, obj = self._conn.recv()
+        """The answer to the tick in flight, waiting up to ``timeout_s``; None if not yet.
+        A broken pipe (the process killed) raises :class:`CoreLost`."""
+        try:
+            if not self.in_flight or not self._conn.poll(timeout_s):
+                return None
+            kind, obj = self._conn.recv()
+        except (OSError, EOFError, ValueError) as exc:
+            raise CoreLost(f"pipe from the core process: {type(exc).__name__}: {exc}") from None
         self.in_flight = False
+        self.in_flight_since_s = None
         if kind == "error":
             self.error_count += 1
             self.errors.append(str(obj))
             del self.errors[:-ERRORS_KEPT]
             return None
-        assert kind == "tick"
+        if kind != "tick":
+            raise CoreLost(f"the core process answered {kind!r} to a tick")
         res: TickResult = obj
         return res
 
@@ -316,14 +364,21 @@ class CoreProcess:
                 kind, obj = self._conn.recv()
                 if kind == "summary":
                     return dict(obj)
-        except (EOFError, OSError, BrokenPipeError):
+        except (EOFError, OSError, ValueError):
             pass
         return {}
+
+    def kill(self) -> None:
+        """Stop at once (SIGKILL: a stopped or stalled process ignores anything gentler)."""
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(timeout=2.0)
+        self._conn.close()
 
     def close(self) -> None:
         try:
             self._conn.send(("exit",))
-        except (OSError, BrokenPipeError):
+        except (OSError, ValueError):
             pass
         self.proc.join(timeout=3.0)
         if self.proc.is_alive():

@@ -98,6 +98,10 @@ class PipelineSettings:
     escape_widen_factor: float = 1.25  # widen the box to this times the largest observed error
     escape_land_factor: float = 3.0  # land once the observed error exceeds this times bound_m
     splice_tol_m: float = 1e-3  # a late plan is adopted only this close to the reference
+    # plan from where the reference will be this much later (0 in the lockstep evaluation): the
+    # daemon's plans reach the streamer 56-91 ms after their grid time (measured), so it plans
+    # 0.15 s ahead and a plan that comes in by then takes over exactly where the reference is
+    plan_ahead_s: float = 0.0
     reinit_ghost_s: float = 2.0  # after a track restart the old track stays a lost person this long
     # kinematic near-field (companion/nearfield.py): over the first nearfield_horizon_s she is
     # within a_max t^2/2 (+ n_sigma tracker std + a cell) of p + v t, mass 1; 0 disables it.
@@ -123,7 +127,8 @@ class PipelineSettings:
                 f"got {self.escape_reaction!r}"
             )
         for name in ("escape_tol_m", "splice_tol_m", "reinit_ghost_s", "nearfield_horizon_s",
-                     "nearfield_accel_mps2", "nearfield_n_sigma", "wide_start_m"):  # fmt: skip
+                     "nearfield_accel_mps2", "nearfield_n_sigma", "wide_start_m",
+                     "plan_ahead_s"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -413,7 +418,7 @@ class Pipeline:
         t1, c1 = time.perf_counter(), time.thread_time()
         # plan from where the reference will be when the plan is expected in: the largest latency
         # of the latest plans (0 while the planner is on time: the lockstep's instant plan)
-        ahead_s = max(self._latencies_s, default=0.0)
+        ahead_s = max(self.settings.plan_ahead_s, max(self._latencies_s, default=0.0))
         t_start = max(now_s + ahead_s, float(self.plan.times_s[0]))
         start, _ = self.plan.sample(t_start)
         if not self._box_fits(start, self.effective_bound_m):  # only after a widening
@@ -433,6 +438,15 @@ class Pipeline:
         self._latencies_s.append(0.0)
         self._adopt(splice_plans(self.plan, plan, now_s), occ)
         return True
+
+    def adopt_flown(self, plan: Plan) -> None:
+        """The reference actually flown is ``plan`` (the daemon discarded a late plan of ours,
+        whose start the vehicle had passed): carry on from it, and replan at the next step."""
+        if plan.times_s.size == 0 or not np.all(np.isfinite(plan.positions_enu_m)):
+            raise ValueError("adopt_flown needs a plan with finite knots")
+        self.plan = plan
+        self.pending = None
+        self.next_replan_s = -math.inf
 
     def _adopt(self, plan: Plan, occ: Occupancy) -> None:
         self.plan = plan

@@ -153,6 +153,21 @@ class SetpointStreamer:
     def last_setpoint(self) -> SetpointFields | None:
         return self._last
 
+    @property
+    def alive(self) -> bool:
+        """The streaming thread is running (the daemon's supervisor watches it)."""
+        return self._thread.is_alive()
+
+    @property
+    def paused(self) -> bool:
+        return self._paused.is_set()
+
+    def retire(self) -> None:
+        """Stop for good without waiting (a stalled thread may never return): a replacement
+        streamer takes over; this one sends nothing after the tick it may be stuck in."""
+        self._paused.set()
+        self._stop.set()
+
     def streaming_for_s(self) -> float:
         """How long setpoints have been flowing without a pause (0 if not)."""
         if self.first_sent_s is None or self._paused.is_set():
