@@ -77,6 +77,7 @@ CORE_PERIOD_S = 0.01
 SETTLE_S = 0.05  # the core runs this far behind now, so that late poses are not reordered
 STATE_PERIOD_S = 0.2
 TRACKING_COUNTS = ("tracking_escapes", "widenings", "landings")
+LOG_FLUSH_S = 0.5
 PLAN_AHEAD_S = 0.15  # plans reach the streamer 56-91 ms after their grid time (measured)
 CORE_PARTS = ("core_process", "core_pipe", "core_loop")  # restarted: a fresh core process
 RESTARTABLE = (*CORE_PARTS, "streamer")  # the others (zenoh, log_writer): hold, then land
@@ -208,7 +209,10 @@ class Daemon:
         self.pipeline_settings = _pipeline_settings(cfg)
         self.phase = "starting"
         self.events: list[str] = []
-        self.log: FlightLog | None = FlightLog(cfg.log_path) if cfg.log_path else None
+        # flushed every 0.5 s: a failing file (disk full) is seen, and the flight held, within it
+        self.log: FlightLog | None = (
+            FlightLog(cfg.log_path, flush_interval_s=LOG_FLUSH_S) if cfg.log_path else None
+        )
         if self.log is not None and self.log.preserved is not None:
             self.say(f"the previous flight log {cfg.log_path} was unfinished (its daemon was "
                      f"killed?): kept as {self.log.preserved}")  # fmt: skip
@@ -314,13 +318,13 @@ class Daemon:
         self.events.append(text)
         self._log("/events", {"text": text, "phase": self.phase})
 
-    def _log(self, topic: str, obj: dict[str, Any]) -> None:
+    def _log(self, topic: str, obj: dict[str, Any], t_ns: int | None = None) -> None:
         """One log record; a failing log writer is its fault (reported once), never a crash."""
         log = self.log
         if log is None:
             return
         try:
-            log.log(topic, obj, time.time_ns())
+            log.log(topic, obj, time.time_ns() if t_ns is None else t_ns)
         except (OSError, ValueError) as exc:
             self.supervisor.report(Fault("log_writer", f"the flight log writer failed: "
                                          f"{type(exc).__name__}: {exc}", self.mono()))  # fmt: skip
@@ -346,9 +350,7 @@ class Daemon:
 
     def _on_statustext(self, msg: Message) -> None:
         text = str(getattr(msg, "text", ""))
-        if self.log is not None:
-            self.log.log("/autopilot_text", {"severity": int(msg.severity), "text": text},
-                         time.time_ns())  # fmt: skip
+        self._log("/autopilot_text", {"severity": int(msg.severity), "text": text})
 
     def _on_link_event(self, event: LinkEvent, info: AutopilotInfo | None) -> None:
         # heartbeat thread (LOST) or receive thread (FIRST/REGAINED): flags only, never commands
@@ -358,8 +360,7 @@ class Daemon:
             self._link_lost.set()
         elif event is LinkEvent.REGAINED:
             self._link_regained.set()
-        if self.log is not None:
-            self.log.log("/events", {"text": f"autopilot heartbeat {event.value}"}, time.time_ns())
+        self._log("/events", {"text": f"autopilot heartbeat {event.value}"})
 
     def _setpoint_source(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """Streamer thread: the latest plan's setpoint at now (its position then, its mean
@@ -758,10 +759,9 @@ class Daemon:
         self._publish("belief", belief)
         self._publish("forecast", forecast)
         t_ns = time.time_ns()
-        if self.log is not None:
-            self.log.log("/plan", plan_obj, t_ns)
-            self.log.log("/belief", belief, t_ns)
-            self.log.log("/forecast", forecast, t_ns)
+        self._log("/plan", plan_obj, t_ns)
+        self._log("/belief", belief, t_ns)
+        self._log("/forecast", forecast, t_ns)
         if self.fox is not None:
             self._fox_publish(res, plan_obj, belief, t_ns)
 
@@ -817,8 +817,7 @@ class Daemon:
     def _publish_state(self) -> None:
         obj = self._state_obj()
         self._publish("state", obj)
-        if self.log is not None:
-            self.log.log("/state", _plain(obj), time.time_ns())
+        self._log("/state", _plain(obj))
         if self.fox is not None:
             try:
                 self.fox.log("/telemetry", obj, time.time_ns())
@@ -833,14 +832,11 @@ class Daemon:
         if self.log is None:
             return
         for t_ns, pos, vel, pid in sps:
-            self.log.log("/setpoint", {"p": pos, "v": vel, "plan": pid}, t_ns)
+            self._log("/setpoint", {"p": pos, "v": vel, "plan": pid}, t_ns)
         for t_ns, msg in tels:
             p_enu, v_enu = local_position_enu(msg)
-            self.log.log(
-                "/telemetry",
-                {"p": p_enu.tolist(), "v": v_enu.tolist(), "time_boot_ms": int(msg.time_boot_ms)},
-                t_ns,
-            )
+            obj = {"p": p_enu.tolist(), "v": v_enu.tolist(), "time_boot_ms": int(msg.time_boot_ms)}
+            self._log("/telemetry", obj, t_ns)
 
     # ---------------------------------------------------------------- waits (main thread)
     def _check(self) -> None:
@@ -1029,14 +1025,15 @@ class Daemon:
         if fault.part not in RESTARTABLE or not self.cfg.failsafe.resume_offboard_after_regain:
             self._land()
             raise RuntimeError(f"{fault.part} failed ({fault.cause}): landed") from None
-        held = self.reference_now()
+        # from the held reference in the air; on the ground from the takeoff's end, as at start
+        here = self.reference_now() if self._airborne() else self.start_enu_m.copy()
         if fault.part in CORE_PARTS:
-            self._replace_core(held)
+            self._replace_core(here)
         self.part_restarts[fault.part] = self.part_restarts.get(fault.part, 0) + 1
-        self._restart_core_here(held)
+        self._restart_core_here(here)
         self._fault = None
         self.supervisor.clear()
-        self.say(f"{fault.part} restarted; the mission goes on from {np.round(held, 3).tolist()} m")
+        self.say(f"{fault.part} restarted; the mission goes on from {np.round(here, 3).tolist()} m")
 
     def _replace_core(self, start_enu_m: NDArray[np.float64]) -> None:
         """A fresh core process (its warm-up: seconds, the streamer holds meanwhile) and core loop
@@ -1256,8 +1253,7 @@ class Daemon:
         summary = self.summary()
         summary.update(core_summary)
         self.say("summary " + json.dumps(_plain(summary), sort_keys=True))
-        if self.log is not None:
-            self.log.log("/summary", summary, time.time_ns())
+        self._log("/summary", summary)
         for close in (self.streamer.close, self.heartbeat.close, self.telemetry.close,
                       self.link.close, self.intake.close, self.goal_intake.close,
                       self.publisher.close, self.session.close):  # fmt: skip
@@ -1271,7 +1267,10 @@ class Daemon:
             except Exception:  # noqa: BLE001,S110
                 pass
         if self.log is not None:
-            self.log.close()
+            try:
+                self.log.close()
+            except OSError as exc:
+                self.say(f"the flight log could not be finished: {exc}")
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {

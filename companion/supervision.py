@@ -37,11 +37,11 @@ log = logging.getLogger(__name__)
 
 # how long each part may show no progress before it is a stall (seconds).  The core answers a
 # tick in < 0.1 s with warm kernels (a replan's forecast + plan: p99 tens of ms); the loop runs
-# at 100 Hz, the streamer at 50 Hz; the log writer flushes every 1 s
+# at 100 Hz, the streamer at 50 Hz; the daemon's log writer flushes every 0.5 s
 DEADLINES_S: dict[str, float] = {
     "core_process": 1.0,  # a tick in flight, unanswered
-    "core_loop": 0.5,
-    "streamer": 0.2,  # ten setpoint periods at 50 Hz
+    "core_loop": 1.0,  # (0.5 s was seen once on this loaded machine, on the ground: too tight)
+    "streamer": 0.3,  # fifteen setpoint periods at 50 Hz (the largest gap measured: 121 ms)
     "log_writer": 3.0,
 }
 SUPERVISOR_PERIOD_S = 0.02

@@ -356,3 +356,43 @@ def test_late_plan_is_discarded_and_the_setpoint_never_jumps(flight: Flight) -> 
     assert excess_m.max() <= SPEED_MPS * 1e-3 + 1e-6, excess_m.max()
     assert any("discarded late plan" in s for s in flight.out.lines)
     flight.new_leg()  # and the core flies on from the flown reference
+
+
+def _landed_after_fault(tmp_path: Path, inject: Any, part: str) -> None:
+    """A fresh flight; ``inject(daemon)`` breaks a part that is not restarted: the daemon holds
+    within 1 s, says why, lands, and exits with status 1."""
+    f = _start(tmp_path)
+    try:
+        f.new_leg()
+        t_f = time.monotonic()
+        inject(f.daemon)
+        _assert_hold(f, t_f, HOLD_WITHIN_S, part)
+        f.fault_line(part)
+        f.thread.join(60.0)
+        assert not f.thread.is_alive(), f.out.lines[-10:]
+        st = f.daemon.telemetry.state()
+        phases = [s for s in f.out.lines if "phase" in s][-3:]
+        print(f"{part}: exit {f.result.get('code')}, {phases}")
+        assert f.result.get("code") == 1
+        assert "wary companion: phase landed" in f.out.lines
+        assert st.pos_enu_m is not None and st.pos_enu_m[2] < 0.1
+    finally:
+        _stop(f)
+
+
+def test_zenoh_session_closed_holds_within_1s_then_lands(tmp_path: Path) -> None:
+    """No poses can come: the drone cannot see people, so it holds and lands."""
+    _landed_after_fault(tmp_path, lambda d: d.session.close(), "zenoh")
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_log_file_failing_holds_within_1s_then_lands(tmp_path: Path) -> None:
+    """The flight log's file turns into /dev/full (every write: ENOSPC, a full disk)."""
+
+    def disk_full(d: Daemon) -> None:
+        assert d.log is not None
+        full = os.open("/dev/full", os.O_WRONLY)
+        os.dup2(full, d.log._file.fileno())
+        os.close(full)
+
+    _landed_after_fault(tmp_path, disk_full, "log_writer")
