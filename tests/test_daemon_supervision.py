@@ -102,6 +102,11 @@ class Recorder:
                 return float(t[i] - t_fault_s)
         return None
 
+    def last_enu_m(self) -> np.ndarray:
+        """The latest streamed position, room frame (ENU)."""
+        n, e, d = self.pos_ned_m[-1]
+        return np.array([e, n, -d])
+
     def moving_at(self, t_s: float) -> bool:
         """The streamed reference moved over the 0.2 s before ``t_s``."""
         t = np.asarray(self.t_s)
@@ -135,7 +140,7 @@ class Flight:
 
     def new_leg(self) -> None:
         """A goal on Zenoh (the other end of the room), then moving for 1.5 s: the mission."""
-        here = self.daemon.reference_now()
+        here = self.rec.last_enu_m()
         goal = max(GOALS_ENU_M, key=lambda g: float(np.linalg.norm(np.asarray(g) - here)))
         self.legs += 1
         session = open_session(ZenohSettings(connect=(self.rig.zenoh_endpoint,)))
@@ -312,7 +317,7 @@ def _late_plan(flight: Flight, late_s: float) -> Plan:
     d = flight.daemon
     now = d.mono()
     t0 = now - late_s
-    flown = d._flown[0]
+    flown = d.cell.get()[0]  # (the plan being flown)
     start = flown.sample(max(t0, float(flown.times_s[0])))[0]
     heading = -np.sign(np.asarray(d.goal_enu_m) - start) * np.array([1.0, 0.0, 0.0])
     times = np.array([t0, t0 + 8.0])
