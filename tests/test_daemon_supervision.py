@@ -195,7 +195,11 @@ def _start(tmp_path: Path) -> Flight:
     thread = threading.Thread(target=lambda: result.update(code=daemon.run()), daemon=True)
     thread.start()
     flight = Flight(rig, daemon, out, Recorder(daemon), thread, result)
-    flight.wait(lambda: daemon.phase == "mission", 180.0, "the mission")
+    try:
+        flight.wait(lambda: daemon.phase == "mission", 180.0, "the mission")
+    except BaseException:
+        _stop(flight)
+        raise
     return flight
 
 
