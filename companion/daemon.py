@@ -13,6 +13,13 @@ Threads, and what each may touch:
   latest plan from the cell and samples it at its own time; it never waits for the core loop, so
   a slow forecast or plan cannot stall it (its send gaps are measured);
 - MAVLink receive and heartbeat threads (:mod:`companion.mavlink`): flags only;
+- **supervisor** (:class:`companion.supervision.Supervisor`, 50 Hz): checks that the core
+  process, its pipe, the core loop, the streamer, the Zenoh session and the log writer are alive
+  and making progress; on a fault it puts a hold at the streamed reference in the cell at once
+  (a fresh streamer if the streamer failed) and flags the main thread, which restarts the core
+  or lands (docs/daemon.md "Supervision").  The streamer admits a new core plan only where the
+  reference could be by now (:class:`companion.supervision.ReferenceGate`): a late plan is
+  discarded and the core carries on from the flown one;
 - **main thread** (:meth:`Daemon.run`): the mission as a sequence of waits: autopilot heartbeat,
   setpoints for >= 1 s, offboard (PX4) / GUIDED (ArduPilot), arm, take off, fly to the goal,
   land.  Every wait returns early on a stop request (Ctrl-C / SIGTERM: land, then exit) or a lost
@@ -326,8 +333,11 @@ class Daemon:
         try:
             log.log(topic, obj, time.time_ns() if t_ns is None else t_ns)
         except (OSError, ValueError) as exc:
-            self.supervisor.report(Fault("log_writer", f"the flight log writer failed: "
-                                         f"{type(exc).__name__}: {exc}", self.mono()))  # fmt: skip
+            fault = Fault("log_writer", f"the flight log writer failed: {type(exc).__name__}: "
+                          f"{exc}", self.mono())  # fmt: skip
+            if not hasattr(self, "supervisor"):  # (while starting: the daemon cannot start)
+                raise
+            self.supervisor.report(fault)
 
     def _set_phase(self, phase: str) -> None:
         self.phase = phase

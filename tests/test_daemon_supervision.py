@@ -235,84 +235,77 @@ def _assert_hold(flight: Flight, t_fault_s: float, within_s: float, what: str) -
     return hold_s
 
 
+def _restartable(flight: Flight, inject: Any, part: str, said: str, within_s: float) -> None:
+    """On the shared flight: moving on a new leg, ``inject()`` (the fault); the hold within
+    ``within_s``, ``said`` in the fault's line, the part restarted, and the next leg flown."""
+    flight.new_leg()
+    t_f = time.monotonic()
+    inject()
+    _assert_hold(flight, t_f, within_s, part)
+    line = flight.fault_line(part)
+    assert said in line, line
+    flight.restarted(part)
+    flight.new_leg()  # the mission goes on from the hold
+
+
 def test_core_process_sigkilled_holds_within_1s_restarts_and_flies_on(flight: Flight) -> None:
     """Finding 1: SIGKILL of the pipeline's child process.  Before, the core thread died on
     ConnectionResetError and the streamer flew the old plan to its end."""
-    flight.new_leg()
     pid = flight.daemon.core.proc.pid  # type: ignore[union-attr]
-    t_f = time.monotonic()
-    os.kill(pid, signal.SIGKILL)
-    _assert_hold(flight, t_f, HOLD_WITHIN_S, "core SIGKILL")
-    line = flight.fault_line("core_")
-    assert "killed by SIGKILL" in line, line
-    flight.restarted("core_")
+    _restartable(flight, lambda: os.kill(pid, signal.SIGKILL), "core_process",
+                 "killed by SIGKILL", HOLD_WITHIN_S)  # fmt: skip
     assert flight.daemon.core is not None and flight.daemon.core.proc.pid != pid
-    flight.new_leg()  # the fresh core flies the mission on
 
 
 def test_core_pipe_shut_down_holds_within_1s_and_restarts(flight: Flight) -> None:
-    flight.new_leg()
-    core = flight.daemon.core
-    assert core is not None
-    sock = socket.socket(fileno=os.dup(core._conn.fileno()))
-    t_f = time.monotonic()
-    sock.shutdown(socket.SHUT_RDWR)
-    sock.close()
-    _assert_hold(flight, t_f, HOLD_WITHIN_S, "core pipe shut down")
-    line = flight.fault_line("core_")
-    assert "pipe" in line or "exited" in line, line
-    flight.restarted("core_")
-    flight.new_leg()
+    """The daemon's end of the pipe shut down (the core then sees EOF and exits)."""
+
+    def shut() -> None:
+        core = flight.daemon.core
+        assert core is not None
+        sock = socket.socket(fileno=os.dup(core._conn.fileno()))
+        sock.shutdown(socket.SHUT_RDWR)
+        sock.close()
+
+    _restartable(flight, shut, "core_", "pipe", HOLD_WITHIN_S)
 
 
 def test_core_process_stalled_holds_within_1s_of_its_deadline(flight: Flight) -> None:
-    flight.new_leg()
-    core = flight.daemon.core
-    assert core is not None
-    t_f = time.monotonic()
-    os.kill(core.proc.pid, signal.SIGSTOP)  # (the restart SIGKILLs it: no SIGCONT needed)
-    deadline_s = DEADLINES_S["core_process"]
-    _assert_hold(flight, t_f, deadline_s + HOLD_WITHIN_S, "core SIGSTOP")
-    assert "has not answered a tick" in flight.fault_line("core_process")
-    flight.restarted("core_process")
-    flight.new_leg()
+    pid = flight.daemon.core.proc.pid  # type: ignore[union-attr]
+    # (the restart SIGKILLs it: no SIGCONT needed)
+    within_s = DEADLINES_S["core_process"] + HOLD_WITHIN_S
+    _restartable(flight, lambda: os.kill(pid, signal.SIGSTOP), "core_process",
+                 "has not answered a tick", within_s)  # fmt: skip
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_core_loop_thread_killed_holds_within_1s_and_restarts(flight: Flight) -> None:
-    flight.new_leg()
-    th = flight.daemon._core_thread
-    assert th is not None
-    t_f = time.monotonic()
-    _raise_in_thread(th)
-    _assert_hold(flight, t_f, HOLD_WITHIN_S, "core loop thread killed")
-    assert "core loop thread died" in flight.fault_line("core_loop")
-    flight.restarted("core_loop")
-    flight.new_leg()
+    _restartable(flight, lambda: _raise_in_thread(flight.daemon._core_thread), "core_loop",  # type: ignore[arg-type]
+                 "core loop thread died", HOLD_WITHIN_S)  # fmt: skip
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_streamer_thread_killed_a_new_one_holds_within_1s(flight: Flight) -> None:
-    flight.new_leg()
     old = flight.daemon.streamer
-    t_f = time.monotonic()
-    _raise_in_thread(old._thread)
-    _assert_hold(flight, t_f, HOLD_WITHIN_S, "streamer killed")
-    assert "setpoint streamer thread died" in flight.fault_line("streamer")
+    _restartable(flight, lambda: _raise_in_thread(old._thread), "streamer",
+                 "setpoint streamer thread died", HOLD_WITHIN_S)  # fmt: skip
     assert flight.daemon.streamer is not old and flight.daemon.streamer.alive
-    flight.restarted("streamer")
-    flight.new_leg()
 
 
 def test_streamer_stalled_a_new_one_holds_within_1s_of_its_deadline(flight: Flight) -> None:
-    flight.new_leg()
+    """Its tick lock held for 3 s: the thread waits, alive and silent."""
     old = flight.daemon.streamer
-    t_f = time.monotonic()
-    with old._tick_lock:  # its thread waits for the lock: stalled, alive
-        _assert_hold(flight, t_f, DEADLINES_S["streamer"] + HOLD_WITHIN_S, "streamer stalled")
-    assert "setpoint streamer stalled" in flight.fault_line("streamer")
-    flight.restarted("streamer")
-    flight.new_leg()
+
+    def stall() -> None:
+        threading.Thread(target=_hold_lock, args=(old._tick_lock, 3.0), daemon=True).start()
+
+    _restartable(flight, stall, "streamer", "setpoint streamer stalled",
+                 DEADLINES_S["streamer"] + HOLD_WITHIN_S)  # fmt: skip
+
+
+def _hold_lock(lock: Any, seconds: float) -> None:
+    with lock:
+        time.sleep(seconds)
 
 
 def _late_plan(flight: Flight, late_s: float) -> Plan:
