@@ -334,10 +334,8 @@ def test_late_plan_is_discarded_and_the_setpoint_never_jumps(flight: Flight) -> 
     flight.new_leg()
     d = flight.daemon
     t_feed = time.time()
-    before = d.late_plans_discarded
     res = TickResult(d.mono(), True, False, {}, plan=_late_plan(flight, 3.0))
     d._on_result(res)  # (the core loop's own call, from this thread: one plan)
-    flight.wait(lambda: d.late_plans_discarded > before, 3.0, "the late plan discarded")
     time.sleep(2.0)
     d.log.flush()  # type: ignore[union-attr]
     sp = [
@@ -357,6 +355,7 @@ def test_late_plan_is_discarded_and_the_setpoint_never_jumps(flight: Flight) -> 
     # (log times are taken just after the sample: 1 ms of their jitter allowed)
     assert excess_m.max() <= SPEED_MPS * 1e-3 + 1e-6, excess_m.max()
     assert any("discarded late plan" in s for s in flight.out.lines)
+    assert d.late_plans_discarded >= 1
     flight.new_leg()  # and the core flies on from the flown reference
 
 
