@@ -41,7 +41,8 @@ bound = np.array([0.146, 0.146, 0.072])
 st = PipelineSettings.paper()
 init = {"settings": st, "room": sc.room, "goals_m": np.asarray(sc.goals_m, dtype=float),
         "bound_m": bound, "start_enu_m": np.asarray(sc.robot_start_m, dtype=float),
-        "warm_goal_enu_m": np.asarray(sc.robot_goal_m, dtype=float)}
+        "warm_goal_enu_m": np.asarray(sc.robot_goal_m, dtype=float),
+        "warm_person_xy_m": np.array([-0.17, 0.79])}  # (what the old worker wanted)
 empty = files() == []
 conn, child = mp.Pipe()
 t0 = time.perf_counter()
