@@ -390,7 +390,9 @@ class Daemon:
                 self.latency.e2e_s.append(sent_wall_s - meta.pose_t_wall_s)
                 if meta.pose_rx_wall_s is not None:
                     self.latency.transit_s.append(meta.pose_rx_wall_s - meta.pose_t_wall_s)
-        self._sp_log.append((time.time_ns(), pos.tolist(), vel.tolist(), meta.plan_id))
+        # logged at the time it was sampled for (the wall clock of now_s), not when appended
+        t_ns = int(round((now_s + self.wall_minus_mono_s) * 1e9))
+        self._sp_log.append((t_ns, pos.tolist(), vel.tolist(), meta.plan_id))
         return pos, vel
 
     def _take_over(self, now_s: float) -> tuple[Plan, _PlanMeta]:

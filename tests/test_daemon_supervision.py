@@ -352,8 +352,8 @@ def test_late_plan_is_discarded_and_the_setpoint_never_jumps(flight: Flight) -> 
         f"{SPEED_MPS} m/s x dt {excess_m.max() * 1e3:.3f} mm ({len(t)} setpoints)"
     )
     assert len(t) > 100
-    # (log times are taken just after the sample: 1 ms of their jitter allowed)
-    assert excess_m.max() <= SPEED_MPS * 1e-3 + 1e-6, excess_m.max()
+    # (each setpoint is logged at the time it was sampled for: 10 um of rounding allowed)
+    assert excess_m.max() <= 1e-5, excess_m.max()
     assert any("discarded late plan" in s for s in flight.out.lines)
     assert d.late_plans_discarded >= 1
     flight.new_leg()  # and the core flies on from the flown reference
