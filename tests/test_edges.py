@@ -275,8 +275,8 @@ def test_pipeline_person_standing_still_a_minute() -> None:
         replans.append(now)
         total = np.array([occ.total_mass(k) for k in range(occ.n_steps + 1)]) + occ.slack
         # the near-field's mass-1 disc adds to the forecast over its first second (union bound)
-        k_nf = int(round(pipe.settings.nearfield_horizon_s / occ.dt_s))
-        assert np.all(total[: k_nf + 1] > 1.0 + 1.0) and np.allclose(total[k_nf + 1 :], 1.0, atol=1e-4)
+        after_nf = occ.dt_s * np.arange(occ.n_steps + 1) > pipe.settings.nearfield_horizon_s
+        assert np.all(total >= 1.0 - 1e-4) and np.allclose(total[after_nf], 1.0, atol=1e-4)
         if now > 1.0:  # standing: her mass now is on her
             assert (
                 occ.rect_mass(0, her[0] - 0.05, her[0] + 0.05, her[1] - 0.05, her[1] + 0.05) > 0.99

@@ -117,7 +117,9 @@ def test_forecast_and_replan_at_the_replan_rate() -> None:
     # each replan used a forecast made then, from the person's filtered position
     occ = core.last_occupancy
     assert occ is not None and occ.t0_s == pytest.approx(3.0)
-    assert occ.total_mass(0) + occ.slack[0] == pytest.approx(1.0, abs=1e-3)
+    # the forecast's mass is all there (past the near-field's second, which adds its disc)
+    assert occ.total_mass(occ.n_steps) + occ.slack[-1] == pytest.approx(1.0, abs=1e-3)
+    assert occ.total_mass(0) + occ.slack[0] >= 1.0 - 1e-3
     g = occ.grid_at(0)
     xc, yc = occ.grid.centers_m()
     centre = np.array([(g * xc).sum(), (g * yc).sum()]) / g.sum()
@@ -311,9 +313,12 @@ def test_a_person_parked_on_the_straight_line_is_gone_round_at_the_right_clearan
     # diagonal move cuts the square's corner between two checked states
     clearance = core.settings.planner.keep_out_side_m / 2 + BOUND_M[0]  # 0.25 m
     assert cheb.min() >= clearance - 0.5 * core.settings.planner.cell_m
-    # ... and not much more: it goes round her, not round the room
-    assert cheb.min() <= clearance + 0.15
-    assert np.max(np.abs(pos[:, 0] - START[0])) <= clearance + 0.25
+    # ... and not much more: it goes round her, not round the room (the near-field's disc round
+    # a standing person, a_max T^2 / 2 + a cell at its horizon T, is the berth it adds)
+    st = core.settings
+    nf_m = 0.5 * st.nearfield_accel_mps2 * st.nearfield_horizon_s**2 + core.grid.cell_m
+    assert cheb.min() <= clearance + nf_m
+    assert np.max(np.abs(pos[:, 0] - START[0])) <= clearance + nf_m + 0.1
     # per-axis speed limit: side-stepping costs little time
     assert out["t"][-1] <= t_free + 3.0
 
