@@ -118,4 +118,10 @@ def nearfield_sat(
     radii = nearfield_radii_m(
         n_steps, dt_s, horizon_s, accel_max_mps2, pos_std_m, vel_std_mps, n_sigma, grid.cell_m
     )
-    return summed_area(nearfield_grids(grid, pos_xy_m, vel_xy_mps, radii, dt_s))
+    # the near-field's steps (t_k <= horizon_s) are a prefix; the tables after it are zero, so
+    # only the prefix is built (the whole forecast window cost 15 ms a replan, the prefix 4)
+    n_on = int(np.count_nonzero(np.isfinite(radii)))
+    sat = np.zeros((radii.size, grid.ny + 1, grid.nx + 1), dtype=np.float64)
+    if n_on > 0:
+        sat[:n_on] = summed_area(nearfield_grids(grid, pos_xy_m, vel_xy_mps, radii[:n_on], dt_s))
+    return sat
