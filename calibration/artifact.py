@@ -23,6 +23,7 @@ solver's answer.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import zipfile
@@ -34,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration.controller import AxisController
+from calibration.controller import AxisController, sampled_feasible
 from calibration.errors import CalibrationError
 from calibration.vehicle import VehicleParams, parse_vehicle
 
@@ -279,6 +280,7 @@ def certificate_from_manifest(
             raise CalibrationError(f"{path}: axis {axis} controller does not match the vehicle")
         if abs(c.box_m - bound[AXES.index(axis)]) > 1e-12 or abs(c.dt_s - period) > 1e-12:
             raise CalibrationError(f"{path}: axis {axis} controller box/period != manifest bound")
+    check_against_physics(made_for, bound, ctrls, path)
     info = manifest.get("info") if isinstance(manifest.get("info"), dict) else {}
     try:
         return TrackingCertificate(
@@ -295,6 +297,67 @@ def certificate_from_manifest(
         )
     except CalibrationError as exc:  # the certificate's own checks do not know the file
         raise CalibrationError(f"{path}: {exc}") from None
+
+
+#: Relative slack for rounding when a bound is compared with the vehicle's closed form.
+PHYSICS_RTOL = 1e-9
+#: Samples of the safe set checked per axis (``calibrate`` bisects with 200).
+FEASIBILITY_SAMPLES = 200
+
+
+def check_against_physics(
+    vehicle: VehicleParams, bound_m: list[float], ctrls: list[AxisController], path: Path
+) -> None:
+    """Refuse bounds the named vehicle's limits cannot deliver (a forged or mis-made artifact).
+
+    The artifact's own ``closed_form_m`` and ``continuous_bound_m`` are not trusted: the closed
+    form E = (p + d_v)^2 / (a_min - d_a) is recomputed from the vehicle's limits, no bound may be
+    below it (no controller keeps the error in a smaller box against the worst case), and each
+    axis' controller must be feasible with its box at its period (``sampled_feasible``: the
+    sampled filter has a control everywhere in its safe set), or the SITL would fly a box it
+    cannot keep.  The error names both numbers.
+    """
+    for i, (axis, sys) in enumerate(zip(AXES, vehicle.axis_systems(), strict=True)):
+        closed_m = sys.closed_form_bound_m()
+        if bound_m[i] < closed_m * (1.0 - PHYSICS_RTOL):
+            raise CalibrationError(
+                f"{path}: axis {axis} bound {bound_m[i]:.6g} m is below {closed_m:.6g} m, the "
+                f"closed form (p + d_v)^2 / (a_min - d_a) of the limits of vehicle {vehicle.name!r}: "
+                "no controller keeps that box; the artifact is forged or was made for another "
+                "vehicle"
+            )
+        if ctrls[i] not in ctrls[:i] and not sampled_feasible(ctrls[i], FEASIBILITY_SAMPLES):
+            raise CalibrationError(
+                f"{path}: axis {axis} box {ctrls[i].box_m:.6g} m is not invariant for vehicle "
+                f"{vehicle.name!r} at the control period {ctrls[i].dt_s:g} s (the sampled-data "
+                f"bound is larger; the closed form is {closed_m:.6g} m)"
+            )
+
+
+def certificate_digest(cert: TrackingCertificate) -> str:
+    """SHA-256 (hex) of what a flight depends on: schema, vehicle limits, bounds, control period
+    and controllers (not the grid tables, timings or solver notes, which vary between runs that
+    give the same certificate).  Companion and SITL compare it when they connect."""
+    m = cert.manifest()
+    keep = {k: m[k] for k in ("schema", "vehicle", "bound_m", "control_period_s", "controllers")}
+    text = json.dumps(keep, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+#: Read-only autopilot parameters through which a vehicle that flies a certificate (``wary sitl``)
+#: tells its digest: 72 bits, 24 per REAL32 (a float holds every integer below 2^24 exactly).
+DIGEST_PARAMS = ("WARY_CERT_H0", "WARY_CERT_H1", "WARY_CERT_H2")
+_BITS_PER_PARAM = 24
+
+
+def digest_param_values(cert: TrackingCertificate) -> dict[str, float]:
+    """The values of ``DIGEST_PARAMS`` for ``cert``: integers in [0, 2^24) from its digest."""
+    raw = bytes.fromhex(certificate_digest(cert))
+    step = _BITS_PER_PARAM // 8
+    return {
+        name: float(int.from_bytes(raw[i * step : (i + 1) * step], "big"))
+        for i, name in enumerate(DIGEST_PARAMS)
+    }
 
 
 def load_certificate(

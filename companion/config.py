@@ -73,6 +73,46 @@ _TOP = {"drone_id", "scenario", "zenoh", "mavlink", "flight", "failsafe", "pipel
         "foxglove", *_SCENARIO_TABLES}  # fmt: skip
 
 
+#: Closed ranges of the values a failsafe depends on; outside them the failsafe is defeated (or
+#: the value is a typo), so :func:`parse_config` refuses it with its range.  Why each range:
+#:
+#: - ``lost_speed_mps`` [1, 20] m/s: a person unseen for t may be anywhere within this speed
+#:   times t.  Below 1 m/s a person walking at an ordinary pace (adults' comfortable walking
+#:   speed is 1.2-1.5 m/s) walks out of the disc the drone avoids; 1e-9 made a lost person a
+#:   statue.  Above 20 m/s nobody runs (sprinters peak near 12 m/s): a typo.
+#: - ``person_lost_after_s`` [0.1, 2] s: how long a person is still forecast from her last track
+#:   before she counts as possibly anywhere.  0.1 s is the predictor's belief step (``dt_s``),
+#:   below which a lost frame or two of mocap jitter would read as a loss.  In 2 s unseen a
+#:   person at 1.5 m/s may be 3 m from where her track coasts, more than the planner's margins
+#:   round her forecast; at 60 s she was "tracked" a minute after she was last seen.
+#: - ``setpoint_rate_hz`` [10, 1000] Hz: PX4 leaves offboard after ``COM_OF_LOSS_T`` (1 s
+#:   default) without a setpoint and needs a stream above 2 Hz; at 10 Hz a second is ten
+#:   setpoints, so a burst of lost datagrams is not a failsafe, and a setpoint moves the
+#:   reference by at most speed / 10 Hz (2.5 cm at 0.25 m/s: a sixth of the box E).  At 1 Hz
+#:   one lost datagram ended offboard.
+#: - ``heartbeat_timeout_s`` [1.5, 5] s: autopilots beat at 1 Hz, so less than 1.5 s is one late
+#:   heartbeat (the soak showed that at 1.5 s under load, docs/bench.md); the MAVLink heartbeat
+#:   protocol counts a system lost after 4-5 missed heartbeats, so longer than 5 s streams on to
+#:   an autopilot that is gone.
+#: - ``telemetry_rate_hz`` [10, 1000] Hz: the tracking check (docs/daemon.md) sees the vehicle's
+#:   error once per sample; at 10 Hz an error leaving the box E is seen within 0.1 s, in which
+#:   the error grows by at most (planner speed + d_v) x 0.1 s = 3.5 cm for the paper's vehicle.
+FAILSAFE_RANGES: dict[str, tuple[float, float]] = {
+    "lost_speed_mps": (1.0, 20.0),
+    "person_lost_after_s": (0.1, 2.0),
+    "setpoint_rate_hz": (10.0, 1000.0),
+    "heartbeat_timeout_s": (1.5, 5.0),
+    "telemetry_rate_hz": (10.0, 1000.0),
+}
+_FAILSAFE_WHAT = {
+    "lost_speed_mps": "m/s, the speed a lost person may walk at",
+    "person_lost_after_s": "s, how long an unseen person is still forecast from her track",
+    "setpoint_rate_hz": "Hz; PX4 leaves offboard after 1 s without a setpoint",
+    "heartbeat_timeout_s": "s; autopilots beat at 1 Hz",
+    "telemetry_rate_hz": "Hz, how often the tracking check sees the vehicle",
+}
+
+
 @dataclass(frozen=True)
 class MavlinkConfig:
     url: str = "udpin:127.0.0.1:14540"
@@ -158,6 +198,18 @@ def _pos(table: Mapping[str, Any], key: str, default: float, where: str, lo: flo
     return float(v)
 
 
+def _failsafe_value(table: Mapping[str, Any], key: str, default: float, where: str) -> float:
+    """A value in its closed ``FAILSAFE_RANGES`` range, else one InputError naming the range."""
+    v = table.get(key, default)
+    if not is_finite_number(v):
+        raise InputError(f"{where} {key}: expected a finite number, got {v!r}")
+    lo, hi = FAILSAFE_RANGES[key]
+    if not lo <= float(v) <= hi:
+        raise InputError(f"{where} {key}: {float(v):g} is outside the safe range [{lo:g}, {hi:g}] "
+                         f"({_FAILSAFE_WHAT[key]}; docs/daemon.md)")  # fmt: skip
+    return float(v)
+
+
 def _bool(table: Mapping[str, Any], key: str, default: bool, where: str) -> bool:
     v = table.get(key, default)
     if not isinstance(v, bool):
@@ -219,10 +271,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
         raise InputError(f"{w} system_id: expected 1-255, got {sysid!r}")
     mav = MavlinkConfig(
         url=url,
-        setpoint_rate_hz=_pos(mt, "setpoint_rate_hz", 50.0, w, 1.0 - 1e-9, 1000.0),
-        heartbeat_timeout_s=_pos(mt, "heartbeat_timeout_s", HEARTBEAT_TIMEOUT_S, w, 0.0, 60.0),
+        setpoint_rate_hz=_failsafe_value(mt, "setpoint_rate_hz", 50.0, w),
+        heartbeat_timeout_s=_failsafe_value(mt, "heartbeat_timeout_s", HEARTBEAT_TIMEOUT_S, w),
         autopilot_timeout_s=_pos(mt, "autopilot_timeout_s", 60.0, w, 0.0, 3600.0),
-        telemetry_rate_hz=_pos(mt, "telemetry_rate_hz", 50.0, w, 0.0, 1000.0),
+        telemetry_rate_hz=_failsafe_value(mt, "telemetry_rate_hz", 50.0, w),
         system_id=sysid,
     )
     if "signing_key_file" in mt:
@@ -276,8 +328,8 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     w = f"{source} [failsafe]"
     _only(st, {"person_lost_after_s", "lost_speed_mps", "resume_offboard_after_regain"}, w)
     fs = FailsafeConfig(
-        person_lost_after_s=_pos(st, "person_lost_after_s", 1.0, w, 0.0, 60.0),
-        lost_speed_mps=_pos(st, "lost_speed_mps", 1.5, w, 0.0, 20.0),
+        person_lost_after_s=_failsafe_value(st, "person_lost_after_s", 1.0, w),
+        lost_speed_mps=_failsafe_value(st, "lost_speed_mps", 1.5, w),
         resume_offboard_after_regain=_bool(st, "resume_offboard_after_regain", True, w),
     )
 

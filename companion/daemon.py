@@ -40,6 +40,7 @@ from typing import Any, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.certificate import check_vehicle_certificate
 from companion.config import DaemonConfig
 from companion.daemon_core import GRID_DT_S, CoreProcess, PoseItem, TickResult, TrackItem
 from companion.flightlog import FlightLog
@@ -48,6 +49,7 @@ from companion.mavlink.action import Action, CommandError, FlightMode
 from companion.mavlink.heartbeat import AutopilotInfo, AutopilotKind, Heartbeat, LinkEvent
 from companion.mavlink.link import Link, LinkSettings, Message, mavlink2
 from companion.mavlink.offboard import SetpointStreamer
+from companion.mavlink.params import Params
 from companion.mavlink.telemetry import LandedState, Telemetry, local_position_enu
 from companion.pipeline import PipelineSettings, hold_plan
 from companion.planner import Plan
@@ -721,6 +723,7 @@ class Daemon:
         self.kind = info.kind if info.kind is not AutopilotKind.OTHER else AutopilotKind.PX4
         self.action = Action(self.link, self.kind)
         self.say(f"autopilot {info.kind.value} system {info.system_id}")
+        self._check_certificate()
         self._link_lost.clear()
         try:
             self.action.command_long(
@@ -753,6 +756,14 @@ class Daemon:
         if not airborne:
             self._hold_here()
             self._streaming_enabled = True
+
+    def _check_certificate(self) -> None:
+        """Refuse (CertificateMismatch, a RuntimeError: exit 1) a vehicle flying another
+        tracking certificate than the one the planner uses (companion/certificate.py)."""
+        from calibration.artifact import SHIPPED_PATH, load_certificate
+
+        params = Params(self.link)
+        self.say(check_vehicle_certificate(params.read, load_certificate(), SHIPPED_PATH.name))
 
     def _take_over_in_hold(self) -> None:
         """A restarted daemon and a flying vehicle (its offboard-loss failsafe holding): stream

@@ -36,7 +36,7 @@ from sitl import commands, signing, telemetry
 from sitl.autopilot import Autopilot
 from sitl.errors import SitlError
 from sitl.offboard import SetpointRejected, decode_local_ned
-from sitl.params import ParamTable, clean_id, encode_value
+from sitl.params import ParamTable, certificate_params, clean_id, encode_value, read_only_specs
 from sitl.px4_modes import decode, mode_from_request
 from sitl.telemetry import Home, StreamScheduler
 
@@ -91,7 +91,9 @@ class MavlinkEndpoint:
         self.component_id = int(component_id)
         self.home = home if home is not None else Home()
         self.streams = StreamScheduler(max_rate_hz=autopilot.sim.control_hz)
-        self.params = ParamTable(autopilot.settings)
+        self.params = ParamTable(
+            autopilot.settings, read_only_specs(certificate_params(autopilot.sim.certificate))
+        )
         self.counters = autopilot.counters
         self.signing_policy: signing.SigningPolicy | None = None
         self.clients: set[tuple[int, int]] = set()

@@ -131,28 +131,50 @@ def clean_id(raw: object) -> str:
     return str(raw).split("\0", 1)[0].strip()
 
 
-class ParamTable:
-    """The parameters, bound to one ``AutopilotSettings``."""
+def read_only_specs(values: dict[str, float]) -> tuple[ParamSpec, ...]:
+    """Read-only REAL32 parameters of fixed values (e.g. the certificate's digest,
+    ``certificate_params``)."""
+    return tuple(
+        ParamSpec(name, MAV_PARAM_TYPE_REAL32, v, v, lambda s, v=v: v, None, "read only")
+        for name, v in values.items()
+    )
 
-    def __init__(self, settings: AutopilotSettings) -> None:
+
+def certificate_params(certificate: object) -> dict[str, float]:
+    """``WARY_CERT_H0..H2``: the digest of the certificate this vehicle flies, so that a client
+    can check it plans with the same one (``calibration.artifact.digest_param_values``); none
+    for an object that is not a ``TrackingCertificate`` (a test's stand-in)."""
+    from calibration.artifact import TrackingCertificate, digest_param_values
+
+    if not isinstance(certificate, TrackingCertificate):
+        return {}
+    return digest_param_values(certificate)
+
+
+class ParamTable:
+    """The parameters, bound to one ``AutopilotSettings``, with ``extra`` read-only ones."""
+
+    def __init__(self, settings: AutopilotSettings, extra: tuple[ParamSpec, ...] = ()) -> None:
         self.settings = settings
+        self.specs = SPECS + extra
+        self._by_name = {**_BY_NAME, **{p.name: len(SPECS) + i for i, p in enumerate(extra)}}
 
     def __len__(self) -> int:
-        return len(SPECS)
+        return len(self.specs)
 
     def index_of(self, name: str) -> int | None:
-        return _BY_NAME.get(name)
+        return self._by_name.get(name)
 
     def value(self, index: int) -> tuple[ParamSpec, float]:
-        spec = SPECS[index]
+        spec = self.specs[index]
         return spec, spec.get(self.settings)
 
     def try_set(self, name: str, wire: float, wire_type: int) -> tuple[int | None, str | None]:
         """Apply a PARAM_SET.  Returns (index or None if unknown, refusal reason or None)."""
-        idx = _BY_NAME.get(name)
+        idx = self._by_name.get(name)
         if idx is None:
             return None, "unknown_param"
-        spec = SPECS[idx]
+        spec = self.specs[idx]
         if spec.set is None:
             return idx, "read_only_param"
         value = decode_value(spec, wire, wire_type)

@@ -99,7 +99,7 @@ def test_refuses_other_schema_and_tampering(tmp_path, cert):
         m["controllers"][0]["box_m"] = 0.1
 
     bad = _rewrite(p, tmp_path / "b.npz", shrink)
-    with pytest.raises(CalibrationError, match="below the exact continuous bound"):
+    with pytest.raises(CalibrationError, match=r"axis x bound 0\.1 m is below 0\.13853 m"):
         load_certificate(bad)
     bad = _rewrite(p, tmp_path / "c2.npz", lambda m: m["controllers"][2].update(w_max_mps=0.3))
     with pytest.raises(CalibrationError, match="axis z controller does not match"):

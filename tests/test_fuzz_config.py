@@ -17,7 +17,14 @@ from pathlib import Path
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from companion.config import CONFIG_DIR, START_ON, DaemonConfig, load_config, parse_config
+from companion.config import (
+    CONFIG_DIR,
+    FAILSAFE_RANGES,
+    START_ON,
+    DaemonConfig,
+    load_config,
+    parse_config,
+)
 from companion.errors import InputError
 from companion.scenario import BUILTIN_DIR
 from companion.zenoh_io import build_config
@@ -53,8 +60,9 @@ def config_invariants(c: DaemonConfig) -> None:
     assert 1 <= len(c.drone_id) <= 64 and set(c.drone_id) <= _ID
     m = c.mavlink
     assert isinstance(m.url, str) and 0 < m.system_id < 256
-    assert 1.0 - 1e-9 < m.setpoint_rate_hz <= 1000.0 and 0 < m.telemetry_rate_hz <= 1000.0
-    assert 0 < m.heartbeat_timeout_s <= 60.0 and 0 < m.autopilot_timeout_s <= 3600.0
+    for key, (lo, hi) in FAILSAFE_RANGES.items():  # every failsafe value inside its range
+        assert lo <= getattr(m if hasattr(m, key) else c.failsafe, key) <= hi, key
+    assert 0 < m.autopilot_timeout_s <= 3600.0
     f = c.flight
     assert all(isinstance(b, bool) for b in (f.arm, f.takeoff, f.land, f.exit_after_land))
     assert f.arm or not f.takeoff
@@ -65,7 +73,6 @@ def config_invariants(c: DaemonConfig) -> None:
     assert all(math.isfinite(v) for v in (x, y, z))
     assert room.contains_xy(x, y) and room.z_min_m <= z <= room.z_max_m
     assert room.z_min_m <= c.takeoff_alt_m <= room.z_max_m
-    assert 0 < c.failsafe.person_lost_after_s <= 60.0 and 0 < c.failsafe.lost_speed_mps <= 20.0
     assert 0 < c.replan_period_s <= 10.0 and isinstance(c.method, str)
     assert c.log_path is None or (isinstance(c.log_path, str) and c.log_path)
     assert c.foxglove_port is None or 0 <= c.foxglove_port < 65536
