@@ -124,7 +124,7 @@ def build_config(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.mavlink.signing import make_key_file, permission_warning
+    from companion.mavlink.signing import make_key_file
 
     if getattr(args, "make_key", None):
         make_key_file(args.make_key)
@@ -147,11 +147,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from companion.daemon import Daemon
 
-    cfg = build_config(args)
-    if cfg.mavlink.signing_key_file:
-        warning = permission_warning(cfg.mavlink.signing_key_file)
-        if warning:
-            print(f"wary companion: {warning}", file=sys.stderr, flush=True)
+    cfg = build_config(args)  # a key readable by others is warned about as it is read
     # a thread that wakes for its setpoint tick should get the GIL within ~1 ms, not 5 ms
     sys.setswitchinterval(0.001)
     daemon = Daemon(cfg)

@@ -24,9 +24,11 @@ package's seeking and non-seeking readers both raise on the cut tail; docs/crash
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
+import stat
 import struct
 import threading
 import time
@@ -77,23 +79,97 @@ def encode_json(obj: Any) -> bytes:
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
+_HEADER_OPCODE = 0x01
+_OWN_LIBRARY = "wary"  # the MCAP header's library of the logs wary writes (and recovers)
+#: Bytes of an existing file read to find its MCAP header (magic, opcode, length, 2 strings).
+_HEAD_BYTES = 256
+
+
+def header_library(head: bytes) -> str | None:
+    """The ``library`` string of an MCAP file's Header record from its first bytes (magic,
+    opcode 0x01, uint64 length, profile and library as uint32-length strings), or None."""
+    if len(head) < 8 + 9 + 8 or head[:8] != MCAP_MAGIC or head[8] != _HEADER_OPCODE:
+        return None
+    at = 8 + 9
+    (n_profile,) = struct.unpack_from("<I", head, at)
+    at += 4 + n_profile
+    if at + 4 > len(head):
+        return None
+    (n_library,) = struct.unpack_from("<I", head, at)
+    lib = head[at + 4 : at + 4 + n_library]
+    if len(lib) != n_library:
+        return None
+    return lib.decode("utf-8", errors="replace")
+
+
+def is_own_log(head: bytes) -> bool:
+    """Whether these first bytes are those of a log wary wrote (its MCAP header says so)."""
+    lib = header_library(head)
+    return lib is not None and lib.split(" ", 1)[0] == _OWN_LIBRARY
+
+
+def _open_regular(p: Path, flags: int) -> tuple[int, os.stat_result]:
+    """os.open without following a symlink at ``p`` (ELOOP) or waiting on a FIFO; the fd and
+    its stat.  A symlink, a device, a FIFO or a file with other hard links is an InputError."""
+    try:
+        fd = os.open(p, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise InputError(f"flight log {p}: is a symbolic link; not followed (give the file "
+                             "itself)") from None  # fmt: skip
+        raise InputError(f"cannot write flight log {p}: {exc.strerror or exc}") from None
+    st = os.fstat(fd)
+    why = None
+    if not stat.S_ISREG(st.st_mode):
+        why = "is not a regular file"
+    elif st.st_nlink > 1:
+        why = f"has {st.st_nlink} hard links (another name would be overwritten too)"
+    if why is not None:
+        os.close(fd)
+        raise InputError(f"flight log {p}: {why}; refusing to write to it")
+    os.set_blocking(fd, True)
+    return fd, st
+
+
+def open_log_file(path: str | os.PathLike[str]) -> IO[bytes]:
+    """The flight log file, open for writing from its start: a new file, an empty one, or an
+    earlier wary log (its MCAP header says so).  Anything else that exists is refused, never
+    overwritten: another program's file, a symlink (not followed), a device or FIFO."""
+    p = Path(path)
+    fd, st = _open_regular(p, os.O_RDWR | os.O_CREAT)
+    try:
+        if st.st_size > 0 and not is_own_log(os.pread(fd, _HEAD_BYTES, 0)):
+            raise InputError(f"flight log {p}: exists and is not a wary flight log "
+                             f"({st.st_size} bytes); refusing to overwrite it (move it away or "
+                             "give another log path)")  # fmt: skip
+        os.ftruncate(fd, 0)
+        return os.fdopen(fd, "wb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def preserve_unfinished(path: str | os.PathLike[str]) -> Path | None:
-    """If ``path`` is an MCAP file without its footer (its writer was killed: a crash log), move
-    it aside to ``STEM.unfinished-YYYYmmddTHHMMSS.mcap`` (its modification time) so that a
+    """If ``path`` is a wary MCAP log without its footer (its writer was killed: a crash log),
+    move it aside to ``STEM.unfinished-YYYYmmddTHHMMSS.mcap`` (its modification time) so that a
     restarted daemon writing the same path does not overwrite it; returns the new path.  A
-    finished log, a non-MCAP file or no file: left alone (None)."""
+    finished log, anything else (another program's file, a symlink: not followed) or no file:
+    left alone (None)."""
     p = Path(path)
     try:
-        with open(p, "rb") as f:
-            head = f.read(8)
-            f.seek(0, os.SEEK_END)
-            size = f.tell()
-            f.seek(max(0, size - 8))
-            tail = f.read(8)
-        mtime_s = p.stat().st_mtime
+        fd, st = _open_regular(p, os.O_RDONLY)
+    except InputError:
+        return None
+    try:
+        head = os.pread(fd, _HEAD_BYTES, 0)
+        size = st.st_size
+        tail = os.pread(fd, 8, max(0, size - 8))
+        mtime_s = st.st_mtime
     except OSError:
         return None
-    if head != MCAP_MAGIC or (size >= 16 and tail == MCAP_MAGIC):
+    finally:
+        os.close(fd)
+    if not is_own_log(head) or (size >= 16 and tail == MCAP_MAGIC):
         return None
     stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(mtime_s))
     for k in range(1000):
@@ -127,10 +203,7 @@ class FlightLog:
         self.path = Path(path)
         #: where a previous, unfinished log at ``path`` (a killed writer's) was moved, if any
         self.preserved: Path | None = preserve_unfinished(self.path)
-        try:
-            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise InputError(f"cannot write flight log {self.path}: {exc}") from None
+        self._file: IO[bytes] = open_log_file(self.path)  # closed in close()
         self._writer = Writer(self._file, compression=compression)
         self._writer.start(profile="", library="wary")
         self._lock = threading.Lock()
@@ -307,11 +380,7 @@ def recover_log(
         if was_finished and not finished_ok:
             raise InputError(f"{src_p}: already a finished MCAP file")
         f.seek(0)
-        try:
-            out = open(dst_p, "wb")  # noqa: SIM115 - closed below
-        except OSError as exc:
-            raise InputError(f"cannot write {dst_p}: {exc.strerror or exc}") from None
-        with out:
+        with open_log_file(dst_p) as out:
             w = Writer(out, compression=CompressionType.ZSTD)
             w.start(profile="", library="wary recover_log")
             schemas: dict[int, int] = {}

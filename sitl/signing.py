@@ -24,11 +24,16 @@ import collections
 import functools
 import hashlib
 import hmac
+import logging
+import os
+import stat
 import string
 from pathlib import Path
 from typing import Any
 
 from sitl.errors import SitlError
+
+log = logging.getLogger(__name__)
 
 #: Messages that must be signed when signing is on (MAVLink message ids).
 GUARDED_MESSAGE_IDS: dict[int, str] = {
@@ -44,15 +49,28 @@ GUARDED_MESSAGE_IDS: dict[int, str] = {
 }
 
 
+#: A key file is 64 hex characters and a newline; larger is not a key file (``/dev/zero``).
+MAX_KEY_FILE_BYTES = 4096
+
+
 def load_key(path: str | Path) -> bytes:
-    """The 32-byte secret from a key file of 64 hex characters; a clear error for anything else."""
+    """The 32-byte secret from a key file of 64 hex characters; a clear error for anything else
+    (a device or FIFO is refused unread); a key readable by other users is logged as a warning."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+        try:
+            st = os.fstat(fd)
+            raw = os.read(fd, MAX_KEY_FILE_BYTES + 1) if stat.S_ISREG(st.st_mode) else None
+        finally:
+            os.close(fd)
     except OSError as exc:
         raise SitlError(f"signing key {p}: cannot read ({exc.strerror or exc})") from None
     except ValueError:  # open() refuses a path with a NUL in it
         raise SitlError(f"signing key {str(p)!r}: not a usable path") from None
+    if raw is None or len(raw) > MAX_KEY_FILE_BYTES:
+        raise SitlError(f"signing key {p}: not a regular file of at most {MAX_KEY_FILE_BYTES} "
+                        "bytes (a key file holds 64 hex characters)")  # fmt: skip
     try:
         text = raw.decode("ascii").strip()
     except UnicodeDecodeError:
@@ -64,6 +82,9 @@ def load_key(path: str | Path) -> bytes:
     key = bytes.fromhex(text)
     if key == bytes(32):
         raise SitlError(f"signing key {p}: the all-zero key disables signing in MAVLink; refused")
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        log.warning("warning: signing key %s is accessible by other users (mode %04o): "
+                    "chmod 600 %s", p, stat.S_IMODE(st.st_mode), p)  # fmt: skip
     return key
 
 

@@ -4,7 +4,9 @@ A key file holds the 32-byte secret as 64 hex characters (whitespace around it a
 file is read by ``wary companion`` (``[mavlink] signing_key_file`` or ``--sign-key``) and by
 ``wary sitl --sign-key``.  :func:`make_key_file` writes a fresh one with mode 0600 (``wary
 companion --make-key FILE``); :func:`permission_warning` says when a key file is readable by other
-users.
+users, and :func:`load_key_file` logs that warning every time it reads such a key.  A key file
+must be a regular file of at most ``MAX_KEY_FILE_BYTES`` (``/dev/zero`` or a FIFO is refused in
+one line, never read into memory or waited on).
 
 Signature check.  The MAVLink 2 signing specification (mavlink.io/en/guide/message_signing.html)
 and its C reference (``mavlink_signature_check`` in ``mavlink_helpers.h``) first compare the 48-bit
@@ -22,6 +24,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import hmac
+import logging
 import os
 import stat
 import string
@@ -30,7 +33,11 @@ from typing import Any
 
 from companion.errors import InputError
 
+log = logging.getLogger(__name__)
+
 KEY_BYTES = 32
+#: A key file is 64 hex characters and a newline; larger is not a key file (``/dev/zero``).
+MAX_KEY_FILE_BYTES = 4096
 SIGNATURE_BYTES = 6  # the truncated SHA-256
 #: A new stream is accepted if its timestamp is at most one minute (10 us units) behind ours.
 NEW_STREAM_WINDOW_10US = 60 * 100_000
@@ -51,18 +58,45 @@ def parse_key_text(text: str, where: str) -> bytes:
     return key
 
 
-def load_key_file(path: str | Path) -> bytes:
-    """The 32-byte secret from a key file, or one clear InputError."""
-    p = Path(path)
+def _read_key_bytes(p: Path) -> tuple[bytes, int]:
+    """(contents, mode) of a key file: a regular file of at most ``MAX_KEY_FILE_BYTES``, read
+    without blocking on a FIFO or loading a device (``/dev/zero``) into memory."""
     try:
-        text = p.read_bytes().decode("ascii")
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     except OSError as exc:
         raise InputError(f"signing key {p}: cannot read it ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"signing key {p}: not a text file of 64 hex characters") from None
     except ValueError:  # open() refuses a path with a NUL in it
         raise InputError(f"signing key {str(p)!r}: not a usable path") from None
-    return parse_key_text(text, str(p))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"signing key {p}: not a regular file (a key file holds 64 hex "
+                             "characters)")  # fmt: skip
+        data = os.read(fd, MAX_KEY_FILE_BYTES + 1)
+    except OSError as exc:
+        raise InputError(f"signing key {p}: cannot read it ({exc.strerror or exc})") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_KEY_FILE_BYTES:
+        raise InputError(f"signing key {p}: larger than {MAX_KEY_FILE_BYTES} bytes (a key file "
+                         "holds 64 hex characters)")  # fmt: skip
+    return data, st.st_mode
+
+
+def load_key_file(path: str | Path) -> bytes:
+    """The 32-byte secret from a key file, or one clear InputError; a file readable by other
+    users is logged as a warning (:func:`permission_warning`)."""
+    p = Path(path)
+    data, mode = _read_key_bytes(p)
+    try:
+        text = data.decode("ascii")
+    except UnicodeDecodeError:
+        raise InputError(f"signing key {p}: not a text file of 64 hex characters") from None
+    key = parse_key_text(text, str(p))
+    warning = _mode_warning(p, mode)
+    if warning:
+        log.warning("%s", warning)
+    return key
 
 
 def make_key_file(path: str | Path) -> bytes:
@@ -92,6 +126,10 @@ def permission_warning(path: str | Path) -> str | None:
         mode = p.stat().st_mode
     except OSError:
         return None
+    return _mode_warning(p, mode)
+
+
+def _mode_warning(p: Path, mode: int) -> str | None:
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         return (
             f"warning: signing key {p} is accessible by other users (mode "
