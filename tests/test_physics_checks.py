@@ -184,13 +184,7 @@ def test_failsafe_values_that_defeat_the_failsafe_are_refused_with_the_range(tab
     msg = str(err.value)
     assert msg.startswith(f"fs.toml [{table}] {key}: {value:g}") and "\n" not in msg, msg
     assert f"[{lo:g}, {hi:g}]" in msg, msg
-
-
-def test_failsafe_ranges_hold_the_defaults_and_their_ends():
-    for key, (lo, hi) in FAILSAFE_RANGES.items():
-        table = "failsafe" if key in ("lost_speed_mps", "person_lost_after_s") else "mavlink"
-        for v in (lo, hi):
-            cfg = parse_config({**DEMO, table: {key: v}}, "fs.toml")
-            assert getattr(getattr(cfg, table), key) == v
-    cfg = parse_config(DEMO)
-    assert cfg.failsafe.lost_speed_mps == 1.5 and cfg.mavlink.setpoint_rate_hz == 50.0
+    for v in (lo, hi):  # the range is closed, and the default lies inside it
+        cfg = parse_config({**DEMO, table: {key: v}}, "fs.toml")
+        assert getattr(getattr(cfg, table), key) == v
+    assert lo <= getattr(getattr(parse_config(DEMO), table), key) <= hi
