@@ -322,9 +322,9 @@ def check_against_physics(
         if bound_m[i] < closed_m * (1.0 - PHYSICS_RTOL):
             raise CalibrationError(
                 f"{path}: axis {axis} bound {bound_m[i]:.6g} m is below {closed_m:.6g} m, the "
-                f"closed form (p + d_v)^2 / (a_min - d_a) of the limits of vehicle {vehicle.name!r}: "
-                "no controller keeps that box; the artifact is forged or was made for another "
-                "vehicle"
+                "closed form (p + d_v)^2 / (a_min - d_a) of the limits of vehicle "
+                f"{vehicle.name!r}: no controller keeps that box; the artifact is forged or was "
+                "made for another vehicle"
             )
         if ctrls[i] not in ctrls[:i] and not sampled_feasible(ctrls[i], FEASIBILITY_SAMPLES):
             raise CalibrationError(

@@ -30,7 +30,7 @@
     hold_at_goal_s = 1.0            # hover at the goal this long before landing
     exit_after_land = true
 
-    [failsafe]
+    [failsafe]                      # these and the rates above: within FAILSAFE_RANGES
     person_lost_after_s = 1.0       # no accepted pose this long -> the person may be anywhere
     lost_speed_mps = 1.5            # ... within this speed times the time unseen
     resume_offboard_after_regain = true  # heartbeat regained, still in the air: carry on with

@@ -20,6 +20,11 @@ background flusher, so a killed process loses at most that much.  A file cut sho
 no summary and no footer: :func:`read_log` reads it to its last complete chunk, and
 :func:`recover_log` rewrites it as a finished file that every MCAP reader opens (the ``mcap``
 package's seeking and non-seeking readers both raise on the cut tail; docs/crash-restart.md).
+
+Files (:func:`open_log_file`): the writer overwrites only what is its own, an empty file or an
+earlier wary log (the MCAP header's ``library`` is ``wary``).  A symlink at the path is not
+followed (``O_NOFOLLOW``), and another program's file, a FIFO or device, or a file with other hard
+links is refused with one InputError and left as it was.
 """
 
 from __future__ import annotations

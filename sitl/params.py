@@ -10,6 +10,9 @@ four bytes reinterpreted as a float), which MAVSDK expects from a PX4 autopilot.
 - PARAM_SET -> validated (type, finite, range), applied and echoed as PARAM_VALUE; a refused value
   is answered with the current value (the MAVLink parameter protocol's way of saying no) and
   counted.
+- ``WARY_CERT_H0..H2`` (read only, REAL32): the digest of the tracking certificate the vehicle
+  flies, 24 bits each, so that a client can check it plans with the same one
+  (``calibration.artifact.digest_param_values``).
 """
 
 from __future__ import annotations
