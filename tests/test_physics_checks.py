@@ -11,13 +11,11 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from calibration.artifact import (
@@ -35,6 +33,7 @@ from companion.mavlink import signing as csigning
 from companion.scenario import load_scenario
 from sitl import factory
 from sitl.testing import LockstepLink
+from tests.test_calibration_artifact import _rewrite as rewrite_artifact
 from tools.cli import main
 from tools.demo import Rig
 
@@ -43,13 +42,7 @@ SHIPPED = load_certificate()
 
 def _rewrite(dst: Path, edit: Callable[[dict[str, Any]], None]) -> Path:
     """The shipped artifact with its manifest edited by ``edit`` (the tables kept)."""
-    with np.load(SHIPPED_PATH) as npz:
-        arrays = {k: npz[k] for k in npz.files}
-    manifest = json.loads(arrays["manifest"].tobytes())
-    edit(manifest)
-    arrays["manifest"] = np.frombuffer(json.dumps(manifest).encode(), dtype=np.uint8)
-    np.savez_compressed(dst, **arrays)
-    return dst
+    return rewrite_artifact(SHIPPED_PATH, dst, edit)
 
 
 def _scale_every_bound(factor: float) -> Callable[[dict[str, Any]], None]:
