@@ -26,7 +26,8 @@
     land = true                     # land when the goal is reached (and on Ctrl-C/SIGTERM)
     goal = [x, y, z]                # default: the scenario's robot goal; a Zenoh goal replaces it
     start_on = "first_pose"         # or "ready": when to start flying to the goal
-    wait_for_person_s = 30.0        # start_on = first_pose: start anyway after this long
+    wait_for_person_s = 30.0        # start_on = first_pose: nobody seen this long -> land,
+                                    # exit 1 (0: start at once); people seen before: start
     hold_at_goal_s = 1.0            # hover at the goal this long before landing
     exit_after_land = true
 

@@ -209,6 +209,7 @@ class Daemon:
         self._start_request = False  # main -> core loop: start the mission now
         self._goal_at_mono_s = 0.0
         self.newest_pose: tuple[float, float] | None = None  # (t_wall, rx_wall)
+        self.poses_seen = 0  # accepted poses of anyone, since the start
         self._current_rx_s = 0.0  # arrival (wall) of the pose being handed to the pipeline
         self.intake = PoseIntake(self.session, sc.room, self._on_pose, log=self.log)
         self.goal_intake = GoalIntake(self.session, cfg.drone_id, sc.room)
@@ -286,6 +287,7 @@ class Daemon:
         )
         if self._start_on_pose and self._first_pose_after_ready_mono_s is None:
             self._first_pose_after_ready_mono_s = t_s
+        self.poses_seen += 1
 
     def _on_local_position(self, msg: Message) -> None:
         self._tel_log.append((time.time_ns(), msg))
@@ -934,6 +936,7 @@ class Daemon:
             while not self.mission_active and self.mono() < deadline:
                 self._check()
                 time.sleep(0.005)
+            self._refuse_an_unseen_room()
         if not self.mission_active:
             self._start_on_pose = False
             self._start_request = True
@@ -958,6 +961,22 @@ class Daemon:
         else:
             self._set_phase("at_goal")
             self._wait_for_stop()  # (goals from Zenoh still fly: the core loop takes them)
+
+    def _refuse_an_unseen_room(self) -> None:
+        """``start_on = "first_pose"`` and no pose of anyone accepted in ``wait_for_person_s``
+        (> 0): the people tracker or its bridge may be down, and an unseen room is not an empty
+        one, so the mission does not start: RuntimeError (exit status 1), and the shutdown lands
+        where the vehicle waits.  ``wait_for_person_s = 0`` (or ``start_on = "ready"``) asks to
+        fly without waiting for people, and does."""
+        wait_s = self.cfg.flight.wait_for_person_s
+        if self.mission_active or self.poses_seen > 0 or wait_s <= 0:
+            return
+        self._start_on_pose = False
+        raise RuntimeError(
+            f"no person seen in wait_for_person_s = {wait_s:g} s (is the mocap bridge "
+            "publishing?): an unseen room is not an empty one; not starting the mission, landing "
+            '(start_on = "ready" or wait_for_person_s = 0 flies without waiting for people)'
+        )
 
     def _descend_then_land(self) -> None:
         """The core lands (wind beyond the bound, ``Pipeline.land``): its plans descend round

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from calibration.artifact import (
@@ -29,6 +30,7 @@ from calibration.errors import CalibrationError
 from companion.certificate import verdict
 from companion.config import FAILSAFE_RANGES, parse_config
 from companion.errors import InputError
+from companion.flightlog import read_log
 from companion.mavlink import signing as csigning
 from companion.scenario import load_scenario
 from sitl import factory
@@ -125,14 +127,7 @@ def test_daemon_refuses_to_fly_a_sitl_with_another_certificate(tmp_path):
     """A real SITL flying a valid but wider certificate (every box 10 % larger): the companion
     plans with the shipped one, so its margin is not the vehicle's: it must not take off."""
     wider = _rewrite(tmp_path / "wider.npz", _scale_every_bound(1.1))
-    csigning.make_key_file(tmp_path / "k.key")
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(
-        'drone_id = "d0"\nscenario = "demo-crossing"\n'
-        '[mavlink]\nautopilot_timeout_s = 20.0\nsigning_key_file = "k.key"\n'
-        "[flight]\nwait_for_person_s = 0.0\n"
-    )
-    rig = Rig(load_scenario("demo-crossing"), tmp_path, config=str(cfg))
+    rig = _signed_rig(tmp_path, "wait_for_person_s = 0.0")
     try:
         rig.start_sitl("--sign-key", str(tmp_path / "k.key"), "--calibration", str(wider))
         comp = rig.start_companion()
@@ -152,6 +147,18 @@ def test_daemon_refuses_to_fly_a_sitl_with_another_certificate(tmp_path):
     # it never commanded the vehicle: no command, no setpoint, never armed, never in the air
     assert counters.get("commands", 0) == 0 and counters.get("setpoints_accepted", 0) == 0
     assert not any("phase takeoff" in s or "armed" in s for s in comp.lines), comp.lines
+
+
+def _signed_rig(tmp_path: Path, flight: str) -> Rig:
+    """A Rig whose companion and SITL share a fresh key; ``flight``: the [flight] table's body."""
+    csigning.make_key_file(tmp_path / "k.key")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        'drone_id = "d0"\nscenario = "demo-crossing"\n'
+        '[mavlink]\nautopilot_timeout_s = 20.0\nsigning_key_file = "k.key"\n'
+        f"[flight]\n{flight}\n"
+    )
+    return Rig(load_scenario("demo-crossing"), tmp_path, config=str(cfg))
 
 
 # -- failsafe values ------------------------------------------------------------------------------
@@ -181,3 +188,32 @@ def test_failsafe_values_that_defeat_the_failsafe_are_refused_with_the_range(tab
         cfg = parse_config({**DEMO, table: {key: v}}, "fs.toml")
         assert getattr(getattr(cfg, table), key) == v
     assert lo <= getattr(getattr(parse_config(DEMO), table), key) <= hi
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_nobody_seen_while_waiting_for_a_person_lands_instead_of_starting_the_mission(tmp_path):
+    """No mocap bridge: after ``wait_for_person_s`` the mission used to start anyway, blind.  Now
+    it is refused (exit 1, saying why) and the vehicle lands where it waited, never leaving the
+    start for the goal (1.2 m east)."""
+    rig = _signed_rig(
+        tmp_path, "takeoff_alt_m = 0.6\nwait_for_person_s = 1.0\ngoal = [-0.3, 0.8, 0.6]"
+    )
+    try:
+        rig.start_sitl("--sign-key", str(tmp_path / "k.key"))
+        comp = rig.start_companion()
+        rc = comp.wait(90.0)
+    finally:
+        rig.close()
+    assert rc == 1, comp.lines
+    line = next(s for s in comp.lines if "error:" in s)
+    print("\n" + line)
+    assert (
+        "no person seen in wait_for_person_s = 1 s" in line and "not starting the mission" in line
+    )
+    phases = [s.split("phase ", 1)[1] for s in comp.lines if s.startswith("wary companion: phase ")]
+    assert "waiting_person" in phases and "mission" not in phases, phases
+    assert phases[-1] in ("landing", "landed"), phases
+    p = np.array([r.data["p"] for r in read_log(rig.log_path) if r.topic == "/telemetry"])
+    assert p[:, 2].max() > 0.5 and p[-1, 2] < 0.1, p[:, 2]  # it took off, waited, and landed
+    assert p[:, 0].max() < -1.5 + 0.15, p[:, 0].max()  # over its start (x = -1.5 m), not east
