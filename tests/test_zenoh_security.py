@@ -23,8 +23,16 @@ import numpy as np
 import pytest
 
 from companion.config import CONFIG_DIR, load_config
-from companion.intake import PoseIntake
-from companion.messages import PoseMessage, decode_pose, encode_pose, pose_key
+from companion.intake import GoalIntake, PoseIntake
+from companion.messages import (
+    GoalMessage,
+    PoseMessage,
+    decode_pose,
+    encode_goal,
+    encode_pose,
+    goal_key,
+    pose_key,
+)
 from companion.zenoh_io import (
     Publisher,
     ReceiveQueue,
@@ -62,7 +70,7 @@ def start_companion(settings: ZenohSettings, room) -> SimpleNamespace:
     taps = [intake, Subscriber(session, "wary/humans/**", raw)]
     ep = settings.listen[0] if settings.listen else settings.connect[0]
     return SimpleNamespace(
-        ep=ep, session=session, intake=intake, accepted=accepted, raw=raw, taps=taps
+        ep=ep, session=session, intake=intake, accepted=accepted, raw=raw, taps=taps, room=room
     )
 
 
@@ -239,12 +247,9 @@ def test_only_the_bridge_certificate_may_publish_poses(lab, companion):
     assert_only_the_bridge_got_through(companion, rounds)
 
 
-@pytest.mark.network
-def test_a_router_in_between_enforces_the_rule(lab, monkeypatch):
-    """Behind a router the companion sees the router's certificate, not the bridge's: the
-    shipped secure-router.json5 enforces the rule there (with its egress allow), and the
-    companion, a client of the router, gets the bridge's poses only."""
-    monkeypatch.chdir(lab)
+def start_router_and_companion() -> tuple[str, object, SimpleNamespace]:
+    """A router with the shipped secure-router.json5 on a free port (run from the lab
+    directory), and the secure companion as its client: (endpoint, router, companion)."""
     ep = f"tls/127.0.0.1:{free_port()}"
     router = open_session(
         ZenohSettings(
@@ -257,7 +262,16 @@ def test_a_router_in_between_enforces_the_rule(lab, monkeypatch):
         connect=(ep,),
         json5={"transport/link/tls": dict(cfg.zenoh.json5["transport/link/tls"])},
     )
-    c = start_companion(client, cfg.scenario.room)
+    return ep, router, start_companion(client, cfg.scenario.room)
+
+
+@pytest.mark.network
+def test_a_router_in_between_enforces_the_rule(lab, monkeypatch):
+    """Behind a router the companion sees the router's certificate, not the bridge's: the
+    shipped secure-router.json5 enforces the rule there (with its egress allow), and the
+    companion, a client of the router, gets the bridge's poses only."""
+    monkeypatch.chdir(lab)
+    ep, router, c = start_router_and_companion()
     rogue = open_session(peer(ep, lab / CERTS, "viewer", mode="client"))
     try:
         assert wait_until(lambda: connected(router, rogue), 10.0)
@@ -268,6 +282,74 @@ def test_a_router_in_between_enforces_the_rule(lab, monkeypatch):
         stop_companion(c)
         router.close()
     assert_only_the_bridge_got_through(c, rounds)
+
+
+def goals_received(c: SimpleNamespace, sender, goal_enu_m: tuple[float, float, float]) -> list:
+    """``sender`` puts a goal for d0 every 20 ms for 1.5 s; the goals the companion's
+    GoalIntake (the daemon's) accepted meanwhile."""
+    goals = GoalIntake(c.session, "d0", c.room)
+    pub = Publisher(sender)
+    got = []
+    try:
+        for _ in range(75):
+            pub.put(goal_key("d0"), encode_goal(GoalMessage(goal_enu_m)))
+            time.sleep(0.02)
+            new = goals.poll()
+            if new is not None:
+                got.append(new.p_room_m)
+        time.sleep(0.3)
+        new = goals.poll()
+        if new is not None:
+            got.append(new.p_room_m)
+    finally:
+        pub.close()
+        goals.close()
+    return got
+
+
+def viewer_then_operator_goals(
+    lab: Path, c: SimpleNamespace, listener, ep: str | None = None, mode: str = "peer"
+) -> tuple[list, list]:
+    """A viewer, then an operator, connect to ``listener`` (the companion or a router) and put
+    goals (``goals_received``): the goals the companion accepted from each."""
+    ep = ep or c.ep
+    viewer = open_session(peer(ep, lab / CERTS, "viewer", mode=mode))
+    operator = open_session(peer(ep, lab / CERTS, "operator", mode=mode))
+    try:
+        for other in (viewer, operator):
+            assert wait_until(lambda o=other: connected(listener, o), 10.0)
+            assert_link_is_up(c, other)
+        return (
+            goals_received(c, viewer, (1.0, -0.5, 1.0)),
+            goals_received(c, operator, (-1.0, 0.5, 1.2)),
+        )
+    finally:
+        viewer.close()
+        operator.close()
+
+
+@pytest.mark.network
+def test_only_the_operator_certificate_may_set_the_goal(lab, companion):
+    """A viewer's certificate (from the lab CA, CN wary-viewer) may watch the drone but not set
+    its goal: 75 goals it puts reach nobody, while the operator's (CN wary-operator) do."""
+    from_viewer, from_operator = viewer_then_operator_goals(lab, companion, companion.session)
+    assert from_viewer == [], from_viewer
+    assert from_operator and set(from_operator) == {(-1.0, 0.5, 1.2)}
+
+
+@pytest.mark.network
+def test_behind_the_router_only_the_operator_may_set_the_goal(lab, monkeypatch):
+    """The shipped secure-router.json5: the companion (a client of the router) gets the
+    operator's goals and none of the viewer's; the viewer still gets the drone's state."""
+    monkeypatch.chdir(lab)
+    ep, router, c = start_router_and_companion()
+    try:
+        from_viewer, from_operator = viewer_then_operator_goals(lab, c, router, ep, "client")
+    finally:
+        stop_companion(c)
+        router.close()
+    assert from_viewer == [], from_viewer
+    assert from_operator and set(from_operator) == {(-1.0, 0.5, 1.2)}
 
 
 @pytest.mark.network

@@ -7,6 +7,7 @@ certificate per role, each with its private key::
     DIR/companion.pem DIR/companion.key   CN wary-companion (the drone's listener)
     DIR/bridge.pem    DIR/bridge.key      CN wary-bridge    (the only one allowed to publish poses)
     DIR/viewer.pem    DIR/viewer.key      CN wary-viewer    (viewers, tools: may subscribe)
+    DIR/operator.pem  DIR/operator.key    CN wary-operator  (the only one allowed to set goals)
     DIR/router.pem    DIR/router.key      CN wary-router    (a zenoh router, if the lab runs one)
 
 Every leaf carries the subject alternative names given as ``hosts`` (default ``127.0.0.1`` as an
@@ -40,6 +41,7 @@ ROLES = {
     "companion": "wary-companion",
     "bridge": "wary-bridge",
     "viewer": "wary-viewer",
+    "operator": "wary-operator",
     "router": "wary-router",
 }
 DEFAULT_HOSTS = ("127.0.0.1", "localhost")
