@@ -23,6 +23,7 @@ solver's answer.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -326,12 +327,19 @@ def check_against_physics(
                 f"{vehicle.name!r}: no controller keeps that box; the artifact is forged or was "
                 "made for another vehicle"
             )
-        if ctrls[i] not in ctrls[:i] and not sampled_feasible(ctrls[i], FEASIBILITY_SAMPLES):
+        if ctrls[i] not in ctrls[:i] and not _feasible(ctrls[i]):
             raise CalibrationError(
                 f"{path}: axis {axis} box {ctrls[i].box_m:.6g} m is not invariant for vehicle "
                 f"{vehicle.name!r} at the control period {ctrls[i].dt_s:g} s (the sampled-data "
                 f"bound is larger; the closed form is {closed_m:.6g} m)"
             )
+
+
+@functools.lru_cache(maxsize=64)
+def _feasible(ctrl: AxisController) -> bool:
+    """``sampled_feasible`` of an (immutable, hashable) controller, remembered: the Monte-Carlo
+    runs load the same artifact for every trial."""
+    return sampled_feasible(ctrl, FEASIBILITY_SAMPLES)
 
 
 def certificate_digest(cert: TrackingCertificate) -> str:
