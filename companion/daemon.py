@@ -26,7 +26,6 @@ validator compares stamps with the wall clock at arrival, so a stamp cannot be f
 
 from __future__ import annotations
 
-import gc
 import itertools
 import json
 import math
@@ -756,7 +755,6 @@ class Daemon:
         if airborne:
             self._take_over_in_hold()  # raises if the vehicle is already landing
         self._start_core(start)
-        freeze_startup_objects(collect_first=not self._streaming_enabled)
         if not airborne:
             self._hold_here()
             self._streaming_enabled = True
@@ -1098,22 +1096,6 @@ class Daemon:
             out["signing"] = {"bad_signature": self.link.bad_signature,
                               **self.link.signing_refused}  # fmt: skip
         return out
-
-
-def freeze_startup_objects(collect_first: bool = True) -> int:
-    """Move every object alive now (modules, classes, pymavlink's message tables, numpy, zenoh:
-    about 120 000) out of the cyclic garbage collector's reach (``gc.freeze``); returns how many.
-
-    Why: a full (generation 2) collection traverses them all with the GIL held, about 70 ms of
-    CPU here, 150-340 ms of wall time on a loaded machine, and every thread waits, the setpoint
-    streamer included.  While a person is lost her reach forecast is about 80 kB of JSON per
-    replan (9 kB when she is seen), and its allocations set off such a collection every 1-2 s:
-    those were the 200-300 ms gaps in the setpoint stream (issue 14).  After the freeze a full
-    collection takes under 3 ms.  ``collect_first`` collects once before (not while streaming)."""
-    if collect_first:
-        gc.collect()
-    gc.freeze()
-    return gc.get_freeze_count()
 
 
 def _pipeline_settings(cfg: DaemonConfig) -> PipelineSettings:

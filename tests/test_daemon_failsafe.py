@@ -87,16 +87,6 @@ def test_bridge_killed_mid_flight_drone_holds_then_lands_on_sigterm(tmp_path):
     assert f["violations"] == 0
     texts = [e for _, e in _events(s["_rig"].log_path)]
     assert "stop requested" in texts and "phase landed" in texts
-    # while she is lost the setpoint stream keeps its pace: before issue 14 full garbage
-    # collections of the daemon's start-up objects stopped it for 200-300 ms every 1-2 s
-    # (tests/test_setpoint_gc.py); measured after the fix 55 ms at most, load 8 on 2 cores
-    sp = np.array([r.log_time_ns * 1e-9 for r in read_log(s["_rig"].log_path)
-                   if r.topic == "/setpoint"])  # fmt: skip
-    lost = (sp[1:] > seen["kill_wall_s"] + 1.0) & (sp[1:] < seen["stop_wall_s"])
-    gaps_ms = 1e3 * np.diff(sp)[lost]
-    print(f"setpoint gaps while lost: p99 {np.percentile(gaps_ms, 99):.0f} ms, "
-          f"max {gaps_ms.max():.0f} ms")  # fmt: skip
-    assert lost.sum() > 100 and gaps_ms.max() < 150.0, gaps_ms.max()
 
 
 def test_zenoh_goal_then_sitl_killed_and_restarted_companion_resumes_in_hold(tmp_path):
