@@ -51,9 +51,10 @@ def test_a_flight_across_a_crossing_person_is_safe_and_arrives(paper_room) -> No
     tr = res["trace"]
     robot, human = np.array(tr["robot"]), np.array(tr["human"])
     d = np.hypot(*(robot[:, :2] - human).T)
-    # they really cross: the person passes the robot's line while the robot is within 0.5 m
+    # they really cross: the person passes the robot's line while the robot is within 0.7 m
+    # (0.62 m measured; it gives way further since the near-field is on by default)
     i = int(np.argmin(np.abs(human[:, 0] - paper_room.robot_start_m[0])))
-    assert abs(robot[i, 1] - human[i, 1]) < 0.5
+    assert abs(robot[i, 1] - human[i, 1]) < 0.7
     # the metrics: safe, arrived, and the metrics agree with the trace
     assert res["violations"] == 0
     assert res["reached_goal"] and res["travel_time_s"] is not None
@@ -264,18 +265,22 @@ def test_nearfield_flag_sets_the_pipeline_and_reaches_a_monte_carlo_replay() -> 
     # reach the replayed flight, not only the settings object
     base = load_scenario("paper-room")
     on = EvalSettings(pipeline=PipelineSettings(**nearfield_settings("1,1,1")))
-    r_off = replay(0, 0, base, record=False)
+    off = EvalSettings(pipeline=PipelineSettings(nearfield_horizon_s=0.0))
+    r_off = replay(0, 0, base, record=False, settings=off)
     r_on = replay(0, 0, base, record=False, settings=on)
     assert r_off["violations"] == 0 and r_on["violations"] == 0
     assert r_on["min_distance_m"] > r_off["min_distance_m"] + 0.1
 
 
 def test_preset_flag_reaches_the_flight(capsys: pytest.CaptureFixture[str]) -> None:
-    """``--preset cautious`` flies the cautious companion: trial 33 of seed 0 (the defaults'
-    first Monte-Carlo violator with the issue-13 walkers: 40 violating steps, 0.054 m) is clean
-    with it (0.254 m).  (With the old walkers this was trial 43: 58 steps, 0.048 m; 0.570 m.)"""
+    """``--preset cautious`` flies the cautious companion, ``--nearfield 0`` the defaults without
+    their near-field: trial 33 of seed 0 (the first Monte-Carlo violator of the defaults before
+    the near-field, with the issue-13 walkers: 40 violating steps, 0.054 m) is clean with the
+    cautious preset (0.254 m) and with the defaults.  (With the old walkers this was trial 43:
+    58 steps, 0.048 m; 0.570 m.)"""
     replay = ["--monte-carlo", "1000", "--mc-replay", "33"]
-    assert _cli(replay, capsys)[0] == 1  # the replayed flight violated
+    assert _cli([*replay, "--nearfield", "0"], capsys)[0] == 1  # the replayed flight violated
+    assert _cli(replay, capsys)[0] == 0  # the defaults: their near-field keeps her clear
     assert _cli([*replay, "--preset", "cautious"], capsys)[0] == 0
     with pytest.raises(SystemExit) as exc:
         _cli([*replay, "--preset", "brave"], capsys)

@@ -342,7 +342,9 @@ def test_flight_with_an_identity_swap_the_old_track_is_kept_as_a_ghost(
     assert res["reactions"]["reinit_ghosts"] == 2 and res["reactions"]["ghost_forecasts"] > 0
     assert res["violations"] == 0
     # without the ghost the tracker follows the wrong person and the drone flies into her
-    bare = flight(paper_room, crossing, faults=fs, pipeline=PipelineSettings(reinit_ghost_s=0.0))
+    # (the defaults' near-field alone also keeps her clear here: it is off in this comparison)
+    bare_settings = PipelineSettings(reinit_ghost_s=0.0, nearfield_horizon_s=0.0)
+    bare = flight(paper_room, crossing, faults=fs, pipeline=bare_settings)
     assert bare["violations"] > 10 and bare["reactions"]["reinit_ghosts"] == 0
     # a swap of a few samples is only gated (too fast to be her)
     short = flight(paper_room, crossing, faults=FaultSettings(swap_at_s=(4.5,), swap_s=0.25))

@@ -70,7 +70,7 @@ def test_a_flight_the_model_loses_is_clean_with_her_true_future() -> None:
     oracle:1 0 and 0.228 m; oracle:2 0 and 0.426 m.  (With the old walkers this was trial 43,
     where oracle:1 still violated: 58 steps, 0.048 m; the walks of every trial changed.)"""
     base = load_scenario("paper-room")
-    paper = PipelineSettings.paper()
+    paper = PipelineSettings(nearfield_horizon_s=0.0)  # the model's forecast alone
     runs = {
         f: replay(0, 35, base, record=False, settings=EvalSettings(pipeline=paper, forecast=f))
         for f in ("model", "oracle", "oracle:1", "oracle:2")
