@@ -157,3 +157,27 @@ def test_a_person_walking_straight_at_a_hovering_robot_is_avoided() -> None:
     # well clear (measured 0.81 m on, 0.43 m off; neither enters the keep-out on this walk)
     assert on["min_distance_m"] > 0.6
     assert on["min_distance_m"] > off["min_distance_m"] + 0.2
+
+
+@pytest.mark.slow
+def test_the_defaults_near_field_keeps_clear_of_a_person_setting_off_from_a_stand() -> None:
+    """Trial 14 of Monte-Carlo seed 40, the mechanism behind most of the defaults' violations
+    before the near-field was on by default (12 of 19 at seed 40: triangle and stop-go walkers).
+    She stands 4 s at a corner of her triangle, 0.5 m from the drone waiting for her to clear
+    its way; her belief is confident (E[log beta] about 2) in her old heading, so the forecast's
+    mass is on the line she came along and the drone waits at P_th (largest marginal 0.0099)
+    beside her.  She sets off towards it at 0.6 m/s; the forecast turns a second late, the drone
+    (0.25 m/s) cannot get out of the way: 31 control steps inside, 0.03 m.  The near-field (she
+    is within a_max t^2 / 2 of where she stands over the next second) keeps the drone out of her
+    reach while she stands, so it has the second it needs."""
+    from companion.scenario import load_scenario
+    from tools.evaluate import EvalSettings
+    from tools.montecarlo_eval import replay
+
+    base = load_scenario("paper-room")
+    off = EvalSettings(pipeline=PipelineSettings(nearfield_horizon_s=0.0))
+    before = replay(40, 14, base, record=False, settings=off)
+    assert before["violations"] > 10 and before["min_distance_m"] < 0.1
+    now = replay(40, 14, base, record=False)  # the defaults
+    assert now["violations"] == 0 and now["reached_goal"]
+    assert now["min_distance_m"] > base.keep_out_side_m / 2 + 0.1
