@@ -74,15 +74,13 @@ class PipelineSettings:
     """The companion's settings; two named presets (``PRESETS``, ``preset = NAME`` in the
     daemon's ``[pipeline]`` table, ``wary eval --preset NAME``):
 
-    * :meth:`paper` (the defaults): the paper's system with our predictor additions, no
-      near-field;
-    * :meth:`cautious`: the predictor's ``cautious`` preset, the kinematic near-field over
-      2 s (0.3 m/s^2, 1 sigma) and the planner's ``escape`` fallback.  The Monte-Carlo claim
-      holds for it on each of two held-out sets of 1000 trials (seeds 2 and 3: 1 and 3
-      violation runs, upper 95 % limits 0.56 % and 0.87 % <= P_th), not for the defaults.
-      It costs reached goals: the robot keeps about 0.9 m from a standing person, so a goal
-      that close to where she stands is not reached while she stands there
-      (docs/montecarlo.md)."""
+    * :meth:`paper` (the defaults): the paper's system with our predictor additions and the
+      kinematic near-field over 1 s (0.5 m/s^2, 1 sigma): a person who sets off from a stand or
+      turns is kept a second's reach away (docs/montecarlo.md, "The near-field by default");
+    * :meth:`cautious`: the predictor's ``cautious`` preset, the near-field over 2 s
+      (0.3 m/s^2, 1 sigma) and the planner's ``escape`` fallback.  It costs reached goals: the
+      robot keeps about 0.9 m from a standing person, so a goal that close to where she stands
+      is not reached while she stands there (docs/montecarlo.md)."""
 
     predictor: PredictorSettings = field(default_factory=PredictorSettings.paper)
     planner: PlannerSettings = field(default_factory=PlannerSettings.paper)

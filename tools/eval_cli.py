@@ -69,13 +69,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--on-escape", default="widen", metavar="|".join(ESCAPE_REACTIONS),
                    help="tracking error outside E: widen, land, none [widen]")  # fmt: skip
     p.add_argument("--preset", default="paper", choices=PRESETS,
-                   help="the companion's settings: paper (the defaults) or cautious (the "
-                   "Monte-Carlo claim holds for it at N = 1000 held out; reaches fewer goals; "
+                   help="the companion's settings: paper (the defaults: the paper's system, our "
+                   "predictor additions and a 1 s near-field) or cautious (a 2 s near-field, a "
+                   "faster forecast, the escape fallback; reaches fewer goals; "
                    "docs/montecarlo.md) [paper]")  # fmt: skip
     p.add_argument("--nearfield", metavar="T_S[,A_MPS2[,N_SIGMA]]",
                    help="companion option: the kinematic near-field over the first T_S seconds "
                    "(acceleration bound A, N_SIGMA tracker sigmas; companion/nearfield.py) "
-                   "[the preset's: off; cautious 2,0.3,1]")  # fmt: skip
+                   "[the preset's: 1,0.5,1; cautious 2,0.3,1; 0 turns it off]")  # fmt: skip
     p.add_argument("--forecast-margin", type=float, metavar="M",
                    help="companion option: the forecast walks at M times her estimated speed "
                    "(PredictorSettings.forecast_speed_margin, >= 1) "
