@@ -172,8 +172,9 @@ def test_plan_cell_and_latency_stats():
 
 def test_compact_forecast_keeps_the_mass():
     sc = load_scenario("demo-crossing")
-    p = Pipeline(PipelineSettings(), sc.room, sc.goals_m, [0.05, 0.05, 0.05], sc.robot_start_m,
-                 sc.robot_goal_m)  # fmt: skip
+    # the model's forecast alone (the defaults' near-field adds its mass-1 disc over 1 s)
+    p = Pipeline(PipelineSettings(nearfield_horizon_s=0.0), sc.room, sc.goals_m,
+                 [0.05, 0.05, 0.05], sc.robot_start_m, sc.robot_goal_m)  # fmt: skip
     assert compact_forecast(p) == ({}, None)
     for k in range(6):
         p.on_pose("h0", 0.1 * k, np.array([-0.3, -0.95 + 0.1 * k]))
