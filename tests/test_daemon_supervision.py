@@ -180,7 +180,8 @@ def _config(rig: Rig) -> Any:
     cli.add_arguments(parser)
     args = parser.parse_args(["--config", rig.config, "--mavlink",
                               f"udpin:127.0.0.1:{rig.mav_port}", "--listen", rig.zenoh_endpoint,
-                              "--log", str(rig.log_path), "--wait-for-person", "0"])  # fmt: skip
+                              "--log", str(rig.log_path), "--wait-for-person", "0",
+                              *rig._sign_args()])  # fmt: skip  (the rig's SITL is signed)
     cfg = cli.build_config(args)
     # no landing at the goal: each test sends the next goal (a fault's landing is its own)
     return dataclasses.replace(cfg, flight=dataclasses.replace(cfg.flight, land=False))
