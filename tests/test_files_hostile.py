@@ -117,10 +117,12 @@ def test_companion_cli_refuses_a_log_path_that_is_a_symlink_in_one_line(tmp_path
     victim.write_bytes(PRECIOUS)
     (tmp_path / "flight.mcap").symlink_to(victim)
     argv = ["companion", "--config", "demo", "--mavlink", "udpin:127.0.0.1:9",
-            "--log", str(tmp_path / "flight.mcap")]  # fmt: skip
+            "--log", str(tmp_path / "flight.mcap"), "--allow-unsigned"]  # fmt: skip
     rc = main(argv)
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and len(err.splitlines()) == 1 and "symbolic link" in err, err
+    # (--allow-unsigned: the demo config requires signing; its warning is a line of its own)
+    lines = [x for x in err.splitlines() if "MAVLink unsigned" not in x]
+    assert rc == 2 and len(lines) == 1 and "symbolic link" in lines[0], err
     assert victim.read_bytes() == PRECIOUS
 
 

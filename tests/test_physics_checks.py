@@ -158,7 +158,9 @@ def _signed_rig(tmp_path: Path, flight: str) -> Rig:
         '[mavlink]\nautopilot_timeout_s = 20.0\nsigning_key_file = "k.key"\n'
         f"[flight]\n{flight}\n"
     )
-    return Rig(load_scenario("demo-crossing"), tmp_path, config=str(cfg))
+    rig = Rig(load_scenario("demo-crossing"), tmp_path, config=str(cfg))
+    rig.key_file = tmp_path / "k.key"  # the rig's SITL signs with the same key (not its own)
+    return rig
 
 
 # -- failsafe values ------------------------------------------------------------------------------
