@@ -66,7 +66,9 @@ def test_companion_publishes_state_plan_belief_forecast_and_logs_every_channel(f
     keys = {k.rsplit("/", 1)[1] for k in SEEN}
     assert {"state", "plan", "belief", "forecast"} <= keys
     fc = json.loads(SEEN["wary/drones/d0/forecast"])
-    assert fc["total_mass"][0] == pytest.approx(1.0, abs=0.01) and fc["peak"]
+    # the forecast's mass, past the near-field's first second (its mass-1 disc adds before)
+    assert fc["total_mass"][-1] == pytest.approx(1.0, abs=0.01) and fc["peak"]
+    assert fc["total_mass"][0] >= 1.0 - 0.01
     plan = json.loads(SEEN["wary/drones/d0/plan"])
     assert len(plan["t"]) == len(plan["p"]) >= 1 and plan["kind"]
     belief = json.loads(SEEN["wary/drones/d0/belief"])
