@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from companion.zenoh_io import ZenohSettings, open_session
-from tools.demo import Rig, compare_with_lockstep, fly_demo, public
+from tools.demo import Rig, compare_with_lockstep, fly_demo, public, walk_as_seen
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
@@ -97,7 +97,7 @@ def test_real_time_core_makes_the_lockstep_plans(flight):
     real = [(round(r.data["t"][0] - t0, 2), np.asarray(r.data["p"])) for r in recs
             if r.topic == "/plan"]  # fmt: skip
     cfg = load_config("demo")
-    sc, w = cfg.scenario, flight["_walk"]
+    sc, w = cfg.scenario, walk_as_seen(flight)  # from the first pose the companion saw
     core = Pipeline(_pipeline_settings(cfg), sc.room, sc.goals_m, load_certificate().bound_m,
                     sc.robot_start_m, sc.robot_goal_m, t0_s=0.0)  # fmt: skip
     ts = w.t_s - w.t_s[0]
@@ -115,7 +115,8 @@ def test_real_time_core_makes_the_lockstep_plans(flight):
         q = lock.get(t)
         if q is not None and q.shape == p.shape and np.abs(q - p).max() < 0.01:
             same += 1
-    print(f"plans identical to lockstep: {same} of {len(real)}")
+    seen = len(flight["_walk"].t_s) - len(w.t_s)
+    print(f"plans identical to lockstep: {same} of {len(real)} (first {seen} samples unseen)")
     assert same >= 0.9 * len(real)
 
 

@@ -42,7 +42,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -484,11 +484,32 @@ def public(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in summary.items() if not k.startswith("_")}
 
 
+def first_seen_seq(log_path: str | os.PathLike[str]) -> int:
+    """The bridge's sequence number of the first pose the companion logged (0 if none): the
+    bridge may publish its first samples before its Zenoh session has reached the companion's,
+    and the companion's core clock starts at the first pose it sees."""
+    from companion.flightlog import read_log
+
+    for r in read_log(log_path):
+        if r.topic == "/poses":
+            return int(r.data.get("seq", 0))
+    return 0
+
+
+def walk_as_seen(summary: dict[str, Any]) -> Any:  # a tools.walkio.Walk
+    """The replayed walk from the first sample the companion saw (``first_seen_seq``)."""
+    walk = summary["_walk"]
+    k = min(first_seen_seq(summary["_rig"].log_path), len(walk.t_s) - 1)
+    z = None if walk.z_m is None else walk.z_m[k:]
+    return replace(walk, t_s=walk.t_s[k:], xy_m=walk.xy_m[k:], z_m=z)
+
+
 def compare_with_lockstep(summary: dict[str, Any]) -> dict[str, Any]:
-    """``tools.evaluate.run_one`` on the same walk (the one the bridge replayed)."""
+    """``tools.evaluate.run_one`` on the same walk (the one the bridge replayed), from the first
+    sample the companion saw."""
     from tools.evaluate import EvalSettings, run_one
 
-    walk = summary["_walk"]
+    walk = walk_as_seen(summary)
     scenario = summary["_scenario"]
     r = run_one(scenario, walk, "infer", EvalSettings(extra_time_s=5.0))
     return {
