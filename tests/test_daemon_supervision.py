@@ -178,10 +178,11 @@ class Flight:
 def _config(rig: Rig) -> Any:
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
+    # (the rig's SITL is signed: the daemon gets the rig's key)
     args = parser.parse_args(["--config", rig.config, "--mavlink",
                               f"udpin:127.0.0.1:{rig.mav_port}", "--listen", rig.zenoh_endpoint,
                               "--log", str(rig.log_path), "--wait-for-person", "0",
-                              *rig._sign_args()])  # fmt: skip  (the rig's SITL is signed)
+                              *rig._sign_args()])  # fmt: skip
     cfg = cli.build_config(args)
     # no landing at the goal: each test sends the next goal (a fault's landing is its own)
     return dataclasses.replace(cfg, flight=dataclasses.replace(cfg.flight, land=False))
