@@ -45,6 +45,14 @@ DEADLINES_S: dict[str, float] = {
     "log_writer": 3.0,
 }
 SUPERVISOR_PERIOD_S = 0.02
+# The supervisor itself woke this much later than its period: the whole daemon process was
+# stopped (SIGSTOP, a VM or laptop pause), not one of its parts, so every part's silence is that
+# pause.  The parts are given PAUSE_GRACE_S to beat again before the stall checks resume (a dead
+# part is still found then).  Before, a 1.8 s SIGSTOP of the daemon read as a stalled core loop
+# and streamer, and the core restart that followed delayed its report of the autopilot's own
+# failsafe by 4.8 s (tests/test_daemon_hostile.py).
+PAUSE_S = 0.25
+PAUSE_GRACE_S = 0.1
 GATE_TOL_M = 1e-6  # rounding of Plan.sample over one step
 
 
@@ -70,6 +78,12 @@ class Beat:
 
     def silent_for_s(self, now_s: float) -> float:
         return now_s - self.last_mono_s
+
+
+def woke_late(prev_s: float, now_s: float, period_s: float) -> bool:
+    """The supervisor's own wake-up came more than ``PAUSE_S`` after its period: the process
+    was paused (see ``PAUSE_S``)."""
+    return now_s - prev_s > period_s + PAUSE_S
 
 
 def stall_fault(part: str, beat: Beat, now_s: float, what: str) -> Fault | None:
@@ -138,10 +152,18 @@ class Supervisor:
         self.on_fault(fault)
 
     def _loop(self) -> None:
+        prev_s = time.monotonic()
+        grace_until_s = -math.inf
         while not self._stop.wait(self.period_s):
-            if self._active is not None:
+            now_s = time.monotonic()
+            if woke_late(prev_s, now_s, self.period_s):
+                grace_until_s = now_s + PAUSE_GRACE_S
+                log.warning("supervisor: the daemon was paused %.2f s; the parts get %.1f s to "
+                            "show progress again", now_s - prev_s, PAUSE_GRACE_S)  # fmt: skip
+            prev_s = now_s
+            if self._active is not None or now_s < grace_until_s:
                 continue
-            fault = self.check_once(time.monotonic())
+            fault = self.check_once(now_s)
             if fault is not None:
                 try:
                     self.report(fault)
@@ -191,6 +213,8 @@ class ReferenceGate:
 
 __all__ = [
     "DEADLINES_S",
+    "PAUSE_S",
+    "woke_late",
     "Beat",
     "Fault",
     "ReferenceGate",

@@ -4,6 +4,7 @@ tests/test_daemon_supervision.py."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -11,7 +12,16 @@ import pytest
 
 from companion.pipeline import Pipeline, PipelineSettings, hold_plan
 from companion.planner import PAPER_ROBOT_GOAL_ENU_M, PAPER_ROBOT_START_ENU_M, PAPER_ROOM
-from companion.supervision import DEADLINES_S, Beat, Fault, ReferenceGate, Supervisor, stall_fault
+from companion.supervision import (
+    DEADLINES_S,
+    PAUSE_S,
+    Beat,
+    Fault,
+    ReferenceGate,
+    Supervisor,
+    stall_fault,
+    woke_late,
+)
 
 SPEED_MPS = 0.25
 
@@ -99,3 +109,48 @@ def test_core_carries_on_from_the_flown_plan_and_its_next_plan_continues_it() ->
         gate.sent(t, core.plan.sample(t)[0])
     with pytest.raises(ValueError, match="finite"):
         core.adopt_flown(hold_plan(np.array([np.nan, 0.0, 1.5]), 0.5))
+
+
+def test_a_pause_of_the_whole_process_is_not_a_stalled_part() -> None:
+    """SIGSTOP of the daemon stops the supervisor and every part together; after SIGCONT the
+    parts beat again within a tick, but the supervisor, waking first, saw each silent for the
+    whole pause and restarted the core (4.8 s before the autopilot's failsafe was reported,
+    tests/test_daemon_hostile.py).  Here the supervisor's own check blocks 0.6 s while the
+    part does not beat, and the part beats again 50 ms after: no fault.  A part that stays
+    silent after the pause is still a fault."""
+    assert woke_late(0.0, 0.02 + PAUSE_S + 0.01, 0.02) and not woke_late(0.0, 0.2, 0.02)
+    beat = Beat()
+    beating = threading.Event()
+    beating.set()
+    stop = threading.Event()
+
+    def part() -> None:
+        while not stop.wait(0.005):
+            if beating.is_set():
+                beat.beat()
+
+    calls = []
+
+    def check(now_s: float) -> Fault | None:
+        calls.append(now_s)
+        if len(calls) == 3:  # the pause: the part and the supervisor stop together
+            beating.clear()
+            time.sleep(0.6)
+            threading.Timer(0.05, beating.set).start()  # the part resumes a little later
+            return None  # (the supervisor was paused between two checks)
+        return stall_fault("streamer", beat, time.monotonic(), "the streamer")
+
+    found: list[Fault] = []
+    sup = Supervisor([("streamer", check)], found.append)
+    worker = threading.Thread(target=part, daemon=True)
+    worker.start()
+    sup.start()
+    try:
+        time.sleep(1.2)
+        assert found == [] and len(calls) > 10
+        beating.clear()  # now it really stalls: found within its deadline
+        time.sleep(DEADLINES_S["streamer"] + 0.2)
+        assert len(found) == 1 and found[0].part == "streamer"
+    finally:
+        stop.set()
+        sup.close()
