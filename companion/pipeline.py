@@ -733,7 +733,7 @@ class Pipeline:
                 * self._pred_settings.forecast_speed_margin
             )
             box_m = math.sqrt(2.0) * (4.0 * sigma_m + self.grid.cell_m)
-            occ = lost_person_occupancy(self.grid, xy, box_m / reach, now_s, dt, n, reach)
+            occ = self._uncertain_occupancy(tracker, xy, box_m, reach, now_s, dt, n)
         else:
             occ = p.predictor.forecast(now_s, xy, cov_m2=cov, clock=(dt, n))
         st = self.settings
@@ -745,6 +745,36 @@ class Pipeline:
             st.nearfield_horizon_s, st.nearfield_accel_mps2, st.nearfield_n_sigma,
         )  # fmt: skip
         return replace(occ, sat=occ.sat + nf)  # union bound: the masses add
+
+    def _uncertain_occupancy(
+        self,
+        tracker: PersonTracker,
+        xy_m: NDArray[np.float64],
+        box_m: float,
+        reach_mps: float,
+        now_s: float,
+        dt: float,
+        n: int,
+    ) -> Occupancy:
+        """An uncertain track's forecast: the cells in both of two discs that each hold her.
+
+        The model's support (radius ``box_m + reach t_k`` round her filtered position) and the
+        lost person's reach (radius ``lost_speed (unseen + t_k) + cell`` round her last accepted
+        position, ``lost_person_occupancy``) are each a superset of where she can be, so their
+        intersection is too.  Alone, the first was the larger for the first second after the
+        poses stop: the agile filter's position std grows as q t^3 / 3 (26 cm after 0.4 s, a
+        1.5 m disc at once), so a person 0.4 s unseen blocked the room ahead of a person lost
+        for a second (recorded: the study's mocap freezes as she arrives, docs/recorded.md)."""
+        radii_u = box_m + reach_mps * dt * np.arange(n + 1)
+        inside = nearfield_grids(self.grid, xy_m, np.zeros(2), radii_u, dt)
+        seen = tracker.last_accept_s
+        if seen is not None:
+            last_xy, _ = tracker.estimate(seen)
+            unseen_s = max(0.0, now_s - seen)
+            radii_l = self.settings.lost_speed_mps * (unseen_s + dt * np.arange(n + 1))
+            lost = nearfield_grids(self.grid, last_xy, np.zeros(2), radii_l + self.grid.cell_m, dt)
+            inside = np.minimum(inside, lost)
+        return Occupancy(self.grid, now_s, dt, summed_area(inside), np.zeros(n + 1))
 
     def setpoint(
         self, now_s: float, interval_s: float = SETPOINT_INTERVAL_S

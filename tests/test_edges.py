@@ -13,6 +13,7 @@ import math
 import subprocess
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -295,10 +296,12 @@ def test_pipeline_person_standing_on_repeated_samples_is_forecast_by_reach() -> 
     run from that ever wider start: 70-80 ms of CPU per forecast at 0.8-1 s (sylvia_right_angle,
     50 hypotheses), over the 50 ms budget.  Now, past ``wide_start_m`` (0.2 m) her forecast is
     the model's support at mass 1 (the circle round her 4-std start box, a cell a step at the
-    forecast's speed): every cell the model gives mass to is covered, the core says why, then
+    forecast's speed) where she can have walked since her last fix at the lost speed: every
+    such cell the model gives mass to is covered, none she cannot reach, the core says why, then
     she is lost."""
     sc = load_scenario("pilot-room")
-    st = PipelineSettings.paper()
+    # the reach model alone: the near-field (added on top, round her estimate) is off here
+    st = replace(PipelineSettings.paper(), nearfield_horizon_s=0.0)
     warm_up(st, sc.room, sc.goals_m, BOUND_M, sc.robot_start_m, sc.robot_goal_m)
     pipe = Pipeline(st, sc.room, sc.goals_m, BOUND_M, sc.robot_start_m, sc.robot_goal_m)
     her = np.array([-2.02, -1.048])
@@ -314,10 +317,18 @@ def test_pipeline_person_standing_on_repeated_samples_is_forecast_by_reach() -> 
         assert occ is not None
         est, cov = p.tracker.estimate(now)
         model = p.predictor.forecast(now, est, cov_m2=cov)  # on her own clock
+        seen = p.tracker.last_accept_s
+        assert seen is not None
+        last_xy, _ = p.tracker.estimate(seen)
+        reach = lost_person_occupancy(
+            occ.grid, last_xy, now - seen, now, occ.dt_s, occ.n_steps, st.lost_speed_mps
+        )  # fmt: skip
         for k in range(0, model.n_steps + 1, 5):
             j = min(occ.n_steps, math.floor(k * model.dt_s / occ.dt_s + 1e-9))  # not later
-            disc, fc = occ.grid_at(j), model.grid_at(k)
-            assert np.all(disc[fc > 0.0] >= 1.0 - 1e-9), k  # the model's support, at mass 1
+            disc, fc, can = occ.grid_at(j), model.grid_at(k), reach.grid_at(j) >= 1.0 - 1e-9
+            # the model's support where she can have walked since her last fix, at mass 1
+            assert np.all(disc[(fc > 0.0) & can] >= 1.0 - 1e-9), k
+            assert np.all(disc[~can] <= 1e-9), k  # and nothing where she cannot be
         checked.append(now)
 
     _fly(pipe, t, xy, 1.6, check)
@@ -476,3 +487,43 @@ def test_the_cores_warm_up_leaves_nothing_to_compile_or_build_in_flight() -> Non
         assert "min-risk" in r["kinds"], (preset, r["kinds"])  # the flight needed a fallback
         assert r["reactions"]["outside_room_episodes"] >= 1, preset
         assert r["reactions"]["lost_episodes"] >= 1, preset
+
+
+def test_the_study_mocap_freezing_as_she_arrives_is_never_forecast_wider_than_lost(
+    shared_data: Path,
+) -> None:
+    """p2_coffee_adaptive: 0.4 s after her last real pose (15.1 s; the logger then repeats it,
+    the study's mocap froze as she arrived) her filtered position std is 26 cm (the agile
+    filter's q t^3 / 3), past ``wide_start_m``, so she is forecast by reach.  Before, that reach
+    was a 1.5 m disc round her at once (4 std and a cell, times sqrt 2), wider than the disc of
+    a person lost for the same 0.4 s (0.6 m at 1.5 m/s), and it blocked the drone's goal 3 m
+    away (a min-risk retreat, docs/recorded.md).  Now it is the intersection of the two: no
+    cell she cannot have walked to since her last fix, at the lost speed."""
+    from tools.walkio import drop_repeats, load_walk
+
+    walk = drop_repeats(
+        load_walk(shared_data / "paper_study_dev" / "coffee" / "p2_coffee_adaptive_positions.pkl")
+    )
+    sc = load_scenario("paper-room")
+    st = replace(PipelineSettings.paper(), nearfield_horizon_s=0.0)  # the reach model alone
+    pipe = Pipeline(st, sc.room, sc.goals_m, BOUND_M, sc.robot_start_m, sc.robot_goal_m)
+    t, xy = walk.t_s - walk.t_s[0], walk.xy_m
+    checked: list[float] = []
+
+    def check(now: float) -> None:
+        p = pipe.persons["h0"]
+        if not p.uncertain or p.tracker.lost(now) or checked:
+            return
+        occ = pipe.last_occupancy
+        seen = p.tracker.last_accept_s
+        assert occ is not None and seen is not None
+        last_xy, _ = p.tracker.estimate(seen)
+        lost_r_m = st.lost_speed_mps * (now - seen) + GRID.cell_m  # the lost disc at step 0
+        disc = occ.grid_at(0) >= 1.0 - 1e-9
+        xc, yc = occ.grid.centers_m()
+        far_m = float(np.hypot(xc - last_xy[0], yc - last_xy[1])[disc].max())
+        assert 0.3 < far_m <= lost_r_m + 1e-9, (far_m, lost_r_m)  # was 1.5 m
+        checked.append(now)
+
+    _fly(pipe, t, xy, 16.0, check)
+    assert checked and 15.3 < checked[0] < 15.8, checked  # her first uncertain forecast
