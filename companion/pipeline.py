@@ -397,14 +397,12 @@ class Pipeline:
         for pid, p in self.persons.items():  # the edges (counted; forecast() applies them)
             lost = p.tracker.kf is not None and p.tracker.lost(now_s)
             if lost:
-                self.reactions["lost_person_forecasts"] += 1
-                if not p.was_lost:
-                    self.reactions["lost_episodes"] += 1
-                    seen = p.tracker.last_accept_s
-                    self.note(now_s, f"{pid} lost: no pose accepted for "
-                              f"{now_s - (seen if seen is not None else now_s):.1f} s; counted "
-                              "as anywhere she could have walked since, at "
-                              f"{self.settings.lost_speed_mps:g} m/s")  # fmt: skip
+                self._edge_episode(
+                    "lost_person_forecasts", "lost_episodes", p.was_lost, now_s,
+                    f"{pid} lost: no pose accepted for {_unseen_s(p.tracker, now_s):.1f} s; "
+                    "counted as anywhere she could have walked since, at "
+                    f"{self.settings.lost_speed_mps:g} m/s",
+                )  # fmt: skip
             elif p.was_lost and p.tracker.kf is not None:
                 self.note(now_s, f"{pid} tracked again")
             p.was_lost = lost
@@ -549,12 +547,11 @@ class Pipeline:
         x, y = float(xy[0]), float(xy[1])
         past_m = max(r.x_min_m - x, x - r.x_max_m, r.y_min_m - y, y - r.y_max_m)
         if past_m > 0:
-            self.reactions["outside_room_forecasts"] += 1
-            if not p.outside:
-                self.reactions["outside_room_episodes"] += 1
-                self.note(now_s, f"{pid} is {100 * past_m:.0f} cm outside the room at "
-                          f"({x:.2f}, {y:.2f}) m: forecast from the grid's nearest edge, her mass "
-                          "counted there")  # fmt: skip
+            self._edge_episode(
+                "outside_room_forecasts", "outside_room_episodes", p.outside, now_s,
+                f"{pid} is {100 * past_m:.0f} cm outside the room at ({x:.2f}, {y:.2f}) m: "
+                "forecast from the grid's nearest edge, her mass counted there",
+            )  # fmt: skip
             p.outside = True
         elif p.outside and past_m <= -0.02:
             p.outside = False
@@ -577,18 +574,27 @@ class Pipeline:
             self.reactions["too_fast_forecasts"] += 1
         sigma_m = _pos_std(p.tracker, now_s)
         if sigma_m > self.settings.wide_start_m:
-            self.reactions["uncertain_forecasts"] += 1
-            if not p.uncertain:
-                self.reactions["uncertain_episodes"] += 1
-                seen = p.tracker.last_accept_s
-                self.note(now_s, f"{pid}'s position is uncertain (std {100 * sigma_m:.0f} cm, "
-                          f"{now_s - (seen if seen is not None else now_s):.1f} s since a pose "
-                          "was accepted): counted as anywhere her forecast could reach from "
-                          "within 4 std")  # fmt: skip
+            self._edge_episode(
+                "uncertain_forecasts", "uncertain_episodes", p.uncertain, now_s,
+                f"{pid}'s position is uncertain (std {100 * sigma_m:.0f} cm, "
+                f"{_unseen_s(p.tracker, now_s):.1f} s since a pose was accepted): counted as "
+                "anywhere her forecast could reach from within 4 std, and she could have "
+                "walked since at the lost speed",
+            )  # fmt: skip
             p.uncertain = True
         elif p.uncertain:
             p.uncertain = False
             self.note(now_s, f"{pid}'s position is known again (std {100 * sigma_m:.0f} cm)")
+
+    def _edge_episode(
+        self, forecasts: str, episodes: str, ongoing: bool, now_s: float, text: str
+    ) -> None:
+        """One replan in an edge state: counted in ``forecasts``; a new episode (``ongoing``
+        False) is also counted in ``episodes`` and said in words (``notes``)."""
+        self.reactions[forecasts] += 1
+        if not ongoing:
+            self.reactions[episodes] += 1
+            self.note(now_s, text)
 
     def _reach_speed(self, speed_mps: float) -> float:
         """The speed of a too-fast person's reach disc: hers with the forecast's margin."""
@@ -820,6 +826,12 @@ class Pipeline:
             "effective_bound_m": self.effective_bound_m.tolist(),
             "reactions": dict(self.reactions),
         }
+
+
+def _unseen_s(tracker: PersonTracker, now_s: float) -> float:
+    """Seconds since the tracker last accepted a pose (0 if it never has)."""
+    seen = tracker.last_accept_s
+    return now_s - (seen if seen is not None else now_s)
 
 
 def _pos_std(tracker: PersonTracker, now_s: float) -> float:

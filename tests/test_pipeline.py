@@ -343,9 +343,14 @@ def test_a_lost_person_makes_her_reachable_disk_occupied_and_the_robot_holds() -
     assert after and all(kind in ("hold", "min-risk") and fb for _, kind, fb in after)
     # (the replan at exactly lost_after_s, from the 1 s dropout's wide estimate, falls back too)
     assert core.fallbacks == sum(1 for _, _, fb in kinds if fb) >= len(after)
-    # the robot does not press on towards its goal (it is at lower y) while she may be anywhere
-    ys = [r[1] for tk, r in zip([k[0] for k in kinds], refs, strict=True) if tk > 4.1]
-    assert max(ys) - min(ys) < 0.1
+    # the robot does not press on towards its goal while she may be anywhere: it holds or
+    # backs away from her growing disc, never more than a lattice cell nearer its goal
+    to_goal = [
+        float(np.linalg.norm(r[:2] - GOAL[:2]))
+        for tk, r in zip([k[0] for k in kinds], refs, strict=True)
+        if tk > 4.1
+    ]
+    assert to_goal and min(to_goal) > to_goal[0] - 0.05
     # the forecast the planner got: every cell within 1.5 m/s * (unseen + tau) (+ a cell)
     occ = core.last_occupancy
     assert occ is not None
