@@ -278,3 +278,22 @@ def test_the_paper_studys_coffee_walks_are_tracked_without_refusals(shared_data)
     # 0.15 m/s (the mocap's, not hers); the first version refused 26 of these 2132 samples and
     # restarted 3 tracks
     assert refused <= 1
+
+
+@pytest.mark.parametrize("dt_s", [0.0, 1e-3, 0.02, 0.0667, 0.4, 2.5])
+@pytest.mark.parametrize("var", [1.0, 9.0])
+def test_process_noise_is_filterpys_discrete_white_noise(dt_s: float, var: float) -> None:
+    """The tracker's Q, written out (filterpy's goes through scipy's block_diag, 0.8 ms a call),
+    is filterpy's own, bit for bit (so flights are unchanged), for the intervals streams have."""
+    from filterpy.common import Q_discrete_white_noise
+
+    from companion.tracker import process_noise
+
+    want = Q_discrete_white_noise(dim=2, dt=dt_s, var=var, block_size=2, order_by_dim=True)
+    got = process_noise(dt_s, var)
+    assert got.shape == (4, 4)
+    assert np.array_equal(got, want)
+    if dt_s > 0:  # and it is not all zeros: the position variance grows as var dt^4 / 4
+        assert got[0, 0] == pytest.approx(var * dt_s**4 / 4) and got[3, 3] == pytest.approx(
+            var * dt_s**2
+        )
