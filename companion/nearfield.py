@@ -83,14 +83,20 @@ def nearfield_grids(
     v = np.asarray(vel_xy_mps, dtype=np.float64).reshape(2)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
         raise ValueError("near-field position and velocity must be finite")
-    xc, yc = grid.centers_m()
+    xs = grid.x0_m + (np.arange(grid.nx) + 0.5) * grid.cell_m
+    ys = grid.y0_m + (np.arange(grid.ny) + 0.5) * grid.cell_m
     t_s = dt_s * np.arange(len(radii_m))
-    cx = np.clip(p[0] + v[0] * t_s, xc[0, 0], xc[0, -1])
-    cy = np.clip(p[1] + v[1] * t_s, yc[0, 0], yc[-1, 0])
-    d_m = np.hypot(xc[None] - cx[:, None, None], yc[None] - cy[:, None, None])
-    r = np.nan_to_num(radii_m, nan=-1.0)  # NaN: no cell (distances are >= 0)
-    occ = (d_m <= r[:, None, None]).astype(np.float64)
-    assert occ.shape == (len(radii_m), grid.ny, grid.nx)
+    cx = np.clip(p[0] + v[0] * t_s, xs[0], xs[-1])
+    cy = np.clip(p[1] + v[1] * t_s, ys[0], ys[-1])
+    occ = np.zeros((len(radii_m), grid.ny, grid.nx))
+    for k, r in enumerate(np.asarray(radii_m, dtype=np.float64)):
+        if not r >= 0.0:  # NaN (beyond the horizon): no cell
+            continue
+        # only the disc's bounding box of centres (a cell of slack each side) is measured
+        c0, c1 = np.searchsorted(xs, (cx[k] - r - grid.cell_m, cx[k] + r + grid.cell_m))
+        r0, r1 = np.searchsorted(ys, (cy[k] - r - grid.cell_m, cy[k] + r + grid.cell_m))
+        d_m = np.hypot(xs[None, c0:c1] - cx[k], ys[r0:r1, None] - cy[k])
+        occ[k, r0:r1, c0:c1] = d_m <= r
     return occ
 
 
@@ -106,9 +112,10 @@ def nearfield_sat(
     accel_max_mps2: float,
     n_sigma: float,
 ) -> NDArray[np.float64]:
-    """Summed-area tables (n_steps + 1, ny + 1, nx + 1) of the near-field of one track, to be
-    added to the forecast's ``sat``.  The standard deviations are the square roots of the largest
-    eigenvalues of the 2x2 position and velocity covariances."""
+    """Summed-area tables (n_on, ny + 1, nx + 1) of the near-field of one track over its steps
+    k = 0..n_on - 1 (those with t_k <= horizon_s; the forecast's later steps hold nothing), to
+    be added to the first n_on steps of the forecast's ``sat``.  The standard deviations are the
+    square roots of the largest eigenvalues of the 2x2 position and velocity covariances."""
     pc = np.asarray(pos_cov_m2, dtype=np.float64).reshape(2, 2)
     vc = np.asarray(vel_cov_m2ps2, dtype=np.float64).reshape(2, 2)
     if not (np.all(np.isfinite(pc)) and np.all(np.isfinite(vc))):
@@ -118,10 +125,9 @@ def nearfield_sat(
     radii = nearfield_radii_m(
         n_steps, dt_s, horizon_s, accel_max_mps2, pos_std_m, vel_std_mps, n_sigma, grid.cell_m
     )
-    # the near-field's steps (t_k <= horizon_s) are a prefix; the tables after it are zero, so
-    # only the prefix is built (the whole forecast window cost 15 ms a replan, the prefix 4)
+    # the near-field's steps (t_k <= horizon_s) are a prefix; the tables after it would be zero,
+    # so only the prefix is built (the whole forecast window cost 15 ms a replan, the prefix 4)
     n_on = int(np.count_nonzero(np.isfinite(radii)))
-    sat = np.zeros((radii.size, grid.ny + 1, grid.nx + 1), dtype=np.float64)
-    if n_on > 0:
-        sat[:n_on] = summed_area(nearfield_grids(grid, pos_xy_m, vel_xy_mps, radii[:n_on], dt_s))
-    return sat
+    if n_on == 0:
+        return np.zeros((0, grid.ny + 1, grid.nx + 1))
+    return summed_area(nearfield_grids(grid, pos_xy_m, vel_xy_mps, radii[:n_on], dt_s))

@@ -750,7 +750,9 @@ class Pipeline:
             self.grid, xy, tracker.velocity(), cov, vel_cov, dt, occ.n_steps,
             st.nearfield_horizon_s, st.nearfield_accel_mps2, st.nearfield_n_sigma,
         )  # fmt: skip
-        return replace(occ, sat=occ.sat + nf)  # union bound: the masses add
+        sat = occ.sat.copy()
+        sat[: nf.shape[0]] += nf  # union bound: the masses add (the near-field's steps only)
+        return replace(occ, sat=sat)
 
     def _uncertain_occupancy(
         self,
