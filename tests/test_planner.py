@@ -21,9 +21,9 @@ from companion.planner import (
     Plan,
     Planner,
     PlannerSettings,
-    bench_planner,
     blob_occupancy,
 )
+from tools.planner_bench import bench_planner
 
 BOUND_M = np.array([0.05, 0.05, 0.05])  # tracking-error half-widths
 START = np.array(PAPER_ROBOT_START_ENU_M)

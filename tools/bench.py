@@ -195,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         "fine": lambda: bench_fine(args.repeat),
         "fine_replayed": bench_fine_replayed,
     }
-    planner = _optional("companion.planner", "bench_planner")
+    planner = _optional("tools.planner_bench", "bench_planner")
     if planner is not None:
         sections["planner"] = planner
     sitl = _optional("sitl.bench", "lockstep_speed")
