@@ -1409,12 +1409,7 @@ def _pipeline_settings(cfg: DaemonConfig) -> PipelineSettings:
         escape_tol_m=TRACKING_TOL_M,  # measured, not simulated: docs/daemon.md "Tracking"
         plan_ahead_s=PLAN_AHEAD_S,  # a plan in by then takes over where the reference is
         tracker=replace(TrackerSettings(), lost_after_s=cfg.failsafe.person_lost_after_s),
-        planner=replace(
-            base.planner,
-            p_th=sc.p_th,
-            keep_out_side_m=sc.keep_out_side_m,
-            speed_mps=sc.robot_speed_mps,
-        ),
+        planner=base.planner.for_scenario(sc),
     )
 
 

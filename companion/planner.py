@@ -46,8 +46,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -117,15 +116,16 @@ class PlannerSettings:
         """The paper's setting: 0.25 m/s per axis, P_th = 1 %, l = 0.3 m, on a 5 cm lattice."""
         return PlannerSettings()
 
-    @staticmethod
-    def for_scenario(scenario: Scenario, **overrides: Any) -> PlannerSettings:
-        """The paper preset with the scenario's speed limit, keep-out side and P_th."""
-        base = {
-            "speed_mps": scenario.robot_speed_mps,
-            "keep_out_side_m": scenario.keep_out_side_m,
-            "p_th": scenario.p_th,
-        }
-        return PlannerSettings(**{**base, **overrides})
+    def for_scenario(self, scenario: Scenario) -> PlannerSettings:
+        """These settings with the scenario's speed limit, keep-out side and P_th: the one
+        derivation the daemon (``companion.daemon``) and the evaluation (``tools.evaluate``)
+        share, so both fly the same planner."""
+        return replace(
+            self,
+            speed_mps=scenario.robot_speed_mps,
+            keep_out_side_m=scenario.keep_out_side_m,
+            p_th=scenario.p_th,
+        )
 
     @staticmethod
     def coarse(cell_m: float = 0.1) -> PlannerSettings:

@@ -415,7 +415,8 @@ def test_settings_for_a_scenario_and_a_plan_that_starts_on_the_goal(planner: Pla
     from companion.scenario import load_scenario
 
     scn = load_scenario("paper-room")
-    s = PlannerSettings.for_scenario(scn, horizon_s=10.0)
+    base = PlannerSettings(speed_mps=1.0, p_th=0.2, keep_out_side_m=1.0, horizon_s=10.0)
+    s = base.for_scenario(scn)  # the scenario's three, the rest kept
     assert (s.speed_mps, s.keep_out_side_m, s.p_th, s.horizon_s) == (0.25, 0.3, 0.01, 10.0)
     plan = planner.plan(empty_forecast(20), GOAL, GOAL, 0.0)
     assert plan.kind == "goal" and plan.reached_goal and len(plan.times_s) == 1

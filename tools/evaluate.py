@@ -86,12 +86,7 @@ def run_one(
     ps = replace(
         es.pipeline,
         method=method,
-        planner=replace(
-            es.pipeline.planner,
-            p_th=scenario.p_th,
-            keep_out_side_m=scenario.keep_out_side_m,
-            speed_mps=scenario.robot_speed_mps,
-        ),
+        planner=es.pipeline.planner.for_scenario(scenario),
     )
     params, cert = load_vehicle_and_certificate()
     sim = SimVehicle(params, cert, make_disturbance(es.disturbance, params), seed=es.seed)
