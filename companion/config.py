@@ -59,11 +59,12 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from companion.errors import InputError
+from companion.grid import Room
 from companion.mavlink.heartbeat import HEARTBEAT_TIMEOUT_S
 from companion.mavlink.link import LinkSettings
 from companion.messages import check_id
@@ -120,67 +121,11 @@ _FAILSAFE_WHAT = {
 }
 
 
-@dataclass(frozen=True)
-class MavlinkConfig:
-    url: str = "udpin:127.0.0.1:14540"
-    setpoint_rate_hz: float = 50.0
-    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S  # companion.mavlink.heartbeat
-    autopilot_timeout_s: float = 60.0
-    telemetry_rate_hz: float = 50.0
-    system_id: int = 1
-    signing_key_file: str | None = None  # MAVLink 2 signing key (64 hex characters), or none
-    sign_key: bytes | None = field(default=None, repr=False)  # its secret, read at load time
-    signing: str | None = None  # "required" | "off" | None (not said): see unsigned_problem
-
-
-@dataclass(frozen=True)
-class FlightConfig:
-    arm: bool = True
-    takeoff: bool = True
-    takeoff_alt_m: float | None = None
-    land: bool = True
-    goal_enu_m: tuple[float, float, float] | None = None
-    start_on: str = "first_pose"
-    wait_for_person_s: float = 30.0
-    hold_at_goal_s: float = 1.0
-    exit_after_land: bool = True
-
-
-@dataclass(frozen=True)
-class FailsafeConfig:
-    person_lost_after_s: float = 1.0
-    lost_speed_mps: float = 1.5
-    resume_offboard_after_regain: bool = True  # docs/crash-restart.md
-
-
-@dataclass(frozen=True)
-class DaemonConfig:
-    """Everything ``wary companion`` needs; built by :func:`load_config` / :func:`parse_config`."""
-
-    scenario: Scenario
-    drone_id: str = "d0"
-    zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings.listening())
-    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
-    flight: FlightConfig = field(default_factory=FlightConfig)
-    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
-    method: str = "infer"
-    replan_period_s: float = 0.2
-    preset: str = "paper"  # companion.pipeline.PipelineSettings.preset
-    log_path: str | None = "wary-flight.mcap"
-    foxglove_port: int | None = None
-    source: str = "<config>"
-
-    @property
-    def goal_enu_m(self) -> tuple[float, float, float]:
-        return self.flight.goal_enu_m or self.scenario.robot_goal_m
-
-    @property
-    def takeoff_alt_m(self) -> float:
-        alt = self.flight.takeoff_alt_m
-        return float(self.scenario.robot_start_m[2] if alt is None else alt)
-
-    def with_overrides(self, **kw: Any) -> DaemonConfig:
-        return replace(self, **kw)
+def _toml_keys(cls: type) -> set[str]:
+    """The TOML keys a config table takes: its dataclass's fields, by their ``toml`` name where
+    the metadata gives one (None: not a key, e.g. a secret read at load time)."""
+    keys = {f.metadata.get("toml", f.name) for f in fields(cls)}
+    return {k for k in keys if k is not None}
 
 
 def _table(data: Mapping[str, Any], key: str, where: str) -> dict[str, Any]:
@@ -225,72 +170,56 @@ def _bool(table: Mapping[str, Any], key: str, default: bool, where: str) -> bool
     return v
 
 
-def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonConfig:
-    """Parsed TOML -> :class:`DaemonConfig`; the first thing wrong is one clear InputError."""
-    _only(data, _TOP, source)
-    # -- scenario: by name/path, or inline tables
-    inline = any(k in data for k in ("room", "human", "robot"))
-    if "scenario" in data and inline:
-        raise InputError(f"{source}: give either scenario = NAME or inline [room] [human] "
-                         "[robot] tables, not both")  # fmt: skip
-    if "scenario" in data:
-        name = data["scenario"]
-        if not isinstance(name, str):
-            raise InputError(f"{source} scenario: expected a name or path, got {name!r}")
-        path = Path(name)
-        if path.suffix and not path.is_absolute() and source not in ("<config>", ""):
-            path = Path(source).parent / path
+def _relative_to(source: str, path: Path) -> Path:
+    """A relative path in a config file is relative to that file's folder."""
+    if not path.is_absolute() and source not in ("<config>", ""):
+        return Path(source).parent / path
+    return path
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    url: str = "udpin:127.0.0.1:14540"
+    setpoint_rate_hz: float = 50.0
+    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S  # companion.mavlink.heartbeat
+    autopilot_timeout_s: float = 60.0
+    telemetry_rate_hz: float = 50.0
+    system_id: int = 1
+    signing_key_file: str | None = None  # MAVLink 2 signing key (64 hex characters), or none
+    # its secret, read at load time (not a TOML key)
+    sign_key: bytes | None = field(default=None, repr=False, metadata={"toml": None})
+    signing: str | None = None  # "required" | "off" | None (not said): see unsigned_problem
+
+    @classmethod
+    def from_table(cls, mt: Mapping[str, Any], source: str) -> MavlinkConfig:
+        """The ``[mavlink]`` table of the config file ``source``, checked."""
+        w = f"{source} [mavlink]"
+        _only(mt, _toml_keys(cls), w)
+        url = mt.get("url", cls.url)
+        if not isinstance(url, str):
+            raise InputError(f"{w} url: expected a string like udpin:127.0.0.1:14540, got {url!r}")
         try:
-            scenario = load_scenario(path if path.suffix else name)
+            LinkSettings(url=url)  # validates the URL
         except InputError as exc:
-            raise InputError(f"{source} scenario: {exc}") from None
-    elif inline:
-        scenario = parse_scenario({k: data[k] for k in _SCENARIO_TABLES if k in data}, source)
-    else:
-        raise InputError(f"{source}: needs scenario = NAME (e.g. paper-room) or inline [room] "
-                         "[human] [robot] tables")  # fmt: skip
-    drone_id = data.get("drone_id", "d0")
-    check_id(drone_id, f"{source} drone_id")
-
-    zt = _table(data, "zenoh", source)
-    try:
-        zenoh = (
-            ZenohSettings.from_mapping(zt, f"{source} [zenoh]")
-            if zt
-            else ZenohSettings.listening(DEFAULT_ENDPOINT)
+            raise InputError(f"{w} url: {exc}") from None
+        sysid = mt.get("system_id", 1)
+        if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 < sysid < 256:
+            raise InputError(f"{w} system_id: expected 1-255, got {sysid!r}")
+        signing_mode = mt.get("signing")
+        if signing_mode is not None and signing_mode not in SIGNING_MODES:
+            raise InputError(f"{w} signing: expected one of {list(SIGNING_MODES)}, "
+                             f"got {signing_mode!r}")  # fmt: skip
+        mav = cls(
+            url=url,
+            signing=signing_mode,
+            setpoint_rate_hz=_failsafe_value(mt, "setpoint_rate_hz", 50.0, w),
+            heartbeat_timeout_s=_failsafe_value(mt, "heartbeat_timeout_s", HEARTBEAT_TIMEOUT_S, w),
+            autopilot_timeout_s=_pos(mt, "autopilot_timeout_s", 60.0, w, 0.0, 3600.0),
+            telemetry_rate_hz=_failsafe_value(mt, "telemetry_rate_hz", 50.0, w),
+            system_id=sysid,
         )
-    except InputError as exc:  # ZenohSettings' own checks (mode, ...) do not know the file
-        msg = str(exc)
-        raise InputError(msg if msg.startswith(source) else f"{source} [zenoh]: {msg}") from None
-
-    mt = _table(data, "mavlink", source)
-    w = f"{source} [mavlink]"
-    _only(mt, {"url", "setpoint_rate_hz", "heartbeat_timeout_s", "autopilot_timeout_s",
-               "telemetry_rate_hz", "system_id", "signing_key_file", "signing"}, w)  # fmt: skip
-    url = mt.get("url", MavlinkConfig.url)
-    if not isinstance(url, str):
-        raise InputError(f"{w} url: expected a string like udpin:127.0.0.1:14540, got {url!r}")
-    try:
-        LinkSettings(url=url)  # validates the URL
-    except InputError as exc:
-        raise InputError(f"{w} url: {exc}") from None
-    sysid = mt.get("system_id", 1)
-    if isinstance(sysid, bool) or not isinstance(sysid, int) or not 0 < sysid < 256:
-        raise InputError(f"{w} system_id: expected 1-255, got {sysid!r}")
-    signing_mode = mt.get("signing")
-    if signing_mode is not None and signing_mode not in SIGNING_MODES:
-        raise InputError(f"{w} signing: expected one of {list(SIGNING_MODES)}, "
-                         f"got {signing_mode!r}")  # fmt: skip
-    mav = MavlinkConfig(
-        url=url,
-        signing=signing_mode,
-        setpoint_rate_hz=_failsafe_value(mt, "setpoint_rate_hz", 50.0, w),
-        heartbeat_timeout_s=_failsafe_value(mt, "heartbeat_timeout_s", HEARTBEAT_TIMEOUT_S, w),
-        autopilot_timeout_s=_pos(mt, "autopilot_timeout_s", 60.0, w, 0.0, 3600.0),
-        telemetry_rate_hz=_failsafe_value(mt, "telemetry_rate_hz", 50.0, w),
-        system_id=sysid,
-    )
-    if "signing_key_file" in mt:
+        if "signing_key_file" not in mt:
+            return mav
         kf = mt["signing_key_file"]
         if not isinstance(kf, str) or not kf.strip():
             raise InputError(f"{w} signing_key_file: expected a path string, got {kf!r}")
@@ -298,101 +227,200 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
             kp = Path(kf).expanduser()
         except RuntimeError:  # ~user of no such user
             raise InputError(f"{w} signing_key_file {kf!r}: cannot expand '~'") from None
-        if not kp.is_absolute() and source not in ("<config>", ""):
-            kp = Path(source).parent / kp
-        mav = with_signing_key(mav, str(kp))
+        return with_signing_key(mav, str(_relative_to(source, kp)))
 
-    ft = _table(data, "flight", source)
-    w = f"{source} [flight]"
-    _only(ft, {"arm", "takeoff", "takeoff_alt_m", "land", "goal", "start_on",
-               "wait_for_person_s", "hold_at_goal_s", "exit_after_land"}, w)  # fmt: skip
-    room = scenario.room
-    goal = None
-    if "goal" in ft:
-        g = ft["goal"]
-        if not (isinstance(g, list) and len(g) == 3 and all(is_finite_number(v) for v in g)):
-            raise InputError(f"{w} goal: expected [x, y, z] finite metres, got {g!r}")
-        goal = (float(g[0]), float(g[1]), float(g[2]))
-        if not (room.contains_xy(goal[0], goal[1]) and room.z_min_m <= goal[2] <= room.z_max_m):
-            raise InputError(f"{w} goal {list(goal)} is outside the room")
-    alt = None
-    if "takeoff_alt_m" in ft:
-        alt = _pos(ft, "takeoff_alt_m", 1.0, w, room.z_min_m, room.z_max_m)
-    start_on = ft.get("start_on", "first_pose")
-    if start_on not in START_ON:
-        raise InputError(f"{w} start_on: one of {START_ON}, got {start_on!r}")
-    arm = _bool(ft, "arm", True, w)
-    takeoff = _bool(ft, "takeoff", True, w)
-    if takeoff and not arm:
-        raise InputError(f"{w}: takeoff = true needs arm = true")
-    flight = FlightConfig(
-        arm=arm,
-        takeoff=takeoff,
-        takeoff_alt_m=alt,
-        land=_bool(ft, "land", True, w),
-        goal_enu_m=goal,
-        start_on=start_on,
-        wait_for_person_s=_pos(ft, "wait_for_person_s", 30.0, w, -1e-9, 3600.0),
-        hold_at_goal_s=_pos(ft, "hold_at_goal_s", 1.0, w, -1e-9, 3600.0),
-        exit_after_land=_bool(ft, "exit_after_land", True, w),
-    )
 
-    st = _table(data, "failsafe", source)
-    w = f"{source} [failsafe]"
-    _only(st, {"person_lost_after_s", "lost_speed_mps", "resume_offboard_after_regain"}, w)
-    fs = FailsafeConfig(
-        person_lost_after_s=_failsafe_value(st, "person_lost_after_s", 1.0, w),
-        lost_speed_mps=_failsafe_value(st, "lost_speed_mps", 1.5, w),
-        resume_offboard_after_regain=_bool(st, "resume_offboard_after_regain", True, w),
-    )
+@dataclass(frozen=True)
+class FlightConfig:
+    arm: bool = True
+    takeoff: bool = True
+    takeoff_alt_m: float | None = None
+    land: bool = True
+    goal_enu_m: tuple[float, float, float] | None = field(default=None, metadata={"toml": "goal"})
+    start_on: str = "first_pose"
+    wait_for_person_s: float = 30.0
+    hold_at_goal_s: float = 1.0
+    exit_after_land: bool = True
 
-    pt = _table(data, "pipeline", source)
-    w = f"{source} [pipeline]"
-    _only(pt, {"method", "replan_period_s", "preset"}, w)
-    from companion.pipeline import PRESETS
+    @classmethod
+    def from_table(cls, ft: Mapping[str, Any], source: str, room: Room) -> FlightConfig:
+        """The ``[flight]`` table, checked against the scenario's room."""
+        w = f"{source} [flight]"
+        _only(ft, _toml_keys(cls), w)
+        goal = None
+        if "goal" in ft:
+            g = ft["goal"]
+            if not (isinstance(g, list) and len(g) == 3 and all(is_finite_number(v) for v in g)):
+                raise InputError(f"{w} goal: expected [x, y, z] finite metres, got {g!r}")
+            goal = (float(g[0]), float(g[1]), float(g[2]))
+            if not (room.contains_xy(goal[0], goal[1]) and room.z_min_m <= goal[2] <= room.z_max_m):
+                raise InputError(f"{w} goal {list(goal)} is outside the room")
+        alt = None
+        if "takeoff_alt_m" in ft:
+            alt = _pos(ft, "takeoff_alt_m", 1.0, w, room.z_min_m, room.z_max_m)
+        start_on = ft.get("start_on", "first_pose")
+        if start_on not in START_ON:
+            raise InputError(f"{w} start_on: one of {START_ON}, got {start_on!r}")
+        arm = _bool(ft, "arm", True, w)
+        takeoff = _bool(ft, "takeoff", True, w)
+        if takeoff and not arm:
+            raise InputError(f"{w}: takeoff = true needs arm = true")
+        return cls(
+            arm=arm,
+            takeoff=takeoff,
+            takeoff_alt_m=alt,
+            land=_bool(ft, "land", True, w),
+            goal_enu_m=goal,
+            start_on=start_on,
+            wait_for_person_s=_pos(ft, "wait_for_person_s", 30.0, w, -1e-9, 3600.0),
+            hold_at_goal_s=_pos(ft, "hold_at_goal_s", 1.0, w, -1e-9, 3600.0),
+            exit_after_land=_bool(ft, "exit_after_land", True, w),
+        )
 
-    preset = pt.get("preset", "paper")
-    if preset not in PRESETS:
-        raise InputError(f"{w} preset: expected one of {', '.join(PRESETS)}, got {preset!r}")
-    method = pt.get("method", "infer")
-    if not isinstance(method, str):
-        raise InputError(f"{w} method: expected infer or fixed:BETA, got {method!r}")
-    from companion.pipeline import parse_method
 
+@dataclass(frozen=True)
+class FailsafeConfig:
+    person_lost_after_s: float = 1.0
+    lost_speed_mps: float = 1.5
+    resume_offboard_after_regain: bool = True  # docs/crash-restart.md
+
+    @classmethod
+    def from_table(cls, st: Mapping[str, Any], source: str) -> FailsafeConfig:
+        """The ``[failsafe]`` table: each value inside its safe range (``FAILSAFE_RANGES``)."""
+        w = f"{source} [failsafe]"
+        _only(st, _toml_keys(cls), w)
+        return cls(
+            person_lost_after_s=_failsafe_value(st, "person_lost_after_s", 1.0, w),
+            lost_speed_mps=_failsafe_value(st, "lost_speed_mps", 1.5, w),
+            resume_offboard_after_regain=_bool(st, "resume_offboard_after_regain", True, w),
+        )
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The ``[pipeline]`` table: the companion's preset, method and replan period."""
+
+    method: str = "infer"
+    replan_period_s: float = 0.2
+    preset: str = "paper"  # companion.pipeline.PipelineSettings.preset
+
+    @classmethod
+    def from_table(cls, pt: Mapping[str, Any], source: str) -> PipelineConfig:
+        from companion.pipeline import PRESETS, parse_method
+
+        w = f"{source} [pipeline]"
+        _only(pt, _toml_keys(cls), w)
+        preset = pt.get("preset", "paper")
+        if preset not in PRESETS:
+            raise InputError(f"{w} preset: expected one of {', '.join(PRESETS)}, got {preset!r}")
+        method = pt.get("method", "infer")
+        if not isinstance(method, str):
+            raise InputError(f"{w} method: expected infer or fixed:BETA, got {method!r}")
+        try:
+            parse_method(method)
+        except ValueError as exc:
+            raise InputError(f"{w} {exc}") from None
+        return cls(method, _pos(pt, "replan_period_s", 0.2, w, 0.0, 10.0), preset)
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Everything ``wary companion`` needs; built by :func:`load_config` / :func:`parse_config`."""
+
+    scenario: Scenario
+    drone_id: str = "d0"
+    zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings.listening())
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    flight: FlightConfig = field(default_factory=FlightConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    method: str = "infer"
+    replan_period_s: float = 0.2
+    preset: str = "paper"  # companion.pipeline.PipelineSettings.preset
+    log_path: str | None = "wary-flight.mcap"
+    foxglove_port: int | None = None
+    source: str = "<config>"
+
+    @property
+    def goal_enu_m(self) -> tuple[float, float, float]:
+        return self.flight.goal_enu_m or self.scenario.robot_goal_m
+
+    @property
+    def takeoff_alt_m(self) -> float:
+        alt = self.flight.takeoff_alt_m
+        return float(self.scenario.robot_start_m[2] if alt is None else alt)
+
+    def with_overrides(self, **kw: Any) -> DaemonConfig:
+        return replace(self, **kw)
+
+
+def _scenario(data: Mapping[str, Any], source: str) -> Scenario:
+    """``scenario = NAME|PATH`` or inline [room] [human] [robot] tables, not both."""
+    inline = any(k in data for k in ("room", "human", "robot"))
+    if "scenario" in data and inline:
+        raise InputError(f"{source}: give either scenario = NAME or inline [room] [human] "
+                         "[robot] tables, not both")  # fmt: skip
+    if inline:
+        return parse_scenario({k: data[k] for k in _SCENARIO_TABLES if k in data}, source)
+    if "scenario" not in data:
+        raise InputError(f"{source}: needs scenario = NAME (e.g. paper-room) or inline [room] "
+                         "[human] [robot] tables")  # fmt: skip
+    name = data["scenario"]
+    if not isinstance(name, str):
+        raise InputError(f"{source} scenario: expected a name or path, got {name!r}")
+    path = Path(name)
     try:
-        parse_method(method)
-    except ValueError as exc:
-        raise InputError(f"{w} {exc}") from None
-    replan = _pos(pt, "replan_period_s", 0.2, w, 0.0, 10.0)
+        return load_scenario(_relative_to(source, path) if path.suffix else name)
+    except InputError as exc:
+        raise InputError(f"{source} scenario: {exc}") from None
 
-    lt = _table(data, "log", source)
+
+def _zenoh(zt: Mapping[str, Any], source: str) -> ZenohSettings:
+    if not zt:
+        return ZenohSettings.listening(DEFAULT_ENDPOINT)
+    try:
+        return ZenohSettings.from_mapping(zt, f"{source} [zenoh]")
+    except InputError as exc:  # ZenohSettings' own checks (mode, ...) do not know the file
+        msg = str(exc)
+        raise InputError(msg if msg.startswith(source) else f"{source} [zenoh]: {msg}") from None
+
+
+def _log_path(lt: Mapping[str, Any], source: str) -> str | None:
     _only(lt, {"path"}, f"{source} [log]")
     log_path = lt.get("path", "wary-flight.mcap")
     if not isinstance(log_path, str):
         raise InputError(f"{source} [log] path: expected a path string, got {log_path!r}")
+    return log_path or None
 
-    fx = _table(data, "foxglove", source)
+
+def _foxglove_port(fx: Mapping[str, Any], source: str) -> int | None:
     _only(fx, {"port"}, f"{source} [foxglove]")
-    port = None
-    if "port" in fx:
-        p = fx["port"]
-        if isinstance(p, bool) or not isinstance(p, int) or not 0 <= p < 65536:
-            raise InputError(f"{source} [foxglove] port: expected 0-65535, got {p!r}")
-        port = p
+    if "port" not in fx:
+        return None
+    p = fx["port"]
+    if isinstance(p, bool) or not isinstance(p, int) or not 0 <= p < 65536:
+        raise InputError(f"{source} [foxglove] port: expected 0-65535, got {p!r}")
+    return p
+
+
+def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonConfig:
+    """Parsed TOML -> :class:`DaemonConfig`; the first thing wrong is one clear InputError.
+    Each table is read by its own config class (``from_table``, known keys from its fields)."""
+    _only(data, _TOP, source)
+    scenario = _scenario(data, source)
+    drone_id = data.get("drone_id", "d0")
+    check_id(drone_id, f"{source} drone_id")
+    zenoh = _zenoh(_table(data, "zenoh", source), source)
+    mav = MavlinkConfig.from_table(_table(data, "mavlink", source), source)
+    flight = FlightConfig.from_table(_table(data, "flight", source), source, scenario.room)
+    failsafe = FailsafeConfig.from_table(_table(data, "failsafe", source), source)
+    pipe = PipelineConfig.from_table(_table(data, "pipeline", source), source)
+    log_path = _log_path(_table(data, "log", source), source)
+    port = _foxglove_port(_table(data, "foxglove", source), source)
     return DaemonConfig(
-        scenario=scenario,
-        drone_id=drone_id,
-        zenoh=zenoh,
-        mavlink=mav,
-        flight=flight,
-        failsafe=fs,
-        method=method,
-        replan_period_s=replan,
-        preset=preset,
-        log_path=log_path or None,
-        foxglove_port=port,
-        source=source,
-    )
+        scenario=scenario, drone_id=drone_id, zenoh=zenoh, mavlink=mav, flight=flight,
+        failsafe=failsafe, method=pipe.method, replan_period_s=pipe.replan_period_s,
+        preset=pipe.preset, log_path=log_path, foxglove_port=port, source=source,
+    )  # fmt: skip
 
 
 def unsigned_problem(mav: MavlinkConfig, source: str, allow_unsigned: bool) -> str | None:
