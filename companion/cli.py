@@ -8,7 +8,11 @@ Example (a SITL sending to 14540, a bridge connecting to 7447)::
     wary mocap-bridge --generate straight --connect tcp/127.0.0.1:7447
 
 Ctrl-C (or SIGTERM) lands the vehicle, then exits; a second one exits without waiting for the
-landing.  One status line per phase change; at the end a ``summary {json}`` line.
+landing.  One status line per phase change on stdout; at the end a ``summary {json}`` line.
+Diagnostics (warnings, the MAVLink peer, the supervisor) go through :mod:`logging` to stderr.
+
+Nothing heavy is imported at module level (the daemon, pymavlink, zenoh, numba, scipy come in
+``run`` once the arguments are good), so ``--help`` and a usage error answer at once.
 """
 
 from __future__ import annotations
@@ -21,11 +25,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.config import CONFIG_DIR, load_config, unsigned_problem, with_signing_key
 from companion.errors import InputError
-from companion.zenoh_io import ZenohSettings
 
 log = logging.getLogger(__name__)
+# companion.config.CONFIG_DIR (tests/test_startup.py checks that they agree); importing
+# companion.config for it would pull in pymavlink and zenoh before --help
+CONFIG_DIR = Path(__file__).with_name("configs")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -97,6 +102,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def build_config(args: argparse.Namespace) -> Any:
     if not args.config:
         raise InputError("--config FILE is required (or --make-key FILE)")
+    from companion.config import load_config, with_signing_key
+    from companion.zenoh_io import ZenohSettings
+
     cfg = load_config(args.config)
     over: dict[str, Any] = {}
     if args.mavlink:
@@ -138,9 +146,9 @@ def run(args: argparse.Namespace) -> int:
 
     if getattr(args, "make_key", None):
         make_key_file(args.make_key)
-        print(f"wary companion: wrote a new MAVLink 2 signing key to {args.make_key} (mode 0600); "
-              "give the same file to wary sitl --sign-key, or provision it on the autopilot "
-              "(docs/signing.md)")  # fmt: skip
+        log.info("wrote a new MAVLink 2 signing key to %s (mode 0600); give the same file to "
+                 "wary sitl --sign-key, or provision it on the autopilot (docs/signing.md)",
+                 args.make_key)  # fmt: skip
         return 0
     if getattr(args, "provision_key", None):
         return _provision(args)
@@ -155,12 +163,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"wary companion: {src} ({state}): {info.messages} messages, the last logged at "
               f"{last} s (wall clock), written to {dst}")  # fmt: skip
         return 0
+    cfg = build_config(args)  # a key readable by others is warned about as it is read
+    from companion.config import unsigned_problem
     from companion.daemon import Daemon
 
-    cfg = build_config(args)  # a key readable by others is warned about as it is read
     unsigned = unsigned_problem(cfg.mavlink, args.config, bool(args.allow_unsigned))
     if unsigned:
-        log.warning("wary companion: %s", unsigned)
+        log.warning("%s", unsigned)
     # a thread that wakes for its setpoint tick should get the GIL within ~1 ms, not 5 ms
     sys.setswitchinterval(0.001)
     daemon = Daemon(cfg)
@@ -194,11 +203,11 @@ def _provision(args: argparse.Namespace) -> int:
         r = provision(args.mavlink, new_key, current, timeout_s=args.provision_timeout)
     except TimeoutError as exc:
         hint = ": is --sign-key the key the vehicle signs with now?" if current is not None else ""
-        print(f"wary companion: error: {exc}{hint}", flush=True)
+        log.error("%s%s", exc, hint)
         return 1
     where = f"autopilot {r.autopilot.kind.value} system {r.autopilot.system_id}"
     if not r.ok:
-        print(f"wary companion: error: {where}: {r.detail}", flush=True)
+        log.error("%s: %s", where, r.detail)
         return 1
     print(f"wary companion: {where} now signs with the key in {args.provision_key}", flush=True)
     return 0

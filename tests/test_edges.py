@@ -108,10 +108,11 @@ def test_predict_a_walk_at_or_past_the_edge(
             assert v > floor + 5.0, (ts[i], x1, y1, v)
     outside = np.any((xy[:, 0] > PAPER_ROOM.x_max_m) | (xy[:, 1] > PAPER_ROOM.y_max_m))
     if outside:
-        assert "wary predict: warning:" in err and "accepted" in err and "outside the room" in err
+        assert "WARNING tools.predict_cli:" in err and "accepted" in err
+        assert "outside the room" in err
         assert rep["notes"] and "outside the room" in rep["notes"][0]
     else:
-        assert "warning" not in err and rep["notes"] == []
+        assert "WARNING" not in err and rep["notes"] == []
 
 
 def test_predict_refuses_a_walk_further_out_than_the_margin(
@@ -372,7 +373,7 @@ def test_eval_flies_a_walk_past_the_edge(
     rc = main(["eval", "--walk", _csv(tmp_path / "w.csv", t, xy), "--json", str(out)])
     err = capsys.readouterr().err
     assert rc == 0, err
-    assert "wary eval: warning:" in err and "wary eval: note:" in err
+    assert "WARNING tools.eval_cli:" in err and "INFO tools.eval_cli: note:" in err
     res = json.loads(out.read_text())
     assert res["violations"] == 0 and res["reached_goal"]
     assert res["reactions"]["outside_room_episodes"] == 1

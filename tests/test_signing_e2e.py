@@ -363,8 +363,8 @@ def test_config_signing_key_file_must_be_a_path(capsys, tmp_path, value, match):
 
 def test_make_key_never_overwrites_and_companion_needs_a_config(capsys, tmp_path):
     key = tmp_path / "k"
-    rc, out, _ = _cli(capsys, "companion", "--make-key", str(key))
-    assert rc == 0 and "mode 0600" in out
+    rc, _, err = _cli(capsys, "companion", "--make-key", str(key))
+    assert rc == 0 and "mode 0600" in err  # a diagnostic (logging, stderr)
     first = key.read_text()
     assert len(first.strip()) == 64 and csigning.permission_warning(key) is None
     rc, _, err = _cli(capsys, "companion", "--make-key", str(key))

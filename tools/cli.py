@@ -1,9 +1,14 @@
 """The ``wary`` command: one entry point, one subcommand per job.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``.
-Modules are imported only when their subcommand runs, so ``wary --help`` stays fast.  Errors that
-users cause (bad files, bad flags) are raised as ``ValueError``/``OSError`` subclasses, printed as
-one line with a non-zero exit; set ``WARY_DEBUG=1`` for the traceback.
+Modules are imported only when their subcommand runs, and import their heavy dependencies (numba,
+scipy, zenoh, pymavlink, matplotlib) only inside ``run``, so ``wary --help``, ``wary COMMAND
+--help`` and a usage error answer in well under a second.  Errors that users cause (bad files, bad
+flags) are raised as ``ValueError``/``OSError`` subclasses, printed as one line
+``wary COMMAND: error: ...`` on stderr (argparse's form for a usage error) with a non-zero exit;
+set ``WARY_DEBUG=1`` for the traceback.  Diagnostics go through :mod:`logging` to stderr, one line
+a record, from ``--log-level`` up (``wary --log-level DEBUG COMMAND`` or ``wary COMMAND
+--log-level DEBUG``; tools/logsetup.py).
 """
 
 from __future__ import annotations
@@ -15,6 +20,8 @@ import os
 import signal
 import sys
 from collections.abc import Sequence
+
+from tools.logsetup import DEFAULT_LEVEL, add_log_level_argument, configure, level_name
 
 # name -> (module, one-line summary).  A subcommand whose module is not present is not offered.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -52,16 +59,36 @@ def build_parser(available: dict[str, tuple[str, str]]) -> argparse.ArgumentPars
         epilog="Run 'wary COMMAND --help' for the options of one command.",
     )
     parser.add_argument("--version", action="version", version="wary 0.1.0")
+    add_log_level_argument(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_mod, summary) in available.items():
         sub.add_parser(name, help=summary, add_help=False)
     return parser
 
 
+def _leading_log_level(top: argparse.ArgumentParser, args_list: list[str]) -> tuple[str, list[str]]:
+    """``wary --log-level LEVEL COMMAND ...``: the level given before the command (or the
+    default) and the arguments after it; a bad level is the top parser's usage error."""
+    if not args_list or not args_list[0].startswith("--log-level"):
+        return DEFAULT_LEVEL, args_list
+    head, sep, value = args_list[0].partition("=")
+    if head != "--log-level":
+        return DEFAULT_LEVEL, args_list
+    if not sep:
+        if len(args_list) < 2:
+            top.error("argument --log-level: expected one argument")
+        value, args_list = args_list[1], args_list[1:]
+    try:
+        return level_name(value), args_list[1:]
+    except ValueError as exc:
+        top.error(f"argument --log-level: {exc}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     available = _available()
     top = build_parser(available)
+    level, args_list = _leading_log_level(top, args_list)
     if not args_list or args_list[0] not in available:
         if not args_list:
             top.print_help()
@@ -72,7 +99,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     module = importlib.import_module(available[name][0])
     parser = argparse.ArgumentParser(prog=f"wary {name}", description=available[name][1])
     module.add_arguments(parser)
+    add_log_level_argument(parser)
+    parser.set_defaults(log_level=level)
     args = parser.parse_args(rest)
+    configure(args.log_level)
     args.command_line = "wary " + " ".join([name, *rest])  # for reports that quote the command
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         # started in the background of a non-interactive shell (`cmd &`, nohup, some CI runners)
