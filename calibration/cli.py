@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -11,6 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from calibration.errors import CalibrationError
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -156,15 +159,13 @@ def _print_summary(s: dict[str, Any], out: str | None) -> None:
         if g is not None and g < s["continuous_bound_m"][i]
     ]
     if low:
-        print(
-            f"WARNING: grid bound below the exact bound on axis {','.join(low)}: the grid solve "
-            "stopped before its value settled (not used for the certificate)"
-        )
+        log.warning("grid bound below the exact bound on axis %s: the grid solve stopped before "
+                    "its value settled (not used for the certificate)", ",".join(low))  # fmt: skip
     if s.get("wall_s") is not None:
         cpu = ", ".join(f"{k} {v:.1f} s" for k, v in s["grid_cpu_s"].items() if v is not None)
         print(f"wall time {s['wall_s']:.2f} s" + (f" (grid CPU time: {cpu})" if cpu else ""))
     if out:
-        print(f"wrote {out}")
+        log.info("wrote %s", out)
 
 
 def _write_json(path: str, obj: dict[str, Any]) -> None:

@@ -19,8 +19,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -32,6 +32,8 @@ from companion.grid import Grid
 from companion.predictor import Predictor
 from companion.scenario import load_scenario
 from companion.settings import PredictorSettings
+
+log = logging.getLogger(__name__)
 
 FINE_GOALS = ((-0.17, 2.60), (0.78, 1.71), (0.83, -0.70))
 
@@ -209,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
     for name, fn in sections.items():
         if wanted and name not in wanted:
             continue
-        print(f"bench {name} ...", file=sys.stderr, flush=True)
+        log.info("bench %s ...", name)
         res = fn()
         if res is None:
             continue
@@ -219,5 +221,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {k:22s} {v:.4g}" if isinstance(v, float) else f"  {k:22s} {v}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
-        print(f"wrote {args.json}")
+        log.info("wrote %s", args.json)
     return 0

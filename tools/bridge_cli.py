@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import math
 import sys
 import threading
@@ -43,6 +44,7 @@ from companion.zenoh_io import (
     open_session,
 )
 
+log = logging.getLogger(__name__)
 DEFAULT_Z_M = 1.7  # a walker's head, for walks recorded without height (pilot hats: 1.67 m)
 
 
@@ -328,6 +330,45 @@ class _Publishers:
         self._pub.close()
 
 
+class Progress:
+    """The bridge's progress line: redrawn in place (``\\r``) when ``err`` is a terminal;
+    elsewhere (a pipe, a file, journald) an INFO record every ``every_s`` and at the end, so that
+    no carriage return piles a whole replay into one line.  ``quiet``: nothing."""
+
+    def __init__(self, err: TextIO, quiet: bool, every_s: float = 10.0) -> None:
+        self.err = err
+        self.quiet = quiet
+        self.every_s = every_s
+        self.tty = _isatty(err)
+        self._last_s = -math.inf
+        self._drawn = False  # a line is on the terminal without its newline
+
+    def update(self, line: str, final: bool = False) -> None:
+        if self.quiet:
+            return
+        if self.tty:
+            print("\r" + line, end="\n" if final else "", file=self.err, flush=True)
+            self._drawn = not final
+            return
+        now_s = time.monotonic()
+        if final or now_s - self._last_s >= self.every_s:
+            self._last_s = now_s
+            log.info("%s", line)
+
+    def end(self) -> None:
+        """Finish a line drawn in place before another record is written below it."""
+        if self._drawn:
+            print(file=self.err, flush=True)
+            self._drawn = False
+
+
+def _isatty(stream: TextIO) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (ValueError, AttributeError):  # closed, or a buffer without a file
+        return False
+
+
 def _wait_subscriber(pubs: _Publishers, timeout_s: float, err: TextIO, quiet: bool) -> None:
     if timeout_s <= 0:
         return
@@ -335,7 +376,7 @@ def _wait_subscriber(pubs: _Publishers, timeout_s: float, err: TextIO, quiet: bo
     while not pubs.any_subscriber():
         if time.monotonic() > deadline:
             if not quiet:
-                print(f"mocap-bridge: no subscriber after {timeout_s:g} s; publishing", file=err)
+                log.warning("no subscriber after %g s; publishing", timeout_s)
             return
         time.sleep(0.02)
 
@@ -355,6 +396,7 @@ def replay(
     t0_wall_s = clock()
     started_s = time.monotonic()
     last_progress_s = 0.0
+    progress = Progress(err, quiet)
     loop_index = 0
     n = len(schedule.offset_s)
     while True:
@@ -363,11 +405,10 @@ def replay(
             off_s = base_s + float(schedule.offset_s[i])
             due_mono_s = started_s + off_s / rate
             if duration_s is not None and off_s / rate > duration_s:
-                if not quiet:
-                    line = progress_line(
-                        i, n, float(schedule.offset_s[i]), schedule.span_s, loop_index, people, rate
-                    )
-                    print("\r" + line + "  (--duration reached)", file=err, flush=True)
+                line = progress_line(
+                    i, n, float(schedule.offset_s[i]), schedule.span_s, loop_index, people, rate
+                )
+                progress.update(line + "  (--duration reached)", final=True)
                 return pubs.sent
             delay_s = due_mono_s - time.monotonic()
             if delay_s > 0:
@@ -379,10 +420,9 @@ def replay(
                 line = progress_line(
                     i + 1, n, float(schedule.offset_s[i]), schedule.span_s, loop_index, people, rate
                 )
-                print("\r" + line, end="", file=err, flush=True)
-        if not quiet:
-            line = progress_line(n, n, schedule.span_s, schedule.span_s, loop_index, people, rate)
-            print("\r" + line, file=err, flush=True)
+                progress.update(line)
+        line = progress_line(n, n, schedule.span_s, schedule.span_s, loop_index, people, rate)
+        progress.update(line, final=True)
         if not loop:
             return pubs.sent
         loop_index += 1
@@ -412,6 +452,7 @@ def run_live(args: argparse.Namespace, pubs: _Publishers, err: TextIO) -> int:
     frames = [0]
     last = [0.0]
     seen: set[str] = set()
+    progress = Progress(err, args.quiet)
 
     def on_frame(frame: list[BodySample]) -> None:
         with lock:
@@ -433,13 +474,8 @@ def run_live(args: argparse.Namespace, pubs: _Publishers, err: TextIO) -> int:
         if not args.quiet and time.monotonic() - last[0] > 0.5:
             last[0] = time.monotonic()
             rate_hz = frames[0] / max(1e-9, last[0] - started_s)
-            print(
-                f"\rmocap-bridge: {frames[0]} frames  {rate_hz:5.1f} Hz  "
-                f"people {sorted(seen)}  sent {pubs.sent}",
-                end="",
-                file=err,
-                flush=True,
-            )
+            progress.update(f"mocap-bridge: {frames[0]} frames  {rate_hz:5.1f} Hz  "
+                            f"people {sorted(seen)}  sent {pubs.sent}")  # fmt: skip
 
     stop = threading.Event()
 
@@ -453,8 +489,9 @@ def run_live(args: argparse.Namespace, pubs: _Publishers, err: TextIO) -> int:
     else:
         mtype, host = args.motioncapture
         run_motioncapture(mtype, host, on_frame, should_stop, options)
+    progress.end()
     if not args.quiet:
-        print(f"\nmocap-bridge: {frames[0]} frames, sent {pubs.sent}", file=err)
+        log.info("%d frames, sent %d", frames[0], pubs.sent)
     return pubs.sent
 
 
@@ -480,11 +517,8 @@ def run(args: argparse.Namespace) -> int:
                 pubs.declare(pid)
             _wait_subscriber(pubs, args.wait_subscriber, err, args.quiet)
             if schedule.skipped_same_time and not args.quiet:
-                print(
-                    f"mocap-bridge: skipped {schedule.skipped_same_time} samples whose time "
-                    "did not advance",
-                    file=err,
-                )
+                log.warning("skipped %d samples whose time did not advance",
+                            schedule.skipped_same_time)  # fmt: skip
             replay(schedule, pubs, args.rate, args.loop, args.duration, err, args.quiet)
     finally:
         pubs.close()

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import logging
 import math
 import multiprocessing as mp
 import os
@@ -227,12 +228,15 @@ def core_soak(a: argparse.Namespace, out: IO[str] = sys.stderr) -> list[dict[str
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tools.logsetup import configure
+
     a = _parser().parse_args(argv)
+    configure()
     _check(a)
     rows = core_soak(a)
     if a.json is not None:
         a.json.write_text(json.dumps({"core_soak": rows}, indent=1) + "\n")
-        print(f"wrote {a.json}", file=sys.stderr)
+        logging.getLogger(__name__).info("wrote %s", a.json)
     return 0
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import signal
@@ -76,7 +77,7 @@ def demo_walk(scenario: Scenario, walk_path: str | None = None, seed: int = 0) -
     walk = load_walk_spec(spec, scenario, seed=seed)
     warning = check_in_room(walk, scenario.room)
     if warning:
-        print(f"wary demo: warning: {warning}", file=sys.stderr)
+        logging.getLogger(__name__).warning("%s", warning)
     return walk
 
 

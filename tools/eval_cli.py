@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import logging
 import math
 import shlex
 import sys
@@ -20,6 +21,8 @@ from tools.faults import add_arguments as add_fault_arguments
 from tools.faults import from_args as faults_from_args
 from tools.faults import reaction_settings
 from tools.replay import check_in_room, load_walk_spec
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -242,11 +245,9 @@ def run_crossings(args: argparse.Namespace, settings: EvalSettings, command: str
                 jobs.append(CrossingJob(env, args.scenario, str(f), task, m, settings))
     if not args.quiet:
         for env, ch in zip(envs, choices, strict=True):
-            print(
-                f"{env}: {ch.persons} persons, {ch.eligible} long enough, {ch.buildable} with "
-                f"a crossing task, flying every {ch.every}: {len(ch.tasks)}",
-                file=sys.stderr,
-            )
+            log.info("%s: %d persons, %d long enough, %d with a crossing task, flying every %s: "
+                     "%d", env, ch.persons, ch.eligible, ch.buildable, ch.every,
+                     len(ch.tasks))  # fmt: skip
     results = run_jobs(jobs, workers=args.workers, progress=not args.quiet, fn=run_crossing_job)
     rows = write_report(results, args.out, command)
     with (args.out / "report.md").open("a") as fh:
@@ -258,7 +259,7 @@ def run_crossings(args: argparse.Namespace, settings: EvalSettings, command: str
          for env, ch in zip(envs, choices, strict=True)], indent=1))  # fmt: skip
     if not args.quiet:
         print((args.out / "report.md").read_text())
-        print(f"wrote {args.out}/metrics.json, crossings.json, report.md and plots")
+        log.info("wrote %s/metrics.json, crossings.json, report.md and plots", args.out)
     bad = sum(r["violations"] for r in rows if r["method"] == "infer")
     return 0 if bad == 0 else 1
 
@@ -306,14 +307,14 @@ def run(args: argparse.Namespace) -> int:
             for f in _walk_files(args.walks):
                 warning = check_in_room(load_walk_spec(str(f), scenario), scenario.room)
                 if warning and not args.quiet:
-                    print(f"wary eval: warning: {warning}", file=sys.stderr)
+                    log.warning("%s", warning)
                 for m in methods:
                     jobs.append(Job(scenario.name, args.scenario, f.name, str(f), 0, m, settings))
         results = run_jobs(jobs, workers=args.workers, progress=not args.quiet)
         rows = write_report(results, args.out, command)
         if not args.quiet:
             print((args.out / "report.md").read_text())
-            print(f"wrote {args.out}/metrics.json, report.md and plots")
+            log.info("wrote %s/metrics.json, report.md and plots", args.out)
         bad = sum(r["violations"] for r in rows if r["method"] == "infer")
         return 0 if bad == 0 else 1
     if not args.walk:
@@ -323,11 +324,11 @@ def run(args: argparse.Namespace) -> int:
     walk = load_walk_spec(args.walk, scenario, seed=args.seed)
     warning = check_in_room(walk, scenario.room)
     if warning:
-        print(f"wary eval: warning: {warning}", file=sys.stderr)
+        log.warning("%s", warning)
     res = run_one(scenario, walk, args.method, settings)
     res["walk"] = Path(args.walk).name if not args.walk.startswith("generate:") else args.walk
     for note in res["notes"]:
-        print(f"wary eval: note: {note}", file=sys.stderr)
+        log.info("note: %s", note)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
     if not args.quiet:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 from pathlib import Path
@@ -17,6 +18,8 @@ from companion.predictor import Predictor
 from companion.scenario import builtin_names, load_scenario
 from companion.settings import PredictorSettings
 from tools.replay import check_in_room, load_walk_spec, resample
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -242,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
     walk = load_walk_spec(args.walk, scenario, topic=args.topic, person=args.person, seed=args.seed)
     warning = check_in_room(walk, scenario.room)
     if warning:
-        print(f"wary predict: warning: {warning}", file=sys.stderr)
+        log.warning("%s", warning)
     t_s, xy_m = resample(walk, settings.dt_s)
     predictor = Predictor(settings, scenario.room, scenario.goals_m)
     rep = replay(
@@ -254,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
     )
     snaps = rep.pop("_snapshots")
     for note in rep["notes"]:
-        print(f"wary predict: warning: {note}", file=sys.stderr)
+        log.warning("%s", note)
     if not args.quiet:
         print(
             f"walk {walk.person_id!r} from {walk.source}: {walk.duration_s:.1f} s, "
@@ -275,11 +278,9 @@ def run(args: argparse.Namespace) -> int:
             )
     if args.json:
         args.json.write_text(json.dumps(rep))
-        if not args.quiet:
-            print(f"wrote {args.json}")
+        log.info("wrote %s", args.json)
     if args.plot:
         rep["_snapshots"] = snaps
         plot_report(rep, xy_m, scenario, args.plot)
-        if not args.quiet:
-            print(f"wrote {args.plot}")
+        log.info("wrote %s", args.plot)
     return 0

@@ -27,6 +27,7 @@ Nothing is asserted here: speed and growth are reported (docs/bench.md has the m
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import sys
@@ -351,5 +352,5 @@ def run_soak(seconds: float, json_path: Path | None, work_dir: str | None = None
     print_report(report, sys.stdout)
     if json_path is not None:
         Path(json_path).write_text(json.dumps({"soak": report}, indent=2) + "\n")
-        print(f"wrote {json_path}")
+        logging.getLogger(__name__).info("wrote %s", json_path)
     return 0 if report["companion_exit"] == 0 else 1
