@@ -121,7 +121,7 @@ def test_companion_cli_refuses_a_log_path_that_is_a_symlink_in_one_line(tmp_path
     rc = main(argv)
     err = capsys.readouterr().err.strip()
     # (--allow-unsigned: the demo config requires signing; its warning is a line of its own)
-    lines = [x for x in err.splitlines() if "MAVLink unsigned" not in x]
+    lines = [x for x in err.splitlines() if "MAVLink is unsigned" not in x]
     assert rc == 2 and len(lines) == 1 and "symbolic link" in lines[0], err
     assert victim.read_bytes() == PRECIOUS
 
