@@ -11,7 +11,14 @@ import pytest
 
 from companion.errors import InputError
 from companion.scenario import load_scenario
-from tools.soak import SoakSettings, long_walk, memory_summary, rss_mb, soak
+from tools.soak import (
+    SoakSettings,
+    companion_growth_after_first_min_mb,
+    long_walk,
+    memory_summary,
+    rss_mb,
+    soak,
+)
 
 
 def test_long_walk_is_continuous_inside_the_room_and_long_enough():
@@ -37,6 +44,20 @@ def test_memory_summary_and_rss():
 
     assert rss_mb(os.getpid()) > 10.0  # this Python process
     assert rss_mb(2**22 + 7) is None  # no such process
+
+
+def test_memory_growth_is_also_reported_past_the_first_minute():
+    """A warm-up step of 30 MB in the first minute, then 0.5 MB over the next two: the figure
+    issue 15 asks for is the 0.5, not the 30.5 that growth from t = 0 reports."""
+    t = [0.0, 30.0, 60.0, 90.0, 120.0, 150.0, 180.0]
+    m = [200.0, 230.0, 230.0, 230.2, 230.3, 230.4, 230.5]
+    s = memory_summary(t, m)
+    assert s["growth_mb"] == 30.5 and s["growth_after_first_min_mb"] == 0.5
+    assert memory_summary(t[:2], m[:2])["growth_after_first_min_mb"] is None  # too short
+    two = {"companion": s, "companion_core": memory_summary(t, [x + 100 for x in m])}
+    assert companion_growth_after_first_min_mb(two) == 1.0
+    two["companion_core"] = memory_summary(t[:2], m[:2])
+    assert companion_growth_after_first_min_mb(two) is None
 
 
 @pytest.mark.parametrize(
@@ -72,6 +93,8 @@ def test_short_soak_reports_meaningful_numbers(tmp_path):
         m = r["memory"][name]
         assert 10.0 < m["start_mb"] < 2000.0 and 10.0 < m["end_mb"] < 2000.0, (name, m)
         assert math.isfinite(m["slope_mb_per_h"]) and m["max_mb"] >= m["end_mb"]
+        assert m["growth_after_first_min_mb"] is None  # a 12 s soak has no minute past warm-up
+    assert r["rss_growth_after_first_min_mb"] is None
     # the person at 20 Hz for (at least) the soak; nothing lost on loopback
     assert r["poses_received"] >= 0.8 * 20 * 12
     assert r["poses_accepted"] == r["poses_received"] - sum(r["poses_dropped"].values())

@@ -46,6 +46,7 @@ from companion.scenario import Scenario, load_scenario
 
 SOAK_SCENARIO = "demo-crossing"
 DEFAULT_SOAK_S = 600.0
+WARMUP_S = 60.0  # memory growth is also reported from this far into the soak on
 
 
 @dataclass(frozen=True)
@@ -129,10 +130,13 @@ def child_pids(pid: int) -> list[int]:
 
 
 def memory_summary(t_s: list[float], mb: list[float]) -> dict[str, float | None]:
-    """First and last sample, growth, and the least-squares slope (MB per hour)."""
+    """First and last sample, growth from t = 0 and from the first sample at or after
+    ``WARMUP_S`` (None in a soak shorter than that), and the least-squares slope (MB per hour)."""
     if not mb:
-        return {"start_mb": None, "end_mb": None, "growth_mb": None, "slope_mb_per_h": None}
+        return {"start_mb": None, "end_mb": None, "growth_mb": None, "slope_mb_per_h": None,
+                "growth_after_first_min_mb": None}  # fmt: skip
     t, m = np.asarray(t_s), np.asarray(mb)
+    late = np.flatnonzero(t >= WARMUP_S)
 
     def slope(sel: NDArray[np.bool_]) -> float:
         return float(np.polyfit(t[sel], m[sel], 1)[0]) * 3600 if np.sum(sel) > 2 else 0.0
@@ -141,11 +145,20 @@ def memory_summary(t_s: list[float], mb: list[float]) -> dict[str, float | None]
         "start_mb": round(mb[0], 2),
         "end_mb": round(mb[-1], 2),
         "growth_mb": round(mb[-1] - mb[0], 2),
+        # past the warm-up (caches, compiled kernels, the first plans): what a long flight adds
+        "growth_after_first_min_mb": round(mb[-1] - float(m[late[0]]), 2) if late.size else None,
         "slope_mb_per_h": round(slope(np.ones(t.size, dtype=bool)), 2),
         # the second half alone: past the warm-up (caches, compiled kernels, first plans)
         "slope_second_half_mb_per_h": round(slope(t >= 0.5 * t[-1]), 2),
         "max_mb": round(max(mb), 2),
     }
+
+
+def companion_growth_after_first_min_mb(memory: dict[str, dict[str, Any]]) -> float | None:
+    """The companion's growth past the first minute: its main process plus its core process
+    (None when either has no sample that late)."""
+    parts = [memory[k].get("growth_after_first_min_mb") for k in ("companion", "companion_core")]
+    return None if any(v is None for v in parts) else round(sum(parts), 2)
 
 
 # -- the soak ------------------------------------------------------------------------------------
@@ -258,6 +271,7 @@ def soak(
         rig.close()  # the companion lands on SIGINT and prints its summary
     comp = rig.companion_summary()
     counters = rig.sitl_counters()
+    memory = {k: memory_summary(*v) for k, v in mem.items()}
     poses = comp.get("poses", {})
     drops = {k: v for k, v in poses.items() if k not in ("accepted", "received") and v}
     seen, missing = _transit_losses(rig.log_path) if rig.log_path.exists() else (0, 0)
@@ -270,7 +284,9 @@ def soak(
         "wall_s": round(time.monotonic() - t_wall0, 1),
         "walk": walk.source,
         "goals_sent": k_goal,
-        "memory": {k: memory_summary(*v) for k, v in mem.items()},
+        "memory": memory,
+        # the companion (its main and its core process) past the first minute: issue 15's figure
+        "rss_growth_after_first_min_mb": companion_growth_after_first_min_mb(memory),
         # every sample: [seconds into the soak, MB], to see where a growth happens
         "memory_samples": {
             k: [[round(t, 1), round(m, 2)] for t, m in zip(*v, strict=True)] for k, v in mem.items()
@@ -322,7 +338,8 @@ def print_report(r: dict[str, Any], out: IO[str]) -> None:
         lines.append(f"  rss {name:15s} {f(m['start_mb'])} -> {f(m['end_mb'])} MB "
                      f"(growth {f(m['growth_mb'], 2)} MB; slope {f(m['slope_mb_per_h'], 1)} "
                      f"MB/h, second half {f(m.get('slope_second_half_mb_per_h'), 1)} "
-                     "MB/h)")  # fmt: skip
+                     f"MB/h; after the first minute {f(m.get('growth_after_first_min_mb'), 2)} "
+                     "MB)")  # fmt: skip
     lines += [
         f"  poses              {r['poses_received']} received, {r['poses_accepted']} accepted, "
         f"dropped {r['poses_dropped'] or 0}, lost in transit {r['poses_lost_in_transit']}",
@@ -335,6 +352,8 @@ def print_report(r: dict[str, Any], out: IO[str]) -> None:
         f"{r['core_errors']}, SITL offboard losses {r['sitl_offboard_losses']}, refused "
         f"{r['sitl_refused'] or 0}, bound violations {r['sitl_bound_violations']}",
         f"  phases             {' '.join(r['phases'])}",
+        f"  companion growth   {f(r.get('rss_growth_after_first_min_mb'), 2)} MB after the first "
+        "minute (main + core process)",
     ]
     print("\n".join(lines), file=out, flush=True)
 
