@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+import logging
 import math
 import os
 import subprocess
@@ -18,6 +20,7 @@ from companion.messages import PoseMessage, PoseValidator, decode_pose
 from companion.zenoh_io import ReceiveQueue, Subscriber, ZenohSettings, open_session
 from tests.netutil import free_port, wait_until
 from tools.bridge_cli import (
+    Progress,
     build_schedule,
     loop_start_offset_s,
     progress_line,
@@ -185,6 +188,31 @@ class Listener:
         self.session.close()
 
 
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_redraws_only_at_a_terminal(caplog):
+    tty = _Tty()
+    p = Progress(tty, quiet=False)
+    p.update("1/3")
+    p.update("2/3")
+    p.update("3/3", final=True)
+    assert tty.getvalue() == "\r1/3\r2/3\r3/3\n" and not caplog.records
+    pipe = io.StringIO()
+    p = Progress(pipe, quiet=False, every_s=3600.0)
+    with caplog.at_level(logging.INFO, logger="tools.bridge_cli"):
+        for i in range(1, 100):
+            p.update(f"{i}/100")
+        p.update("100/100", final=True)
+    assert pipe.getvalue() == ""  # records only, through logging
+    assert [r.getMessage() for r in caplog.records] == ["1/100", "100/100"]
+    quiet = io.StringIO()
+    Progress(quiet, quiet=True).update("x", final=True)
+    assert quiet.getvalue() == ""
+
+
 @pytest.fixture
 def listener():
     li = Listener()
@@ -209,6 +237,11 @@ def test_bridge_process_publishes_a_walk_in_order(tmp_path, listener):
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "40/40 poses" in proc.stderr
+    # stderr is a pipe: log records, not a progress line redrawn with carriage returns (which
+    # journald would keep as one entry for the whole replay)
+    lines = proc.stderr.strip().splitlines()
+    assert lines and all(x.startswith("INFO tools.bridge_cli: ") for x in lines), lines
+    assert lines[-1].startswith("INFO tools.bridge_cli: mocap-bridge: 40/40 poses")
     assert wait_until(lambda: listener.collect(40), 5.0)
     validator = PoseValidator(PAPER_ROOM)
     msgs = []
