@@ -157,8 +157,13 @@ def memory_summary(t_s: list[float], mb: list[float]) -> dict[str, float | None]
 def companion_growth_after_first_min_mb(memory: dict[str, dict[str, Any]]) -> float | None:
     """The companion's growth past the first minute: its main process plus its core process
     (None when either has no sample that late)."""
-    parts = [memory[k].get("growth_after_first_min_mb") for k in ("companion", "companion_core")]
-    return None if any(v is None for v in parts) else round(sum(parts), 2)
+    total_mb = 0.0
+    for name in ("companion", "companion_core"):
+        v = memory[name].get("growth_after_first_min_mb")
+        if v is None:
+            return None
+        total_mb += float(v)
+    return round(total_mb, 2)
 
 
 # -- the soak ------------------------------------------------------------------------------------
