@@ -419,16 +419,28 @@ class _Buffers:
     def make(max_expansions: int) -> _Buffers:
         cap = 28 * max_expansions + 2  # each expansion adds at most 26 moves + wait + the goal
         hsize = 1 << max(10, (2 * cap).bit_length())
+        z = _touched_zeros
         return _Buffers(
             cap=cap,
-            n_ix=np.zeros(cap, np.int32), n_iy=np.zeros(cap, np.int32),
-            n_iz=np.zeros(cap, np.int32), n_k=np.zeros(cap, np.int32),
-            n_parent=np.zeros(cap, np.int32), n_g=np.zeros(cap),
-            n_closed=np.zeros(cap, np.bool_), n_isgoal=np.zeros(cap, np.bool_),
-            hkey=np.zeros(cap, np.int64), hg=np.zeros(cap), hnode=np.zeros(cap, np.int32),
-            tkeys=np.zeros(hsize, np.int64), tvals=np.zeros(hsize, np.int32),
-            tstamp=np.zeros(hsize, np.int32),
+            n_ix=z(cap, np.int32), n_iy=z(cap, np.int32), n_iz=z(cap, np.int32),
+            n_k=z(cap, np.int32), n_parent=z(cap, np.int32), n_g=z(cap, np.float64),
+            n_closed=z(cap, np.bool_), n_isgoal=z(cap, np.bool_), hkey=z(cap, np.int64),
+            hg=z(cap, np.float64), hnode=z(cap, np.int32),
+            tkeys=z(hsize, np.int64), tvals=z(hsize, np.int32), tstamp=z(hsize, np.int32),
         )  # fmt: skip
+
+    @property
+    def nbytes(self) -> int:
+        return sum(int(v.nbytes) for v in vars(self).values() if isinstance(v, np.ndarray))
+
+
+def _touched_zeros(n: int, dtype: type[np.generic]) -> NDArray[Any]:
+    """``n`` zeros, every page written now.  ``np.zeros`` maps pages that become resident only
+    when first written: a search reaching further than any before then page-faults mid-replan
+    and the process's memory steps up in flight (2.2 MB at minute 9.5 of a 10-minute soak)."""
+    out = np.empty(n, dtype)
+    out.fill(0)
+    return out
 
 
 _STATUS_TEXT = {

@@ -85,7 +85,9 @@ class GapStats:
     """Intervals between consecutive sends (seconds), kept in a ring of the last ``keep``."""
 
     def __init__(self, keep: int = 200_000) -> None:
-        self._gaps = np.zeros(keep)
+        # written now (np.full, not np.zeros): the ring is resident from the start instead of
+        # growing the process's memory page by page through its first hour at 50 Hz
+        self._gaps = np.full(keep, 0.0)
         self._n = 0
         self._lock = threading.Lock()
         self.max_s = 0.0
