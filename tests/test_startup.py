@@ -127,7 +127,6 @@ def test_log_level_filters_what_reaches_stderr(
             assert line.startswith(head), line
         else:
             assert err == ""
-    logging.getLogger().setLevel(logging.WARNING)  # leave the root as pytest found it
 
 
 def _record(msg: str, level: int = logging.WARNING, exc: bool = False) -> logging.LogRecord:
@@ -186,15 +185,17 @@ def test_configure_replaces_its_handler_and_writes_to_the_current_stderr(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     root = logging.getLogger()
-    try:
-        logsetup.configure("INFO", env={})
-        logsetup.configure("debug", env={})
-        ours = [h for h in root.handlers if isinstance(h, logsetup._StderrHandler)]
-        assert len(ours) == 1 and root.level == logging.DEBUG
-        logging.getLogger("wary.test").debug("x = %d", 3)
-        assert capsys.readouterr().err == "DEBUG wary.test: x = 3\n"
-    finally:
-        root.setLevel(logging.WARNING)
+    logsetup.configure("INFO", env={})
+    logsetup.configure("debug", env={})
+    ours = [h for h in root.handlers if isinstance(h, logsetup._StderrHandler)]
+    assert len(ours) == 1 and root.level == logging.DEBUG
+    logging.getLogger("wary.test").debug("x = %d", 3)
+    assert capsys.readouterr().err == "DEBUG wary.test: x = 3\n"
+    logsetup.unconfigure()
+    assert not any(isinstance(h, logsetup._StderrHandler) for h in root.handlers)
+    assert root.level == logging.WARNING
+    logging.getLogger("wary.test").info("not shown")
+    assert capsys.readouterr().err == ""
 
 
 def test_companion_cli_config_dir_is_the_configs() -> None:

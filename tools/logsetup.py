@@ -125,15 +125,23 @@ class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
         pass
 
 
+def unconfigure() -> None:
+    """Remove :func:`configure`'s handler and put the root logger back at WARNING (Python's
+    default): a test that ran ``wary`` in-process leaves no handler behind for the next one."""
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        if isinstance(h, _StderrHandler):
+            root.removeHandler(h)
+    root.setLevel(logging.WARNING)
+
+
 def configure(level: str = DEFAULT_LEVEL, env: Mapping[str, str] | None = None) -> logging.Handler:
     """Send records of ``level`` and up to stderr, one line each; replaces an earlier call's
     handler (``wary`` run twice in one process, as the tests do).  Returns the handler."""
     name = level_name(level)
     env = os.environ if env is None else env
+    unconfigure()
     root = logging.getLogger()
-    for h in list(root.handlers):
-        if isinstance(h, _StderrHandler):
-            root.removeHandler(h)
     handler = _StderrHandler()
     handler.setFormatter(
         OneLineFormatter(wants_timestamps(sys.stderr, env), stderr_is_journal(sys.stderr, env))
