@@ -141,9 +141,11 @@ def _record(msg: str, level: int = logging.WARNING, exc: bool = False) -> loggin
 
 def test_a_record_is_one_line_without_control_characters() -> None:
     fmt = logsetup.OneLineFormatter(timestamps=False, journal_priority=False)
-    hostile = "pose from \x1b[31mred\x1b[0m\r\nsecond line\x00"
+    hostile = "pose from \x1b[31mred\x1b[0m\r\nsecond line\x00 \x9b2J\tok é"
     line = fmt.format(_record(hostile))
-    assert line == "WARNING wary.test: pose from \\x1b[31mred\\x1b[0m | second line\\x00"
+    assert line == (
+        "WARNING wary.test: pose from \\x1b[31mred\\x1b[0m | second line\\x00 \\x9b2J\tok é"
+    )
     tb = fmt.format(_record("it failed", logging.ERROR, exc=True))
     assert "\n" not in tb and tb.startswith("ERROR wary.test: it failed | Traceback")
     assert tb.endswith("ValueError: bad | value")

@@ -30,7 +30,8 @@ DEFAULT_LEVEL = "INFO"
 # sd-daemon(3) priorities: <7> debug, <6> info, <4> warning, <3> error, <2> critical
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
                     logging.CRITICAL: 2}  # fmt: skip
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")  # every C0 control but tab and newline
+# every C0 control but tab and newline, DEL, and the C1 controls (U+009B is a one-character CSI)
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
 
 
 def level_name(text: str) -> str:
