@@ -10,14 +10,16 @@ import logging
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from companion.predictor import Predictor
 from companion.scenario import builtin_names, load_scenario
 from companion.settings import PredictorSettings
 from tools.replay import check_in_room, load_walk_spec, resample
+
+if TYPE_CHECKING:  # the predictor pulls in numba: imported in run(), so --help answers at once
+    from companion.predictor import Predictor
 
 log = logging.getLogger(__name__)
 
@@ -247,6 +249,8 @@ def run(args: argparse.Namespace) -> int:
     if warning:
         log.warning("%s", warning)
     t_s, xy_m = resample(walk, settings.dt_s)
+    from companion.predictor import Predictor
+
     predictor = Predictor(settings, scenario.room, scenario.goals_m)
     rep = replay(
         predictor,
