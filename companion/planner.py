@@ -437,7 +437,8 @@ class _Buffers:
 def _touched_zeros(n: int, dtype: type[np.generic]) -> NDArray[Any]:
     """``n`` zeros, every page written now.  ``np.zeros`` maps pages that become resident only
     when first written: a search reaching further than any before then page-faults mid-replan
-    and the process's memory steps up in flight (2.2 MB at minute 9.5 of a 10-minute soak)."""
+    and the process's memory steps up in flight (1.6 of these 16 MB were resident when made;
+    tests/test_memory.py)."""
     out = np.empty(n, dtype)
     out.fill(0)
     return out

@@ -3,9 +3,9 @@
 The bounded buffers the companion allocates up front (the planner's search buffers, the setpoint
 streamer's gap ring) are resident once allocated: ``np.zeros`` maps pages that count only once
 written, so before, a search reaching further than any before page-faulted mid-replan and the
-core's memory stepped up in flight (2.2 MB at minute 9.5 of a 10-minute soak), and the gap ring
-grew the main process by 1.4 MB an hour.  Measured here as the resident set (``VmRSS``) of this
-process across the allocation: it must rise by about the buffers' size at once.
+core's memory stepped up in flight (a 10-minute soak's core stepped up 2.2 MB at minute 9.5), and
+the gap ring grew the main process by 1.4 MB an hour.  Measured here as the resident set
+(``VmRSS``) of this process across the allocation: it must rise by about the buffers' size at once.
 """
 
 from __future__ import annotations
