@@ -199,18 +199,6 @@ class LatencyStats:
         return out
 
 
-class _OneItem:
-    """What PoseIntake.poll reads of its queue (drain, overflowed), holding one item."""
-
-    def __init__(self, item: tuple[str, bytes, float], overflowed: int) -> None:
-        self._items = [item]
-        self.overflowed = overflowed
-
-    def drain(self) -> list[tuple[str, bytes, float]]:
-        out, self._items = self._items, []
-        return out
-
-
 class Daemon:
     """``wary companion``: build with a config, call :meth:`run` (blocks until the end)."""
 
@@ -253,8 +241,7 @@ class Daemon:
         self._goal_at_mono_s = 0.0
         self.newest_pose: tuple[float, float] | None = None  # (t_wall, rx_wall)
         self.poses_seen = 0  # accepted poses of anyone, since the start
-        self._current_rx_s = 0.0  # arrival (wall) of the pose being handed to the pipeline
-        self.intake = PoseIntake(self.session, sc.room, self._on_pose, log=self.log)
+        self.intake = PoseIntake(self.session, sc.room, log=self.log)
         self.goal_intake = GoalIntake(self.session, cfg.drone_id, sc.room)
         self.goal_enu_m = np.asarray(cfg.goal_enu_m, dtype=np.float64)
         self.goal_changed = False
@@ -357,13 +344,13 @@ class Daemon:
         self.say(f"phase {phase}")
 
     # ---------------------------------------------------------------- callbacks (other threads)
-    def _on_pose(self, person_id: str, t_wall_s: float, xy_m: NDArray[np.float64]) -> None:
+    def _on_pose(
+        self, person_id: str, t_wall_s: float, xy_m: NDArray[np.float64], rx_wall_s: float
+    ) -> None:
         # called from the core loop (PoseIntake.poll), never from zenoh's thread; the pose goes
         # to the core process with the next tick, on the monotonic time base
         t_s = t_wall_s - self.wall_minus_mono_s
-        self._pending.append(
-            (person_id, t_s, float(xy_m[0]), float(xy_m[1]), t_wall_s, self._current_rx_s)
-        )
+        self._pending.append((person_id, t_s, float(xy_m[0]), float(xy_m[1]), t_wall_s, rx_wall_s))
         if self._start_on_pose and self._first_pose_after_ready_mono_s is None:
             self._first_pose_after_ready_mono_s = t_s
         self.poses_seen += 1
@@ -611,6 +598,7 @@ class Daemon:
                 return
             core.reset(self.start_enu_m, anchor)
             self.anchor_mono_s = anchor
+            self._log_core_clock(anchor)
         anchor = self.anchor_mono_s
         # grid points SETTLE_S in the past: every pose stamped before them has arrived (transit
         # is a few ms), so the core sees the same sequence as in lockstep
@@ -647,6 +635,21 @@ class Daemon:
         ]
         self._track_pending = []
         core.tick(k_to, poses, send_goal, goal_at - anchor, track)
+
+    def _log_core_clock(self, anchor_mono_s: float) -> None:
+        """The flight log's ``/core_clock``: the wall time of core time 0 and the pose that set
+        it (none: the mission start).  It is the first pose handed to the pipeline, which need
+        not be the first pose logged: an id seen once and forgotten before it became a person
+        (``ValidatorSettings.unconfirmed_forget_after_s``) never reaches the core."""
+        if self.log is None:
+            return
+        first = self._pending[0] if self._pending else None
+        t0_wall_s = anchor_mono_s + self.wall_minus_mono_s if first is None else first[4]
+        rec = {"t0": t0_wall_s, "id": None if first is None else first[0]}
+        try:
+            self.log.log("/core_clock", rec, int(round(t0_wall_s * 1e9)))
+        except Exception as exc:  # noqa: BLE001 - the supervisor sees a failing log writer
+            self.core_last_error = f"log /core_clock: {exc}"
 
     def _report_late_plans(self, core: CoreProcess) -> None:
         """Core loop: late plans the streamer discarded are said, and the core carries on from
@@ -754,17 +757,9 @@ class Daemon:
         return bool(np.all(np.abs(pos_enu_m - self.goal_enu_m) <= box + TRACKING_TOL_M))
 
     def _poll_poses(self) -> None:
-        # PoseIntake.poll drains its queue, validates and calls _on_pose.  To know each accepted
-        # pose's arrival time (the transit part of the latency report), hand it the queued items
-        # one at a time through a one-item stand-in queue.
-        real = self.intake.queue
-        try:
-            for item in real.drain():
-                self._current_rx_s = item[2]
-                self.intake.queue = _OneItem(item, real.overflowed)  # type: ignore[assignment]
-                self.intake.poll()
-        finally:
-            self.intake.queue = real
+        """The poses the intake accepted since the last pass, each with its arrival time."""
+        for pose in self.intake.poll():
+            self._on_pose(pose.person_id, pose.t_s, pose.xy_m, pose.rx_s)
 
     def _publish(self, what: str, obj: dict[str, Any]) -> None:
         try:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
@@ -40,6 +41,18 @@ from companion.messages import (
 from companion.zenoh_io import ReceiveQueue, Subscriber
 
 OnPose = Callable[[str, float, np.ndarray], None]
+
+
+class AcceptedPose(NamedTuple):
+    """A pose handed on to the pipeline: whose, stamped when (wall, s), where (room frame x, y,
+    m), and when it arrived (wall, s; the transit part of the daemon's latency report)."""
+
+    person_id: str
+    t_s: float
+    xy_m: np.ndarray
+    rx_s: float
+
+
 logger = logging.getLogger(__name__)
 
 
@@ -54,7 +67,7 @@ class PoseIntake:
         self,
         session: zenoh.Session,
         room: Room,
-        on_pose: OnPose,
+        on_pose: OnPose | None = None,
         log: FlightLog | None = None,
         settings: ValidatorSettings | None = None,
         queue_len: int = 8192,
@@ -64,12 +77,13 @@ class PoseIntake:
         self._on_pose = on_pose
         self._log = log
         self.last_accepted: dict[str, PoseMessage] = {}
-        self._held: dict[str, list[PoseMessage]] = {}  # poses of ids not yet a person
+        self._held: dict[str, list[tuple[PoseMessage, float]]] = {}  # ids not yet a person
         self._sub = Subscriber(session, POSE_KEY_EXPR, self.queue)
 
-    def poll(self) -> int:
-        """Handle everything queued; returns how many poses were accepted."""
-        accepted = 0
+    def poll(self) -> list[AcceptedPose]:
+        """Handle everything queued; returns the poses handed on to the pipeline, in order, each
+        with its arrival time (and calls ``on_pose`` with each, if one was given)."""
+        accepted: list[AcceptedPose] = []
         for item in self.queue.drain():
             key, payload, rx_s = item
             takeovers = self.validator.takeovers
@@ -81,11 +95,10 @@ class PoseIntake:
             self.last_accepted[out.person_id] = out
             if self.validator.takeovers != takeovers:  # a new stream: the held poses are not hers
                 self._held.pop(out.person_id, None)
-            self._hand_on(out)
-            accepted += 1
+            accepted += self._hand_on(out, rx_s)
         return accepted
 
-    def _hand_on(self, msg: PoseMessage) -> None:
+    def _hand_on(self, msg: PoseMessage, rx_s: float) -> list[AcceptedPose]:
         """To the pipeline once the id is a person (with the poses held back till then)."""
         pid = msg.person_id
         state = self.validator.people.get(pid)
@@ -93,12 +106,17 @@ class PoseIntake:
             if len(self._held) >= 2 * self.validator.settings.max_people:
                 self._held = {k: v for k, v in self._held.items() if k in self.validator.people}
             held = self._held.setdefault(pid, [])
-            held.append(msg)
+            held.append((msg, rx_s))
             # only the poses of the id's current stream (it may have been forgotten since)
             del held[: -(state.stream.poses if state is not None else 1)]
-            return
-        for m in [*self._held.pop(pid, []), msg]:
-            self._on_pose(m.person_id, m.t_s, np.array(m.p_room_m[:2]))
+            return []
+        out = []
+        for m, rx in [*self._held.pop(pid, []), (msg, rx_s)]:
+            pose = AcceptedPose(m.person_id, m.t_s, np.array(m.p_room_m[:2]), rx)
+            if self._on_pose is not None:
+                self._on_pose(pose.person_id, pose.t_s, pose.xy_m)
+            out.append(pose)
+        return out
 
     def _dropped(self, out: Drop, key: str, payload: bytes, rx_s: float) -> None:
         if out.reason is DropReason.TOO_MANY_PEOPLE and self.validator.refused_people == 1:

@@ -93,7 +93,7 @@ def test_real_time_core_makes_the_lockstep_plans(flight):
     from companion.pipeline import Pipeline
 
     recs = list(read_log(flight["_rig"].log_path))
-    t0 = next(r.data["t"] for r in recs if r.topic == "/poses")
+    t0 = next(r.data["t0"] for r in recs if r.topic == "/core_clock")  # core time 0
     real = [(round(r.data["t"][0] - t0, 2), np.asarray(r.data["p"])) for r in recs
             if r.topic == "/plan"]  # fmt: skip
     cfg = load_config("demo")

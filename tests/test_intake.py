@@ -116,3 +116,36 @@ def test_goal_intake_keeps_latest_valid_goal(sessions):
     assert goals.dropped == {"not_json": 1, "outside_room": 1}
     assert goals.poll() is None and goals.goal is not None
     goals.close()
+
+
+@pytest.mark.network
+def test_poll_returns_the_poses_handed_on_with_their_arrival_times(sessions):
+    """The intake returns what it hands to the pipeline, each pose with the wall time it
+    arrived (the transit part of the daemon's latency report), in order, the poses held while
+    the id was not yet a person included; garbage in between is not among them.  (Before, the
+    daemon swapped the intake's queue for a one-item stand-in to learn a pose's arrival time.)"""
+    daemon, sender = sessions
+    # no callback: the returned list is the hand-on; the poses below are published in a burst,
+    # stamped up to 0.8 s ahead of their arrival
+    intake = PoseIntake(
+        daemon, ROOM, settings=ValidatorSettings(max_time_offset_s=30.0, ahead_tol_s=30.0)
+    )
+    pub = Publisher(sender)
+    key = pose_key("h0")
+    t0 = time.time()
+    _pump_until_seen(pub, intake, key, encode_pose(PoseMessage("h0", t0, 0, (0.0, 0.0, 1.7))))
+    got = intake.poll()
+    received = intake.counters()["received"]
+    good = [PoseMessage("h0", t0 + 0.1 * (i + 1), i + 1, (0.05 * i, 0.0, 1.7)) for i in range(8)]
+    for m in good:
+        pub.put(key, encode_pose(m))
+        pub.put(key, b"not a pose")
+    assert wait_until(lambda: intake.counters()["received"] >= received + 16, 10.0)
+    got += intake.poll()
+    assert intake.counters()["not_json"] == 8
+    last = [(p.t_s, tuple(p.xy_m)) for p in got][-len(good) :]
+    assert last == [(m.t_s, m.p_room_m[:2]) for m in good]
+    assert all(p.person_id == "h0" for p in got)
+    rx = [p.rx_s for p in got]
+    assert rx == sorted(rx) and t0 <= rx[0] and rx[-1] <= time.time()
+    intake.close()

@@ -485,16 +485,36 @@ def public(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in summary.items() if not k.startswith("_")}
 
 
-def first_seen_seq(log_path: str | os.PathLike[str]) -> int:
-    """The bridge's sequence number of the first pose the companion logged (0 if none): the
-    bridge may publish its first samples before its Zenoh session has reached the companion's,
-    and the companion's core clock starts at the first pose it sees."""
+def core_clock_t0(log_path: str | os.PathLike[str]) -> tuple[float, str | None] | None:
+    """The wall time of the companion's core time 0 and the id of the pose that set it (the
+    flight log's ``/core_clock``), or None if the log has none."""
     from companion.flightlog import read_log
 
     for r in read_log(log_path):
-        if r.topic == "/poses":
+        if r.topic == "/core_clock":
+            return float(r.data["t0"]), r.data.get("id")
+    return None
+
+
+def first_seen_seq(log_path: str | os.PathLike[str]) -> int:
+    """The bridge's sequence number of the first pose the companion's core saw (0 if none): the
+    bridge may publish its first samples before its Zenoh session has reached the companion's,
+    and an id seen once and forgotten before it became a person never reaches the core, whose
+    clock starts at the first pose handed to it (``/core_clock``)."""
+    from companion.flightlog import read_log
+
+    clock = core_clock_t0(log_path)
+    first: int | None = None
+    for r in read_log(log_path):
+        if r.topic != "/poses":
+            continue
+        if first is None:
+            first = int(r.data.get("seq", 0))
+        if clock is None:
+            return first
+        if r.data.get("id") == clock[1] and abs(float(r.data["t"]) - clock[0]) < 1e-6:
             return int(r.data.get("seq", 0))
-    return 0
+    return first or 0
 
 
 def walk_as_seen(summary: dict[str, Any]) -> Any:  # a tools.walkio.Walk
