@@ -101,6 +101,11 @@ class GcsObserver:
         with self._lock:
             return self.samples[-1]
 
+    def last_position(self) -> Sample:
+        """The latest LOCAL_POSITION_NED sample (the latest sample may be a heartbeat)."""
+        with self._lock:
+            return next(s for s in reversed(self.samples) if s.pos_enu_m is not None)
+
     def read_param(self, name: str, timeout_s: float = 3.0) -> float | None:
         """PARAM_REQUEST_READ ``name``; its value, or None if no answer within ``timeout_s``."""
         with self._lock:

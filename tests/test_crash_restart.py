@@ -87,7 +87,7 @@ def test_daemon_sigkilled_holds_log_recovers_restart_takes_over_survives_outage_
         first.kill()
         kill_s = time.time()
         first.stop()  # (closes the launcher's files; the process is gone)
-        at_kill = obs.last()
+        at_kill = obs.last_position()
         # the SITL's failsafe: offboard setpoints lost for COM_OF_LOSS_T -> hold where it is
         assert wait_until(lambda: obs.last().mode == "LOITER", 5.0), obs.last()
         hold_s = time.time()
