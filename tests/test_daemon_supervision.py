@@ -75,6 +75,7 @@ class Recorder:
 
     def __post_init__(self) -> None:
         self._stop = threading.Event()
+        self._lock = threading.Lock()  # the three lists grow together
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
@@ -85,15 +86,20 @@ class Recorder:
             f = sp.last_setpoint
             if f is not None and f is not last:
                 last = f
-                self.t_s.append(time.monotonic())
-                self.pos_ned_m.append(f.pos_ned_m)
-                self.sent.append(sp.sent)
+                with self._lock:
+                    self.t_s.append(time.monotonic())
+                    self.pos_ned_m.append(f.pos_ned_m)
+                    self.sent.append(sp.sent)
+
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(times, NED positions) of the sends so far, of the same length."""
+        with self._lock:
+            return np.asarray(self.t_s), np.asarray(self.pos_ned_m)
 
     def hold_after(self, t_fault_s: float, still_s: float = 0.5) -> float | None:
         """Seconds from the fault to the first send after it from which the position stays
         within 1 mm for ``still_s`` while sends go on (>= 40 per second)."""
-        t = np.asarray(self.t_s)
-        p = np.asarray(self.pos_ned_m)
+        t, p = self._arrays()
         for i in np.nonzero(t >= t_fault_s)[0]:
             window = (t >= t[i]) & (t <= t[i] + still_s)
             if t[-1] < t[i] + still_s or window.sum() < 40 * still_s * 0.8:
@@ -104,13 +110,13 @@ class Recorder:
 
     def last_enu_m(self) -> np.ndarray:
         """The latest streamed position, room frame (ENU)."""
-        n, e, d = self.pos_ned_m[-1]
+        with self._lock:
+            n, e, d = self.pos_ned_m[-1]
         return np.array([e, n, -d])
 
     def moving_at(self, t_s: float) -> bool:
         """The streamed reference moved over the 0.2 s before ``t_s``."""
-        t = np.asarray(self.t_s)
-        p = np.asarray(self.pos_ned_m)
+        t, p = self._arrays()
         w = (t >= t_s - 0.2) & (t <= t_s)
         return bool(w.sum() >= 2 and np.max(np.ptp(p[w], axis=0)) > 0.01)
 
