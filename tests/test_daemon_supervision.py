@@ -9,9 +9,11 @@ session closed, the log's file descriptor closed.  A recorder reads every setpoi
 sends (its ``last_setpoint``, with the count of sends); the hold is the first moment after the
 fault from which the streamed position stays put while setpoints keep flowing.
 
-The restartable faults share one flight (module fixture; the tests run in file order): after
-each, the core (or the streamer) is restarted and the mission goes on from the hold, towards a
-new goal sent on Zenoh.  The Zenoh and log-writer faults end their flight in a landing.
+The Zenoh and log-writer faults end their flight in a landing: each has a flight of its own,
+flown first (so that no other flight of this file is in the air meanwhile).  The restartable
+faults share one flight (module fixture; the tests run in file order): after each, the core (or
+the streamer) is restarted and the mission goes on from the hold, towards a new goal sent on
+Zenoh.
 """
 
 from __future__ import annotations
@@ -256,6 +258,46 @@ def _restartable(flight: Flight, inject: Any, part: str, said: str, within_s: fl
     flight.new_leg()  # the mission goes on from the hold
 
 
+def _landed_after_fault(tmp_path: Path, inject: Any, part: str) -> None:
+    """A fresh flight; ``inject(daemon)`` breaks a part that is not restarted: the daemon holds
+    within 1 s, says why, lands, and exits with status 1."""
+    f = _start(tmp_path)
+    try:
+        f.new_leg()
+        t_f = time.monotonic()
+        inject(f.daemon)
+        _assert_hold(f, t_f, HOLD_WITHIN_S, part)
+        f.fault_line(part)
+        f.thread.join(60.0)
+        assert not f.thread.is_alive(), f.out.lines[-10:]
+        st = f.daemon.telemetry.state()
+        phases = [s for s in f.out.lines if "phase" in s][-3:]
+        print(f"{part}: exit {f.result.get('code')}, {phases}")
+        assert f.result.get("code") == 1
+        assert "wary companion: phase landed" in f.out.lines
+        assert st.pos_enu_m is not None and st.pos_enu_m[2] < 0.1
+    finally:
+        _stop(f)
+
+
+def test_zenoh_session_closed_holds_within_1s_then_lands(tmp_path: Path) -> None:
+    """No poses can come: the drone cannot see people, so it holds and lands."""
+    _landed_after_fault(tmp_path, lambda d: d.session.close(), "zenoh")
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_log_file_failing_holds_within_1s_then_lands(tmp_path: Path) -> None:
+    """The flight log's file turns into /dev/full (every write: ENOSPC, a full disk)."""
+
+    def disk_full(d: Daemon) -> None:
+        assert d.log is not None
+        full = os.open("/dev/full", os.O_WRONLY)
+        os.dup2(full, d.log._file.fileno())
+        os.close(full)
+
+    _landed_after_fault(tmp_path, disk_full, "log_writer")
+
+
 def test_core_process_sigkilled_holds_within_1s_restarts_and_flies_on(flight: Flight) -> None:
     """Finding 1: SIGKILL of the pipeline's child process.  Before, the core thread died on
     ConnectionResetError and the streamer flew the old plan to its end."""
@@ -365,43 +407,3 @@ def test_late_plan_is_discarded_and_the_setpoint_never_jumps(flight: Flight) -> 
     assert any("discarded late plan" in s for s in flight.out.lines)
     assert d.late_plans_discarded >= 1
     flight.new_leg()  # and the core flies on from the flown reference
-
-
-def _landed_after_fault(tmp_path: Path, inject: Any, part: str) -> None:
-    """A fresh flight; ``inject(daemon)`` breaks a part that is not restarted: the daemon holds
-    within 1 s, says why, lands, and exits with status 1."""
-    f = _start(tmp_path)
-    try:
-        f.new_leg()
-        t_f = time.monotonic()
-        inject(f.daemon)
-        _assert_hold(f, t_f, HOLD_WITHIN_S, part)
-        f.fault_line(part)
-        f.thread.join(60.0)
-        assert not f.thread.is_alive(), f.out.lines[-10:]
-        st = f.daemon.telemetry.state()
-        phases = [s for s in f.out.lines if "phase" in s][-3:]
-        print(f"{part}: exit {f.result.get('code')}, {phases}")
-        assert f.result.get("code") == 1
-        assert "wary companion: phase landed" in f.out.lines
-        assert st.pos_enu_m is not None and st.pos_enu_m[2] < 0.1
-    finally:
-        _stop(f)
-
-
-def test_zenoh_session_closed_holds_within_1s_then_lands(tmp_path: Path) -> None:
-    """No poses can come: the drone cannot see people, so it holds and lands."""
-    _landed_after_fault(tmp_path, lambda d: d.session.close(), "zenoh")
-
-
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
-def test_log_file_failing_holds_within_1s_then_lands(tmp_path: Path) -> None:
-    """The flight log's file turns into /dev/full (every write: ENOSPC, a full disk)."""
-
-    def disk_full(d: Daemon) -> None:
-        assert d.log is not None
-        full = os.open("/dev/full", os.O_WRONLY)
-        os.dup2(full, d.log._file.fileno())
-        os.close(full)
-
-    _landed_after_fault(tmp_path, disk_full, "log_writer")
