@@ -9,33 +9,43 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# the whole suite on this 2-core machine: two workers, each taking whole files (--dist loadfile
-# keeps a module's shared rig on one worker).  A third one gained little and made the real-time
-# flights (supervision deadlines of 1 s, setpoint gaps) miss under load.
+# the whole suite on this 2-core machine: two workers (--dist loadgroup, the groups below)
 SUITE_WORKERS = 2
-# the files that take longest (real-time flights; seconds measured under xdist, see README),
-# longest first: the workers start them first, so that no long file is left to run alone at
-# the end while the other workers have nothing to do ("longest processing time first")
-# (test_core_soak.py counts the stencil sets its run builds: first on its worker, as alone)
-LONG_FILES_FIRST = (
-    "test_core_soak.py",
+# the files that fly in real time (a SITL, a daemon, MAVLink/Zenoh peers, deadlines of 1 s,
+# setpoint gaps): one xdist group, so that they fly one at a time on one worker, as in a serial
+# run, while the other worker runs the rest.  Two flights at once missed their deadlines on this
+# loaded machine (11-12 of them failed in a suite run; the serial run's flights passed).
+FLIGHT_FILES = (  # longest first
     "test_daemon_supervision.py",
-    "test_daemon_failsafe.py",
     "test_crash_restart.py",
-    "test_crossing.py",
+    "test_daemon_failsafe.py",
     "test_daemon_hostile.py",
-    "test_daemon_tracking.py",
     "test_signing_e2e.py",
+    "test_daemon_tracking.py",
     "test_soak.py",
     "test_intake_hostile.py",
     "test_e2e_demo.py",
+    "test_physics_checks.py",
     "test_mavlink_client.py",
-    "test_daemon_core.py",
+    "test_mavlink_exposure.py",
+    "test_sitl_mavsdk.py",
+    "test_files_hostile.py",
+    "test_sitl_cli.py",
+)
+# every other file is a group of its own (a module's shared fixtures stay on one worker); the
+# long ones first, so that none is left to run alone at the end
+# (test_core_soak.py counts the stencil sets its run builds: first on its worker, as alone)
+LONG_FILES_FIRST = (
+    "test_core_soak.py",
+    "test_crossing.py",
     "test_warmup_empty_cache.py",
     "test_edges.py",
-    "test_physics_checks.py",
+    "test_daemon_core.py",
+    "test_calibration_hji.py",
     "test_calibration_controller.py",
     "test_eval.py",
+    "test_daemon.py",
+    "test_oracle.py",
 )
 # the recorded walks live beside the checkout (../shared/data); WARY_SHARED_DATA overrides
 SHARED_DATA = Path(os.environ.get("WARY_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -68,7 +78,10 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The long files first (LONG_FILES_FIRST's order), then the rest as collected; the tests
-    of a file keep their order (some share one flight, in file order)."""
-    rank = {name: i for i, name in enumerate(LONG_FILES_FIRST)}
+    """The flights first (one group), then the long files, then the rest as collected; each
+    file's tests keep their order (some share one flight, in file order)."""
+    rank = {name: i for i, name in enumerate(FLIGHT_FILES + LONG_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+    for item in items:
+        flight = item.path.name in FLIGHT_FILES
+        item.add_marker(pytest.mark.xdist_group("flights" if flight else item.path.stem))
