@@ -1,5 +1,5 @@
-"""Shared fixtures, and how many pytest-xdist workers the suite runs on (``-n auto`` in
-pyproject's addopts: see ``pytest_xdist_auto_num_workers``)."""
+"""Shared fixtures; how many pytest-xdist workers the suite runs on (``-n auto`` in pyproject's
+addopts: ``pytest_xdist_auto_num_workers``), and in which groups and order its files run."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ SUITE_WORKERS = 2
 # the files that fly in real time (a SITL, a daemon, MAVLink/Zenoh peers, deadlines of 1 s,
 # setpoint gaps): one xdist group, so that they fly one at a time on one worker, as in a serial
 # run, while the other worker runs the rest.  Two flights at once missed their deadlines on this
-# loaded machine (11-12 of them failed in a suite run; the serial run's flights passed).
+# loaded machine (11-12 tests failed in such suite runs, 3 in a serial run under that load).
 FLIGHT_FILES = (  # longest first
     "test_daemon_supervision.py",
     "test_crash_restart.py",
