@@ -284,6 +284,8 @@ class Daemon:
         self.cell = PlanCell(static_plan(np.zeros(3), time.monotonic()))
         self._streaming_enabled = False  # nothing is sent before the first hold point is known
         self._setpoint_period_s = 1.0 / cfg.mavlink.setpoint_rate_hz
+        # the streamer's thread beats it from its first call of _setpoint_source, at once
+        self._sp_beat = Beat()
         self.streamer = SetpointStreamer(
             self.link, self._setpoint_source, rate_hz=cfg.mavlink.setpoint_rate_hz
         )
@@ -304,7 +306,6 @@ class Daemon:
         self._late: deque[tuple[float, float, float, int]] = deque(maxlen=100)
         self.late_plans_discarded = 0
         self._loop_beat = Beat()
-        self._sp_beat = Beat()
         self._fault: Fault | None = None
         self.part_restarts: dict[str, int] = {}
         self.supervisor = Supervisor(
