@@ -10,38 +10,57 @@ the gap ring grew the main process by 1.4 MB an hour.  Measured here as the resi
 
 from __future__ import annotations
 
-import gc
-import os
+import json
+import subprocess
+import sys
 
-import numpy as np
+from tests.conftest import REPO
 
-from companion.mavlink.offboard import GapStats
-from companion.planner import PlannerSettings, _Buffers
+# Each measurement runs in a fresh interpreter: in a long-lived process (a pytest-xdist worker)
+# memory freed by earlier tests stays resident and the allocator reuses it (glibc also raises its
+# mmap threshold after large frees), so a fresh allocation can be resident without being written
+# and the resident set would not tell (measured: 0.0 MB in a suite run).
+_MEASURE = """
+import gc, json, os, sys
 from tools.soak import rss_mb
-
-
-def _rss_now_mb() -> float:
+def rss():
     gc.collect()
-    rss = rss_mb(os.getpid())
-    if rss is None:
-        raise RuntimeError("no /proc/self/status VmRSS")
-    return rss
+    return rss_mb(os.getpid())
+{setup}
+before = rss()
+obj = {make}
+grew = rss() - before
+print(json.dumps({{"grew_mb": grew, "check": {check}}}))
+"""
+
+
+def _grown(setup: str, make: str, check: str) -> dict[str, object]:
+    code = _MEASURE.format(setup=setup, make=make, check=check)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    result: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
 
 
 def test_planner_search_buffers_are_resident_when_made() -> None:
-    before_mb = _rss_now_mb()
-    buf = _Buffers.make(PlannerSettings().max_expansions)
-    grew_mb = _rss_now_mb() - before_mb
-    size_mb = buf.nbytes / 2**20
+    r = _grown(
+        "import numpy as np\nfrom companion.planner import PlannerSettings, _Buffers",
+        "_Buffers.make(PlannerSettings().max_expansions)",
+        "[obj.nbytes / 2**20, bool(np.any(obj.n_g) or np.any(obj.tkeys))]",
+    )
+    size_mb, nonzero = r["check"]  # type: ignore[misc]
     assert size_mb > 15.0  # 6 000 expansions: 168 002 nodes and a 2^19-slot hash table
-    assert grew_mb >= 0.9 * size_mb, (grew_mb, size_mb)
-    assert not np.any(buf.n_g) and not np.any(buf.tkeys)  # still zeros
+    assert r["grew_mb"] >= 0.9 * size_mb, (r, size_mb)  # type: ignore[operator]
+    assert not nonzero  # still zeros
 
 
 def test_setpoint_gap_ring_is_resident_when_made() -> None:
-    before_mb = _rss_now_mb()
-    gaps = GapStats(keep=400_000)  # 3.05 MB of float64
-    grew_mb = _rss_now_mb() - before_mb
-    assert grew_mb >= 0.9 * 400_000 * 8 / 2**20, grew_mb
-    gaps.add(0.02)
-    assert gaps.summary()["count"] == 1.0 and gaps.summary()["max_ms"] == 20.0
+    r = _grown(
+        "from companion.mavlink.offboard import GapStats",
+        "GapStats(keep=400_000)",  # 3.05 MB of float64
+        "[obj.add(0.02), obj.summary()['count'], obj.summary()['max_ms']][1:]",
+    )
+    assert r["grew_mb"] >= 0.9 * 400_000 * 8 / 2**20, r  # type: ignore[operator]
+    assert r["check"] == [1.0, 20.0]
