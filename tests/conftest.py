@@ -88,11 +88,14 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     return n if n > 1 else 0
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The flights first (one group), then the long files, then the rest as collected; each
-    file's tests keep their order (some share one flight, in file order)."""
-    rank = {name: i for i, name in enumerate(FLIGHT_FILES + LONG_FILES_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under xdist (``-n``): the flights first (one group), then the long files, then the rest
+    as collected; each file's tests keep their order (some share one flight, in file order).
+    A serial run (the default) keeps pytest's own order: test_core_soak counts the stencil sets
+    its run builds, which holds only before the flight files have built theirs in-process."""
+    if getattr(config.option, "numprocesses", None):
+        rank = {name: i for i, name in enumerate(FLIGHT_FILES + LONG_FILES_FIRST)}
+        items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
     for item in items:
         flight = item.path.name in FLIGHT_FILES
         item.add_marker(pytest.mark.xdist_group("flights" if flight else item.path.stem))
