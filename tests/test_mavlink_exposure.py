@@ -177,7 +177,10 @@ def test_lock_moves_only_after_the_autopilot_fell_silent_and_only_for_its_system
         first = AutopilotPeer(f"udpout:127.0.0.1:{port}", heartbeat_hz=10.0)
         new_port = first.conn.port.getsockname()[1]
         assert wait_until(lambda: link.peer.address == ("127.0.0.1", new_port), 3.0)
-        assert link.peer.locks == 2 and beat.alive
+        assert link.peer.locks == 2
+        # the lock moves on the new port's first frame; the beat turns alive when its heartbeat
+        # has been handled, a moment later on the reader's thread
+        assert wait_until(lambda: beat.alive, 2.0)
         assert wait_until(lambda: len(first.heartbeats_in) >= 2, 3.0)  # we answer the new port
     finally:
         if other is not None:
