@@ -30,7 +30,9 @@ from tools.montecarlo_eval import (
     clopper_pearson,
     draw_trial,
     draw_trials,
+    goal_clearance_m,
     max_violations_allowed,
+    nearfield_reach_m,
     replay,
     run_trials,
     summarise,
@@ -52,6 +54,39 @@ def bound_m() -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------- statistics
+
+
+def test_a_goal_her_final_stand_closes_is_counted_apart(room_scenario, bound_m) -> None:  # type: ignore[no-untyped-def]
+    from tools.evaluate import EvalSettings
+    from tools.walkio import Walk
+
+    trial = draw_trial(5, 0, room_scenario, bound_m)
+    gx, gy = trial.robot_goal_m[:2]
+    half_m = 0.5 * room_scenario.keep_out_side_m + float(bound_m[0])
+
+    def stand_at(x: float, y: float) -> Walk:
+        return Walk("p", np.array([0.0, 1.0]), np.array([[0.0, 0.0], [x, y]]), None, "test")
+
+    assert goal_clearance_m(trial, stand_at(gx + 0.1, gy), room_scenario, bound_m) == 0.0
+    d = goal_clearance_m(trial, stand_at(gx + half_m + 0.3, gy), room_scenario, bound_m)
+    assert d == pytest.approx(0.3)
+    reach_m = nearfield_reach_m(EvalSettings())
+    assert reach_m == pytest.approx(0.25)  # 0.5 m/s^2 over the 1 s horizon, the defaults
+    t = {"seed": 5, "index": 0, "kind": "straight"}
+    base = {"violated": False, "tracking_escape": False, "tracking_ratio": 0.5,
+            "min_distance_m": 1.0, "fallbacks": 0, "sim_s": 10.0, "wall_s": 1.0}  # fmt: skip
+    rows = [
+        {**base, "reached_goal": True, "goal_clearance_m": 0.1, "trial": t},
+        {**base, "reached_goal": False, "goal_clearance_m": 0.1, "trial": t},
+        {**base, "reached_goal": False, "goal_clearance_m": 0.3, "trial": {**t, "index": 7}},
+        {**base, "reached_goal": True, "goal_clearance_m": 2.0, "trial": t},
+    ]
+    for r in rows:
+        r["trial"] = {**r["trial"], "disturbance": "none", "goals_known": True}
+    g = summarise(rows, room_scenario.p_th, goal_reach_m=reach_m)["goals"]
+    assert (g["reached"], g["closed_runs"], g["closed_missed"]) == (2, 2, 1)
+    assert (g["open_runs"], g["open_missed"]) == (2, 1)
+    assert [(m["seed"], m["index"]) for m in g["open_missed_trials"]] == [(5, 7)]
 
 
 def test_clopper_pearson_known_values() -> None:

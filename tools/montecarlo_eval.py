@@ -401,13 +401,32 @@ def run_trial(
     res["tracking_ratio"] = float(np.max(err / bound))
     res["violated"] = res["violations"] > 0
     res["walk_s"] = float(walk.t_s[-1] - walk.t_s[0])
+    res["goal_clearance_m"] = goal_clearance_m(trial, walk, base, res["bound_m"])
     res["trial"] = asdict(trial)
     return res
 
 
+def goal_clearance_m(trial: Trial, walk: Walk, base: Scenario, bound_m: Sequence[float]) -> float:
+    """How far her final stand lies from the drone's collision box at its goal (the box of
+    half-side l/2 + the tracking bound that the planner keeps clear of her; 0 when she stands
+    in it).  She stands there from her walk's end to the flight's end."""
+    half_m = 0.5 * base.keep_out_side_m + np.asarray(bound_m, dtype=np.float64)[:2]
+    gap_m = np.abs(np.asarray(walk.xy_m[-1]) - np.asarray(trial.robot_goal_m[:2])) - half_m
+    return float(np.hypot(*np.maximum(gap_m, 0.0)))
+
+
+def nearfield_reach_m(settings: EvalSettings) -> float:
+    """The near-field's smallest reach round a person standing still, at its horizon T_nf:
+    a_max T_nf^2 / 2 (``companion.nearfield``, without the tracker's sigma and the cell's
+    rounding, which only add to it).  A goal whose collision box lies within it of where she
+    stands is closed to the drone while she stands there, by construction of the near-field."""
+    ps = settings.pipeline
+    return 0.5 * ps.nearfield_accel_mps2 * ps.nearfield_horizon_s**2
+
+
 _ROW_KEYS = ("violations", "violated", "tracking_escape", "tracking_ratio", "min_distance_m",
              "reached_goal", "travel_time_s", "plans", "fallbacks", "sim_s", "wall_s", "walk_s",
-             "plan_max_ms", "forecast_max_ms")  # fmt: skip
+             "plan_max_ms", "forecast_max_ms", "goal_clearance_m")  # fmt: skip
 
 
 _Job = tuple[Trial | tuple[int, int, MonteCarloSettings | None, str], Scenario, EvalSettings | None]
@@ -442,8 +461,15 @@ def run_trials(
     return run_jobs(jobs, workers=workers, progress=progress, fn=_job)
 
 
-def summarise(rows: Sequence[dict[str, Any]], p_th: float, confidence: float = 0.95) -> dict:
-    """The statistics of ``wary eval --monte-carlo`` (the ``--json`` object without the rows)."""
+def summarise(
+    rows: Sequence[dict[str, Any]],
+    p_th: float,
+    confidence: float = 0.95,
+    goal_reach_m: float | None = None,
+) -> dict:
+    """The statistics of ``wary eval --monte-carlo`` (the ``--json`` object without the rows).
+    With ``goal_reach_m`` (``nearfield_reach_m``) the goals are also counted apart from those her
+    final stand closed (``goals``)."""
     n = len(rows)
     if n < 1:
         raise ValueError("no runs to summarise")
@@ -497,6 +523,37 @@ def summarise(rows: Sequence[dict[str, Any]], p_th: float, confidence: float = 0
         "by_goals_known": by(lambda t: "known" if t["goals_known"] else "decoy"),
         "violating": [ident(r) for r in rows if r["violated"]],
         "escapes": [ident(r) for r in rows if r["tracking_escape"]],
+        "goals": _goal_counts(rows, goal_reach_m),
+    }
+
+
+def _goal_counts(rows: Sequence[dict[str, Any]], reach_m: float | None) -> dict[str, Any]:
+    """Goals reached, and the goals missed split by why: ``closed`` where she stood, for the
+    rest of the flight, within the near-field's reach of the goal's collision box (no safe
+    planner reaches those while she stands there), ``open`` the others (listed: those are the
+    drone's own misses)."""
+    missed = [r for r in rows if not r["reached_goal"]]
+    if reach_m is None or any(r.get("goal_clearance_m") is None for r in rows):
+        return {"reached": len(rows) - len(missed), "runs": len(rows)}
+    closed = [r for r in rows if r["goal_clearance_m"] <= reach_m]
+    open_missed = [r for r in missed if r["goal_clearance_m"] > reach_m]
+    return {
+        "reached": len(rows) - len(missed),
+        "runs": len(rows),
+        "closed_reach_m": float(reach_m),
+        "closed_runs": len(closed),
+        "closed_missed": sum(1 for r in closed if not r["reached_goal"]),
+        "open_runs": len(rows) - len(closed),
+        "open_missed": len(open_missed),
+        "open_missed_trials": [
+            {
+                "seed": r["trial"]["seed"],
+                "index": r["trial"]["index"],
+                "kind": r["trial"]["kind"],
+                "goal_clearance_m": r["goal_clearance_m"],
+            }
+            for r in open_missed
+        ],  # fmt: skip
     }
 
 
@@ -524,6 +581,21 @@ def table(summary: dict[str, Any]) -> str:
         f"{s['min_distance_m']['p01']:.3f} m, median {s['min_distance_m']['p50']:.3f} m); "
         f"{s['reached_goal_runs']}/{s['runs']} reached their goal",
     ]
+    g = s.get("goals", {})
+    if "open_runs" in g:
+        lines.append(
+            f"goals: {g['closed_runs']} closed by where she stood at the flight's end (within "
+            f"the near-field's reach, {g['closed_reach_m']:.2f} m, of the goal's box; "
+            f"{g['closed_missed']} missed); of the {g['open_runs']} open, "
+            f"{g['open_runs'] - g['open_missed']} reached"
+            + (
+                " (open misses (seed, index): "
+                + ", ".join(f"({m['seed']}, {m['index']})" for m in g["open_missed_trials"])
+                + ")"
+                if g["open_missed_trials"]
+                else ""
+            )
+        )
     if s["violating"]:
         lines.append(
             "violating trials (seed, index): "
@@ -553,7 +625,7 @@ def monte_carlo(
     t0 = time.perf_counter()
     jobs = [(int(seed), i, mc, method) for i in range(int(n))]
     rows = run_trials(jobs, base, settings, workers=workers, progress=progress)
-    out = summarise(rows, base.p_th)
+    out = summarise(rows, base.p_th, goal_reach_m=nearfield_reach_m(settings or EvalSettings()))
     out.update(
         seed=int(seed), method=method, scenario=base.name, wall_s=time.perf_counter() - t0,
         workers=workers or os.cpu_count() or 1, settings=asdict(mc or MonteCarloSettings()),
