@@ -32,7 +32,6 @@ import enum
 import json
 import math
 import re
-import statistics
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -280,12 +279,12 @@ class ValidatorSettings:
     poses spends nobody's tokens; ``max_sources`` buckets per person (more sources share one).
 
     A person's accepted poses form a *stream*: each one later than the last, within reach of it
-    and no more than ``ahead_tol_s`` ahead of the stream's clock (the median of ``t - arrival``
+    and no more than ``ahead_tol_s`` ahead of the stream's clock (the largest ``t - arrival``
     over its latest poses).  A pose that does not continue her stream (stamped in the future,
     out of order, elsewhere) is dropped and starts or continues a *rival* stream, which replaces
-    hers only once it has ``confirm_poses`` poses and hers has had none for ``takeover_after_s``
-    (a restarted bridge, a re-acquired marker): a peer cannot take over a track that is being
-    confirmed by consistent poses.
+    hers only once it has ``confirm_poses`` poses since her last one and hers has had none for
+    ``takeover_after_s`` (a restarted bridge, a re-acquired marker): a peer cannot take over a
+    track that is being confirmed by consistent poses.
 
     ``max_people``: distinct ids kept (a flood of fresh ids cannot grow memory).  An id becomes a
     *person* after ``confirm_poses`` accepted poses; to make room for a new id, ids that never
@@ -337,16 +336,26 @@ class Stream:
     last_rx_s: float | None = None
     poses: int = 0
     offsets_s: deque[float] = field(default_factory=lambda: deque(maxlen=OFFSET_WINDOW))
+    arrivals_s: deque[float] = field(default_factory=lambda: deque(maxlen=OFFSET_WINDOW))
+
+    def arrived_after(self, rx_s: float | None) -> int:
+        """How many of its latest poses arrived after ``rx_s`` (all of them for None)."""
+        return len(self.arrivals_s) if rx_s is None else sum(1 for r in self.arrivals_s if r > rx_s)
 
     def clock_offset_s(self) -> float:
-        """The stream's ``t - arrival``: the median over its latest poses."""
+        """The stream's ``t - arrival``: the largest over its latest poses, the one that was
+        least delayed in transit (delays only ever make ``t - arrival`` smaller).  The median
+        was biased by a burst of late deliveries: after her poses queued 0.3 s in a loaded
+        Zenoh callback, the median moved 0.15 s back and her next 30 on-time poses read
+        "ahead" (``tests/test_intake_hostile.py``)."""
         if not self.offsets_s:
             raise ValueError("an empty stream has no clock")
-        return float(statistics.median(self.offsets_s))
+        return float(max(self.offsets_s))
 
     def extend(self, msg: PoseMessage, rx_s: float) -> None:
         self.last_t_s, self.last_p_room_m, self.last_rx_s = msg.t_s, msg.p_room_m, rx_s
         self.offsets_s.append(msg.t_s - rx_s)
+        self.arrivals_s.append(rx_s)
         self.poses += 1
 
 
@@ -484,8 +493,14 @@ def rival_takes_over(
     state: PersonState, msg: PoseMessage, rx_s: float, settings: ValidatorSettings
 ) -> Stream | None:
     """A pose her stream refused: add it to the rival stream (or start one, unless a live rival
-    refuses it too).  The rival when it now replaces her stream (``confirm_poses`` poses, and
-    hers silent for ``takeover_after_s``), else None.  Changes only ``state.rival``."""
+    refuses it too).  The rival when it now replaces her stream (``confirm_poses`` poses that
+    arrived after her last one, and hers silent for ``takeover_after_s``), else None.  Changes
+    only ``state.rival``.
+
+    Counting only the rival's poses since she fell silent is what makes a takeover evidence of a
+    restarted source (a bridge at mocap rate sends dozens in ``takeover_after_s``), not of a
+    lying peer that drips one pose every half second and waits for a gap in her deliveries: on
+    a loaded machine her poses queued for 0.25 s and such a peer's third pose took her track."""
     rival = state.rival
     if rival is not None and check_stream(rival, msg, rx_s, settings) is not None:
         rival_rx_s = rival.last_rx_s if rival.last_rx_s is not None else -math.inf
@@ -497,7 +512,8 @@ def rival_takes_over(
     rival.extend(msg, rx_s)
     last = state.stream.last_rx_s
     silent = last is None or rx_s - last >= settings.takeover_after_s
-    return rival if rival.poses >= settings.confirm_poses and silent else None
+    confirmed = rival.arrived_after(last) >= settings.confirm_poses
+    return rival if confirmed and silent else None
 
 
 @dataclass
