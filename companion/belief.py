@@ -52,12 +52,14 @@ class Belief:
         self.betas = np.asarray(betas, dtype=np.float64)
         pb = np.ones(len(betas)) if beta_prior is None else np.asarray(beta_prior, dtype=float)
         pb = pb / pb.sum()
+        self._beta_prior = pb
         self.probs = np.outer(np.full(n_goals, 1.0 / n_goals), pb)
         self._check()
 
     def _check(self) -> None:
         s = self.probs.sum()
-        assert np.all(self.probs >= 0) and abs(s - 1.0) < 1e-9, f"belief not normalised: {s}"
+        if not (np.all(self.probs >= 0) and abs(s - 1.0) < 1e-9):
+            raise ArithmeticError(f"belief not normalised: sums to {s}")
 
     def time_update(self, epsilon: float) -> None:
         self.probs = time_update(self.probs.ravel(), epsilon).reshape(self.probs.shape)
@@ -65,6 +67,28 @@ class Belief:
 
     def measurement_update(self, loglik: NDArray[np.float64]) -> None:
         self.probs = measurement_update(self.probs, loglik)
+        self._check()
+
+    def add_goal(self, mass: float) -> None:
+        """A goal hypothesis joins the set (Sec. III-C: the joint update over the extended goal
+        set): it takes ``mass`` of the belief, spread over beta as the prior is, and the others
+        keep theirs scaled by 1 - mass.  Appended as the last row."""
+        if not 0.0 < mass < 1.0:
+            raise ValueError(f"a new goal's mass must be in (0, 1), got {mass}")
+        row = mass * self._beta_prior
+        self.probs = np.vstack([(1.0 - mass) * self.probs, row[None, :]])
+        self._check()
+
+    def drop_goal(self, row: int) -> None:
+        """Forget goal hypothesis ``row``; the others are renormalised (Bayes: conditioning on
+        "not that goal")."""
+        if not 0 <= row < self.probs.shape[0] or self.probs.shape[0] < 2:
+            raise ValueError(f"cannot drop goal row {row} of {self.probs.shape[0]}")
+        kept = np.delete(self.probs, row, axis=0)
+        total = kept.sum()
+        if not total > 0:
+            raise ValueError("dropping the goal would leave no belief mass")
+        self.probs = kept / total
         self._check()
 
     def beta_marginal(self) -> NDArray[np.float64]:

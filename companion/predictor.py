@@ -24,6 +24,7 @@ from companion.forecast import Stencils, build_stencils, forecast_occupancy
 from companion.grid import Grid, Room
 from companion.human_model import action_directions, heading_goal, observed_step_loglik
 from companion.occupancy import Occupancy
+from companion.places import StandWatch
 from companion.settings import PredictorSettings
 
 # Stencils depend only on (grid, room, goals, betas, step, headings): share them between predictors
@@ -106,12 +107,21 @@ class Predictor:
         self.skipped_repeats = 0
         self.standing_steps = 0
         self.stencils_built = 0  # stencil sets this predictor had to build (not found shared)
+        # places she stood at (companion.places): goal rows after the known goals and heading
+        self.places_m: list[NDArray[np.float64]] = []
+        self._stand = (
+            StandWatch(settings.place_dwell_s, settings.standing_goal_radius_m)
+            if settings.places > 0
+            else None
+        )
 
     # -- belief -------------------------------------------------------------------------------
     def reset_track(self) -> None:
         """Forget the last position (after the person was lost); the belief is kept."""
         self._last_t_s = None
         self._last_xy_m = None
+        if self._stand is not None:  # a stand does not span the time she was not seen
+            self._stand.since_s = self._stand.at_m = None
 
     def observe(
         self, t_s: float, xy_m: ArrayLike, update_speed: bool = True
@@ -143,6 +153,7 @@ class Predictor:
         measured = step_len > 0.0 and (
             walking or self.settings.standing_is_evidence or self._at_a_goal(xy)
         )
+        self._watch_stand(t_s, xy, walking)
         if step_len > 0.0 and not measured:
             self.standing_steps += 1  # she stands: no evidence of her goal or confidence
         if measured:
@@ -164,12 +175,37 @@ class Predictor:
                     )
                 ll = np.vstack([ll, ll_h])
                 self._update_heading(step, step_len, dt)
+            if self.places_m:
+                ll_p = observed_step_loglik(
+                    self._last_xy_m, step, np.array(self.places_m), self.betas, model_step_m,
+                    self._dirs,
+                )  # fmt: skip
+                ll = np.vstack([ll, ll_p])
             self.belief.measurement_update(ll)
         elif step_len == 0.0:
             self.skipped_repeats += 1
         self._last_t_s, self._last_xy_m = t_s, xy
         self.updates += 1
         return UpdateReport(t_s, measured, step_len, self.speed.used_mps)
+
+    def _watch_stand(self, t_s: float, xy_m: NDArray[np.float64], walking: bool) -> None:
+        """A stand that ends here may make a place: it joins her belief (the oldest place is
+        forgotten when ``places`` are already held)."""
+        if self._stand is None:
+            return
+        known = np.vstack([self.goals_m, *self.places_m]) if self.places_m else self.goals_m
+        place = self._stand.step(t_s, xy_m, walking, known)
+        if place is None:
+            return
+        if len(self.places_m) >= self.settings.places:
+            self.belief.drop_goal(self._first_place_row)
+            self.places_m.pop(0)
+        self.belief.add_goal(self.settings.place_prior)
+        self.places_m.append(place)
+
+    @property
+    def _first_place_row(self) -> int:
+        return self.goals_m.shape[0] + (1 if self.settings.heading_goal else 0)
 
     def _at_a_goal(self, xy_m: NDArray[np.float64]) -> bool:
         """Within ``standing_goal_radius_m`` of a known goal: standing there is having arrived,
@@ -231,6 +267,17 @@ class Predictor:
         """The known goals' stencils (per quantised speed in "dt" mode; one set in "cell" mode)."""
         return self._stencils_for(self.goals_m)
 
+    def place_stencils(self, place_m: NDArray[np.float64], xy_m: NDArray[np.float64]) -> Stencils:
+        """A place's stencils: the heading stencils of the quantised direction from her towards
+        it (a far goal that way: she walks on past the place in the forecast, which only moves
+        its mass further, never nearer, than the place's own policy would).  Within
+        ``standing_goal_radius_m`` of it, where that direction means nothing, her heading's."""
+        d = np.asarray(place_m, dtype=np.float64) - np.asarray(xy_m, dtype=np.float64)
+        if float(np.hypot(d[0], d[1])) <= self.settings.standing_goal_radius_m:
+            return self.heading_stencils()
+        n = self.settings.heading_quanta
+        return self.heading_stencils(round(math.atan2(d[1], d[0]) / (2.0 * math.pi / n)))
+
     def heading_stencils(self, quantum: int | None = None) -> Stencils:
         """The heading hypothesis' stencils: a far goal along her heading quantised to
         ``heading_quanta`` directions, from the room's centre (the policy is the same everywhere
@@ -258,7 +305,7 @@ class Predictor:
         mode the sets also depend on her quantised speed; only the current speed's are built."""
         before = self.stencils_built
         self.stencils()
-        if self.settings.heading_goal:
+        if self.settings.heading_goal or self.settings.places > 0:  # places use the same sets
             n = self.settings.heading_quanta
             # exactly the quanta heading_stencils() rounds her heading to (atan2 in [-pi, pi])
             for q in range(round(-n / 2), round(n / 2) + 1):
@@ -322,6 +369,8 @@ class Predictor:
         groups = [self.stencils()]
         if s.heading_goal:
             groups.append(self.heading_stencils())
+        xy_now = np.asarray(xy_m, dtype=np.float64).reshape(2)
+        groups += [self.place_stencils(p, xy_now) for p in self.places_m]
         return forecast_occupancy(
             self.grid,
             groups,
@@ -344,4 +393,5 @@ class Predictor:
             "mean_log_beta": self.belief.mean_log_beta(),
             "speed_mps": self.speed.used_mps,
             "speed_raw_mps": self.speed.raw_mps,
+            "places_m": [p.tolist() for p in self.places_m],
         }

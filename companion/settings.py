@@ -51,6 +51,11 @@ class PredictorSettings:
         left to relax would send her, in the forecast, on to every other goal for as long as she
         stands there (the drone waited 0.3 m short of its goal in the pilot walk
         sylvia_right_angle while she stood at hers).
+    places: how many places she stood at (``companion.places``) her belief keeps as goal
+        hypotheses, the oldest forgotten first (0: none, the paper's goal set and the heading
+        goal only).  A place is a stand of at least ``place_dwell_s`` farther than
+        ``standing_goal_radius_m`` from every known goal; it joins her belief with
+        ``place_prior`` of its mass when she walks off.
     drop_weight: total belief weight of (beta, goal) components the forecast may skip for speed;
         the skipped weight is carried as slack, so rectangle masses stay upper bounds.
     trim_line_mass: an edge row/column of a component's window whose mass is below this is
@@ -79,6 +84,9 @@ class PredictorSettings:
     heading_quanta: int = 32
     standing_is_evidence: bool = False
     standing_goal_radius_m: float = 0.5
+    places: int = 2
+    place_dwell_s: float = 1.0
+    place_prior: float = 0.1
 
     def __post_init__(self) -> None:
         b = self.beta_values
@@ -104,6 +112,12 @@ class PredictorSettings:
                 raise ValueError(f"{name} must be positive, got {v}")
         if not 0 < self.speed_min_mps <= self.speed_prior_mps <= self.speed_max_mps:
             raise ValueError("need 0 < speed_min_mps <= speed_prior_mps <= speed_max_mps")
+        if isinstance(self.places, bool) or not (isinstance(self.places, int) and self.places >= 0):
+            raise ValueError(f"places must be an integer >= 0, got {self.places!r}")
+        if not (math.isfinite(self.place_dwell_s) and self.place_dwell_s > 0):
+            raise ValueError(f"place_dwell_s must be positive, got {self.place_dwell_s}")
+        if not 0.0 < self.place_prior < 1.0:
+            raise ValueError(f"place_prior must be in (0, 1), got {self.place_prior}")
         if self.n_headings < 4:
             raise ValueError(f"n_headings must be at least 4, got {self.n_headings}")
         if self.forecast_step not in ("cell", "dt"):

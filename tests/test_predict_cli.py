@@ -125,7 +125,8 @@ def test_predict_reads_every_published_format(shared_data, tmp_path, rel, scenar
     n = len(rep["t"])
     assert n > 20 and len(rep["beta_posterior"]) == n
     assert np.allclose(np.sum(rep["goal_posterior"], axis=1), 1.0)
-    assert len(rep["goal_labels"]) == len(rep["goals"]) + 1  # known goals + heading
+    assert len(rep["goal_labels"]) == len(rep["goals"]) + 2  # known goals, heading, places
+    assert all(len(row) == len(rep["goal_labels"]) for row in rep["goal_posterior"])
     # the forecast explains these real walkers at least somewhat: finite 1 s log-likelihoods
     ll = [v for v in rep["loglik_1s"] if v is not None]
     assert ll and all(np.isfinite(ll))

@@ -103,7 +103,8 @@ def replay(
         "mean_log_beta": [],
         "goals": predictor.goals_m.tolist(),
         "goal_labels": [f"goal{i}" for i in range(predictor.goals_m.shape[0])]
-        + (["heading"] if s.heading_goal else []),
+        + (["heading"] if s.heading_goal else [])
+        + (["places"] if s.places > 0 else []),  # every place she stood at, summed
         "goal_posterior": [],
         "loglik_1s": [],
         "speed_mps": [],
@@ -148,13 +149,14 @@ def replay(
         rep["t"].append(t)
         rep["beta_posterior"].append(predictor.belief.beta_marginal().tolist())
         rep["mean_log_beta"].append(predictor.belief.mean_log_beta())
-        rep["goal_posterior"].append(predictor.belief.goal_marginal().tolist())
+        rep["goal_posterior"].append(_goal_row(predictor))
         rep["loglik_1s"].append(ll)
         rep["speed_mps"].append(predictor.speed.used_mps)
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
+    rep["places"] = [p.tolist() for p in predictor.places_m]
     if out_t:
         rep["notes"].append(
             f"outside the room in {len(out_t)} of {len(t_s)} updates (from t = {out_t[0]:.1f} s, "
@@ -288,3 +290,12 @@ def run(args: argparse.Namespace) -> int:
         plot_report(rep, xy_m, scenario, args.plot)
         log.info("wrote %s", args.plot)
     return 0
+
+
+def _goal_row(predictor: Predictor) -> list[float]:
+    """Her goal posterior over the report's ``goal_labels``: the known goals, the heading goal,
+    and the places she stood at summed into one (they come and go as she walks)."""
+    gm = predictor.belief.goal_marginal()
+    n_fixed = predictor.goals_m.shape[0] + (1 if predictor.settings.heading_goal else 0)
+    tail = [float(gm[n_fixed:].sum())] if predictor.settings.places > 0 else []
+    return gm[:n_fixed].tolist() + tail
