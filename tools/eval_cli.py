@@ -16,6 +16,7 @@ from companion.errors import InputError
 from companion.pipeline import ESCAPE_REACTIONS, PRESETS, PipelineSettings, parse_method
 from companion.scenario import builtin_names, load_scenario
 from companion.settings import PredictorSettings
+from tools.backend import BACKENDS, Backend
 from tools.evaluate import EvalSettings, run_one
 from tools.faults import add_arguments as add_fault_arguments
 from tools.faults import from_args as faults_from_args
@@ -97,7 +98,77 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluation floor, never flown: the planner gets her true future as its "
                    "forecast (no H_S), or its own forecast plus her truth over the first H_S "
                    "seconds (tools/oracle.py, docs/montecarlo.md) [off]")  # fmt: skip
+    add_study_arguments(p)
     add_fault_arguments(p)
+
+
+def add_study_arguments(p: argparse.ArgumentParser) -> None:
+    """Where a study's flights run and its checkpoint (``tools/backend.py``, docs/eval.md)."""
+    g = p.add_argument_group("running a study (docs/eval.md)")
+    g.add_argument("--backend", default="local", choices=BACKENDS,
+                   help="local: a process pool on this machine; dask: Dask tasks on a "
+                   "LocalCluster of --workers processes, or on --scheduler [local]")  # fmt: skip
+    g.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="--backend dask: a running Dask scheduler [a LocalCluster]")  # fmt: skip
+    g.add_argument("--resume", type=Path, metavar="DIR",
+                   help="continue the killed study whose outputs are in DIR (its --out, or the "
+                   "directory of its --json): fly only what its checkpoint lacks")  # fmt: skip
+
+
+CHECKPOINT_NAME = "flights.jsonl"  # a study's checkpoint in its --out directory
+
+
+def study_backend(args: argparse.Namespace) -> Backend:
+    """``--backend``, ``--workers``, ``--scheduler`` as a ``tools.backend.Backend``."""
+    return Backend(
+        kind=getattr(args, "backend", "local") or "local",
+        workers=args.workers,
+        scheduler=getattr(args, "scheduler", None),
+    )
+
+
+def out_checkpoint(args: argparse.Namespace) -> tuple[Path, bool]:
+    """A ``--out`` study's checkpoint and whether to resume it; ``--resume DIR`` is its
+    ``--out`` (``--out`` may then be left out)."""
+    resume = getattr(args, "resume", None)
+    if resume is not None:
+        if args.out is None:
+            args.out = resume
+        elif args.out.resolve() != resume.resolve():
+            raise InputError(f"--resume {resume} and --out {args.out}: the same directory, "
+                             "the one of the study to continue")  # fmt: skip
+    if args.out is None:
+        raise InputError("a study needs --out DIR")
+    return args.out / CHECKPOINT_NAME, resume is not None
+
+
+def json_checkpoint(json_path: Path | None, resume: Path | None) -> tuple[Path | None, bool]:
+    """A ``--json`` study's checkpoint, ``NAME.flights.jsonl`` beside ``--json NAME.json``
+    (None without ``--json``), and whether to resume it from ``--resume DIR``."""
+    if json_path is None:
+        if resume is not None:
+            raise InputError("--resume DIR: give the study's --json FILE too (its checkpoint "
+                             "is beside it)")  # fmt: skip
+        return None, False
+    path = json_path.with_name(f"{json_path.stem}.{CHECKPOINT_NAME}")
+    if resume is not None and resume.resolve() != path.parent.resolve():
+        raise InputError(f"--resume {resume}: the directory of --json {json_path}")
+    return path, resume is not None
+
+
+def study_command(argv: list[str]) -> str:
+    """The study's command line as recorded in its outputs: without ``--resume DIR`` (a
+    resumed study is the same study)."""
+    kept: list[str] = []
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--resume":
+            skip = True
+        elif not a.startswith("--resume="):
+            kept.append(a)
+    return "wary eval " + " ".join(shlex.quote(a) for a in kept)
 
 
 HUMAN_MODELS = ("wary", "paper")  # --human-model: with or without the heading goal
@@ -224,8 +295,7 @@ def run_crossings(args: argparse.Namespace, settings: EvalSettings, command: str
              ("--mc-replay", args.mc_replay is not None)) if on]  # fmt: skip
     if clash:
         raise InputError(f"--crossings is a study of its own: not with {', '.join(clash)}")
-    if args.out is None:
-        raise InputError("a study needs --out DIR")
+    checkpoint, resume = out_checkpoint(args)
     rule = CrossingRule(max_per_file=args.max_crossings)
     scenario = load_scenario(args.scenario)
     methods = _methods(args.methods or "infer")
@@ -248,7 +318,8 @@ def run_crossings(args: argparse.Namespace, settings: EvalSettings, command: str
             log.info("%s: %d persons, %d long enough, %d with a crossing task, flying every %s: "
                      "%d", env, ch.persons, ch.eligible, ch.buildable, ch.every,
                      len(ch.tasks))  # fmt: skip
-    results = run_jobs(jobs, workers=args.workers, progress=not args.quiet, fn=run_crossing_job)
+    results = run_jobs(jobs, progress=not args.quiet, fn=run_crossing_job, checkpoint=checkpoint,
+                       resume=resume, backend=study_backend(args))  # fmt: skip
     rows = write_report(results, args.out, command)
     with (args.out / "report.md").open("a") as fh:
         fh.write("\n".join(crossing_report(results, choices, envs)) + "\n")
@@ -284,9 +355,8 @@ def run(args: argparse.Namespace) -> int:
     from sitl.factory import load_vehicle_and_certificate
 
     make_disturbance(args.disturbance, load_vehicle_and_certificate()[0])  # validate early
-    command = getattr(args, "command_line", None) or "wary eval " + " ".join(
-        shlex.quote(a) for a in sys.argv[2:]
-    )
+    command = getattr(args, "command_line", None) or study_command(sys.argv[2:])
+    backend = study_backend(args)  # validate early
     if getattr(args, "crossings", None) is not None:
         return run_crossings(args, settings, command)
     if args.monte_carlo is not None or args.mc_replay is not None:
@@ -294,8 +364,7 @@ def run(args: argparse.Namespace) -> int:
 
         return run_monte_carlo(args, settings, command)
     if args.reproduce_paper or args.walks:
-        if args.out is None:
-            raise InputError("a study needs --out DIR")
+        checkpoint, resume = out_checkpoint(args)
         if args.reproduce_paper:
             if args.walkers < 1:
                 raise InputError("--walkers must be at least 1")
@@ -310,7 +379,8 @@ def run(args: argparse.Namespace) -> int:
                     log.warning("%s", warning)
                 for m in methods:
                     jobs.append(Job(scenario.name, args.scenario, f.name, str(f), 0, m, settings))
-        results = run_jobs(jobs, workers=args.workers, progress=not args.quiet)
+        results = run_jobs(jobs, progress=not args.quiet, checkpoint=checkpoint, resume=resume,
+                           backend=backend)  # fmt: skip
         rows = write_report(results, args.out, command)
         if not args.quiet:
             print((args.out / "report.md").read_text())
@@ -319,6 +389,8 @@ def run(args: argparse.Namespace) -> int:
         return 0 if bad == 0 else 1
     if not args.walk:
         raise InputError("give --walk FILE (one flight), --walks (a study) or --reproduce-paper")
+    if getattr(args, "resume", None) is not None or backend.kind != "local":
+        raise InputError("--resume and --backend are for a study; --walk flies one flight here")
     scenario = load_scenario(args.scenario)
     parse_method(args.method)
     walk = load_walk_spec(args.walk, scenario, seed=args.seed)

@@ -45,15 +45,16 @@ N is and can be replayed alone (:func:`replay`, ``wary eval --monte-carlo N --mc
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from companion.scenario import Scenario
+from tools.backend import Backend
 from tools.evaluate import EvalSettings, run_one
 from tools.walkio import Walk
 
@@ -433,13 +434,28 @@ def run_trials(
     settings: EvalSettings | None = None,
     workers: int | None = None,
     progress: bool = True,
+    study: StudyRun | None = None,
 ) -> list[dict[str, Any]]:
     """Every trial (a ``Trial``, or ``(seed, index, mc, method)`` to draw in the worker) on
-    ``workers`` processes (default: all cores), in trial order (``tools.study.run_jobs``)."""
+    ``workers`` processes (default: all cores), in trial order (``tools.study.run_jobs``);
+    ``study``: another backend, a checkpoint to write or resume."""
     from tools.study import run_jobs
 
+    study = study or StudyRun()
     jobs: list[_Job] = [(t, base, settings) for t in trials]
-    return run_jobs(jobs, workers=workers, progress=progress, fn=_job)
+    return run_jobs(jobs, workers=workers, progress=progress, fn=_job,
+                    checkpoint=study.checkpoint, resume=study.resume,
+                    backend=study.backend)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """Where a study's flights run (None: the local pool of ``workers``) and its checkpoint
+    (``tools.study.run_jobs``)."""
+
+    backend: Backend | None = None
+    checkpoint: Path | None = None
+    resume: bool = False
 
 
 def summarise(rows: Sequence[dict[str, Any]], p_th: float, confidence: float = 0.95) -> dict:
@@ -546,17 +562,19 @@ def monte_carlo(
     progress: bool = True,
     settings: EvalSettings | None = None,
     mc: MonteCarloSettings | None = None,
+    study: StudyRun | None = None,
 ) -> dict[str, Any]:
     """Draw and fly ``n`` trials; the summary plus ``rows`` (one per flight) and ``wall_s``."""
     if isinstance(n, bool) or int(n) != n or n < 1:
         raise ValueError(f"the number of trials must be an integer >= 1, got {n!r}")
     t0 = time.perf_counter()
     jobs = [(int(seed), i, mc, method) for i in range(int(n))]
-    rows = run_trials(jobs, base, settings, workers=workers, progress=progress)
+    rows = run_trials(jobs, base, settings, workers=workers, progress=progress, study=study)
     out = summarise(rows, base.p_th)
+    backend = (study.backend if study else None) or Backend(workers=workers)
     out.update(
         seed=int(seed), method=method, scenario=base.name, wall_s=time.perf_counter() - t0,
-        workers=workers or os.cpu_count() or 1, settings=asdict(mc or MonteCarloSettings()),
+        workers=backend.n_workers, settings=asdict(mc or MonteCarloSettings()),
         rows=rows,
     )  # fmt: skip
     return out
@@ -598,6 +616,14 @@ def companion_options(settings: EvalSettings) -> dict[str, float | str]:
     }
 
 
+def _study_run(args: Any) -> StudyRun:
+    """``--backend``, ``--scheduler``, ``--workers`` and the checkpoint beside ``--json``."""
+    from tools.eval_cli import json_checkpoint, study_backend
+
+    checkpoint, resume = json_checkpoint(args.json, getattr(args, "resume", None))
+    return StudyRun(backend=study_backend(args), checkpoint=checkpoint, resume=resume)
+
+
 def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
     """``wary eval --monte-carlo N [--seed S] [--workers W] [--json OUT] [--mc-replay I]``.
 
@@ -633,6 +659,8 @@ def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
     base = load_scenario(args.scenario)
     quiet = bool(getattr(args, "quiet", False))
     if replay_index is not None:
+        if getattr(args, "resume", None) is not None:
+            raise InputError("--mc-replay flies one trial: drop --resume")
         res = replay(
             args.seed,
             replay_index,
@@ -654,7 +682,7 @@ def run_cli(args: Any, settings: EvalSettings, command: str) -> int:
         return 1 if res["violated"] or res["tracking_escape"] else 0
     out = monte_carlo(
         n, base, seed=args.seed, method=args.method, workers=args.workers,
-        progress=not quiet, settings=settings,
+        progress=not quiet, settings=settings, study=_study_run(args),
     )  # fmt: skip
     out["command"] = command
     out["companion"] = {"preset": getattr(args, "preset", "paper"), **companion_options(settings)}

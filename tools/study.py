@@ -3,20 +3,25 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
-import os
 import sys
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from companion.errors import InputError
 from companion.scenario import Scenario, load_scenario
+from tools.backend import Backend
+from tools.backend import run as run_backend
+from tools.checkpoint import Checkpoint, job_key
 from tools.evaluate import EvalSettings, run_one
 from tools.walkio import Walk
+
+log = logging.getLogger(__name__)
 
 # The three environments of the paper (Sec. VII): scenario, walk generator
 ENVIRONMENTS: dict[str, tuple[str, str]] = {
@@ -74,26 +79,49 @@ def run_jobs(
     workers: int | None = None,
     progress: bool = True,
     fn: Callable[[Any], dict[str, Any]] | None = None,
+    checkpoint: Path | None = None,
+    resume: bool = False,
+    backend: Backend | None = None,
 ) -> list[dict]:
-    """Run every job on ``workers`` processes (default: all cores) with a progress bar, in job
-    order; ``fn`` (a module-level function, default: one study flight) runs one job."""
+    """Run every job with a progress bar (done / total and an ETA) and return the results in job
+    order; ``fn`` (a module-level function, default: one study flight) runs one job.
+
+    ``backend`` (default: the local pool of ``workers`` processes, all cores by default) runs
+    them (``tools.backend``).  With ``checkpoint`` every finished flight is appended to that
+    file as it finishes (``tools.checkpoint``); with ``resume`` the flights it already holds
+    are not flown again, and the results are the same values as an uninterrupted run's."""
     from tqdm import tqdm
 
     fn = fn or _run_job
-    workers = workers or os.cpu_count() or 1
-    results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(jobs), unit="flight", file=sys.stderr, disable=not progress)
-    if workers == 1:
-        for j in jobs:
-            results.append(fn(j))
-            bar.update(1)
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for r in pool.map(fn, jobs, chunksize=1):
-                results.append(r)
-                bar.update(1)
-    bar.close()
+    backend = backend or Backend(workers=workers)
+    ck = None
+    if checkpoint is not None:
+        ck = Checkpoint(checkpoint, [job_key(j) for j in jobs], _qualname(fn), resume)
+    elif resume:
+        raise InputError("resume needs a checkpoint file")
+    done: dict[int, Any] = dict(ck.done) if ck else {}
+    results: list[Any] = [done.get(i) for i in range(len(jobs))]
+    if done:
+        log.info("resuming: %d of %d flights already done", len(done), len(jobs))
+    bar = tqdm(total=len(jobs), initial=len(done), unit="flight", file=sys.stderr,
+               disable=not progress)  # fmt: skip
+
+    def on_done(i: int, res: Any) -> None:
+        results[i] = ck.record(i, res) if ck else res
+        bar.update(1)
+
+    try:
+        todo = [(i, j) for i, j in enumerate(jobs) if i not in done]
+        run_backend(backend, fn, todo, on_done)
+    finally:
+        bar.close()
+        if ck:
+            ck.close()
     return results
+
+
+def _qualname(fn: Callable[..., Any]) -> str:
+    return f"{fn.__module__}.{fn.__qualname__}"
 
 
 def paper_jobs(n_walkers: int, settings: EvalSettings, seed0: int = 0) -> list[Job]:
