@@ -7,6 +7,7 @@ import glob
 import json
 import logging
 import math
+import re
 import shlex
 import sys
 from dataclasses import replace
@@ -156,19 +157,13 @@ def json_checkpoint(json_path: Path | None, resume: Path | None) -> tuple[Path |
     return path, resume is not None
 
 
-def study_command(argv: list[str]) -> str:
+_RESUME_RE = re.compile(r"\s--resume(?:=|\s+)\S+")
+
+
+def study_command(command: str) -> str:
     """The study's command line as recorded in its outputs: without ``--resume DIR`` (a
     resumed study is the same study)."""
-    kept: list[str] = []
-    skip = False
-    for a in argv:
-        if skip:
-            skip = False
-        elif a == "--resume":
-            skip = True
-        elif not a.startswith("--resume="):
-            kept.append(a)
-    return "wary eval " + " ".join(shlex.quote(a) for a in kept)
+    return _RESUME_RE.sub("", command)
 
 
 HUMAN_MODELS = ("wary", "paper")  # --human-model: with or without the heading goal
@@ -355,7 +350,10 @@ def run(args: argparse.Namespace) -> int:
     from sitl.factory import load_vehicle_and_certificate
 
     make_disturbance(args.disturbance, load_vehicle_and_certificate()[0])  # validate early
-    command = getattr(args, "command_line", None) or study_command(sys.argv[2:])
+    command = study_command(
+        getattr(args, "command_line", None)
+        or "wary eval " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    )
     backend = study_backend(args)  # validate early
     if getattr(args, "crossings", None) is not None:
         return run_crossings(args, settings, command)
