@@ -91,7 +91,7 @@ def run(
 # ------------------------------------------------------------------------------------ dask
 
 
-def _import_distributed() -> Any:
+def import_distributed() -> Any:
     try:
         import distributed
     except ImportError:
@@ -103,7 +103,7 @@ def _import_distributed() -> Any:
 
 def _client(backend: Backend) -> tuple[Any, Any]:
     """A connected ``distributed.Client`` and the ``LocalCluster`` it owns (or None)."""
-    distributed = _import_distributed()
+    distributed = import_distributed()
     if backend.scheduler is not None:
         try:
             client = distributed.Client(backend.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
@@ -123,7 +123,7 @@ def _client(backend: Backend) -> tuple[Any, Any]:
 def _run_dask(
     backend: Backend, fn: Callable[[Any], Any], jobs: Sequence[tuple[int, Any]], on_done: OnDone
 ) -> None:
-    distributed = _import_distributed()
+    distributed = import_distributed()
     client, cluster = _client(backend)
     try:
         digests = install_digests()

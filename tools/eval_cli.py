@@ -17,7 +17,7 @@ from companion.errors import InputError
 from companion.pipeline import ESCAPE_REACTIONS, PRESETS, PipelineSettings, parse_method
 from companion.scenario import builtin_names, load_scenario
 from companion.settings import PredictorSettings
-from tools.backend import BACKENDS, Backend
+from tools.backend import BACKENDS, Backend, import_distributed
 from tools.evaluate import EvalSettings, run_one
 from tools.faults import add_arguments as add_fault_arguments
 from tools.faults import from_args as faults_from_args
@@ -121,11 +121,14 @@ CHECKPOINT_NAME = "flights.jsonl"  # a study's checkpoint in its --out directory
 
 def study_backend(args: argparse.Namespace) -> Backend:
     """``--backend``, ``--workers``, ``--scheduler`` as a ``tools.backend.Backend``."""
-    return Backend(
+    backend = Backend(
         kind=getattr(args, "backend", "local") or "local",
         workers=args.workers,
         scheduler=getattr(args, "scheduler", None),
     )
+    if backend.kind == "dask":
+        import_distributed()  # a clear error now, not after the checkpoint is started
+    return backend
 
 
 def out_checkpoint(args: argparse.Namespace) -> tuple[Path, bool]:
