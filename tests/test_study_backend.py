@@ -21,6 +21,7 @@ from typing import Any
 
 import pytest
 
+from companion.errors import InputError
 from tools.backend import install_digests, remote_call, ship
 from tools.cli import main as wary_main
 from tools.evaluate import EvalSettings
@@ -88,7 +89,7 @@ def test_a_dask_task_carries_its_walk_file(tmp_path: Path, shared_data: Path) ->
 def test_a_worker_with_another_calibration_refuses_the_task() -> None:
     digests = {**install_digests(), "calibration artifact": "0" * 64}
     job = Job("x", "paper-room", "w", "generate:straight", 0, "infer", EvalSettings())
-    with pytest.raises(RuntimeError, match="calibration artifact .* is not the client's"):
+    with pytest.raises(InputError, match="calibration artifact .* is not the client's"):
         remote_call(_run_job, job, {}, digests)
 
 

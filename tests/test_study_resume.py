@@ -97,16 +97,14 @@ def test_a_killed_study_resumes_to_the_same_json(studies: dict[str, Any]) -> Non
     assert sorted(json.loads(x)["i"] for x in lines[1:]) == list(range(N_FLIGHTS))
     assert f"resuming: {k} of {N_FLIGHTS} flights already done" in studies["stderr"]
     # the progress bar started at what was done and ended at the total
-    assert (
-        f"{k}/{N_FLIGHTS} [" in studies["stderr"]
-        and f"{N_FLIGHTS}/{N_FLIGHTS} [" in (studies["stderr"])
-    )
+    bar = studies["stderr"]
+    assert f"{k}/{N_FLIGHTS} [" in bar and f"{N_FLIGHTS}/{N_FLIGHTS} [" in bar
 
 
 def _resume(run_dir: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.run([sys.executable, "-m", "tools.cli", *STUDY, "--resume", ".", *extra], cwd=run_dir, env=env, capture_output=True, text=True,
-                          timeout=120)  # fmt: skip
+    argv = [sys.executable, "-m", "tools.cli", *STUDY, "--resume", ".", *extra]
+    return subprocess.run(argv, cwd=run_dir, env=env, capture_output=True, text=True, timeout=120)
 
 
 def _damaged_copy(studies: dict[str, Any], tmp_path: Path, edit: Any) -> Path:

@@ -214,7 +214,7 @@ def remote_call(
     mine = install_digests()
     for what, digest in digests.items():
         if mine.get(what) != digest:
-            raise RuntimeError(
+            raise InputError(
                 f"this Dask worker's {what} (sha256 {mine.get(what, '?')[:12]}) is not the "
                 f"client's ({digest[:12]}): install the same wary on every worker"
             )
