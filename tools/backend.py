@@ -104,6 +104,7 @@ def import_distributed() -> Any:
 def _client(backend: Backend) -> tuple[Any, Any]:
     """A connected ``distributed.Client`` and the ``LocalCluster`` it owns (or None)."""
     distributed = import_distributed()
+    logging.getLogger("distributed").setLevel(logging.WARNING)  # its INFO lines are not ours
     if backend.scheduler is not None:
         try:
             client = distributed.Client(backend.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
@@ -115,7 +116,7 @@ def _client(backend: Backend) -> tuple[Any, Any]:
         return client, None
     cluster = distributed.LocalCluster(
         n_workers=backend.n_workers, threads_per_worker=1, processes=True,
-        host="127.0.0.1", dashboard_address=None, silence_logs=logging.WARNING,
+        host="127.0.0.1", dashboard_address="127.0.0.1:0", silence_logs=logging.WARNING,
     )  # fmt: skip
     return distributed.Client(cluster), cluster
 
