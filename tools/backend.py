@@ -84,8 +84,12 @@ def run(
     else:
         with ProcessPoolExecutor(max_workers=backend.n_workers) as pool:
             futures = {pool.submit(fn, job): i for i, job in jobs}
-            for fut in as_completed(futures):
-                on_done(futures[fut], fut.result())
+            try:
+                for fut in as_completed(futures):
+                    on_done(futures[fut], fut.result())
+            except BaseException:  # Ctrl-C, a failed flight: start no more of them
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
 
 
 # ------------------------------------------------------------------------------------ dask
