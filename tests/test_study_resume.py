@@ -161,3 +161,86 @@ def test_an_unfinished_last_line_is_flown_again(studies: dict[str, Any], tmp_pat
     ref = json.loads((studies["ref_dir"] / "mc.json").read_text())
     got = json.loads((tmp_path / "mc.json").read_text())
     assert _without_wall_times(got) == _without_wall_times(ref)
+
+
+def _paper_job_keys(walkers: int, seed: int) -> list[str]:
+    from tools.checkpoint import job_key
+    from tools.evaluate import EvalSettings
+    from tools.study import paper_jobs
+
+    return [job_key(j) for j in paper_jobs(walkers, EvalSettings(seed=seed))]
+
+
+def test_job_keys_are_stable_across_processes_and_name_every_setting() -> None:
+    from dataclasses import replace
+
+    from tools.checkpoint import job_key
+    from tools.evaluate import EvalSettings
+    from tools.faults import FaultSettings
+    from tools.study import paper_jobs
+
+    code = ("from tests.test_study_resume import _paper_job_keys; "
+            "print(' '.join(_paper_job_keys(2, 3)))")  # fmt: skip
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    repo = Path(__file__).resolve().parents[1]
+    other = subprocess.run([sys.executable, "-c", code], cwd=repo, env=env, capture_output=True,
+                           text=True, timeout=60, check=True).stdout.split()  # fmt: skip
+    keys = _paper_job_keys(2, 3)
+    assert other == keys and len(keys) == 3 * 2 * 3 and len(set(keys)) == len(keys)
+    job = paper_jobs(1, EvalSettings())[0]
+    changed = [
+        replace(job, method="fixed:10"),
+        replace(job, seed=1),
+        replace(job, settings=EvalSettings(seed=1)),
+        replace(job, settings=EvalSettings(faults=FaultSettings(latency_s=0.1))),
+        replace(job, settings=EvalSettings(arrive_tol_m=0.1 + 1e-15)),  # the 15th digit of a float
+    ]
+    assert len({job_key(j) for j in [job, *changed]}) == 1 + len(changed)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--walks", "/tmp", "--out", "/tmp/a", "--resume", "/tmp/b"], "the same directory"),
+        (["--monte-carlo", "2", "--resume", "/tmp"], "give the study's --json FILE too"),
+        (
+            ["--monte-carlo", "2", "--json", "/tmp/a/mc.json", "--resume", "/tmp/b"],
+            "the directory of --json",
+        ),  # fmt: skip
+        (
+            [
+                "--monte-carlo",
+                "2",
+                "--mc-replay",
+                "1",
+                "--json",
+                "/tmp/mc.json",
+                "--resume",
+                "/tmp",
+            ],
+            "drop --resume",
+        ),  # fmt: skip
+        (["--walk", "generate:straight", "--resume", "/tmp"], "for a study"),
+    ],
+)
+def test_resume_flags_that_do_not_fit_are_one_line(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.cli import main as wary_main
+
+    assert wary_main(["eval", "--quiet", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("wary eval: error:") and message in err and "\n" not in err
+
+
+def test_resume_without_a_checkpoint_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.cli import main as wary_main
+
+    assert wary_main(["eval", "--quiet", *STUDY[1:-1], str(tmp_path / "mc.json"), "--resume",
+                      str(tmp_path)]) == 2  # fmt: skip
+    assert not (tmp_path / "mc.json").exists()
+    err = capsys.readouterr().err.strip()
+    assert err == (f"wary eval: error: --resume: no checkpoint {tmp_path / CHECKPOINT} (the study "
+                   "writes it there)")  # fmt: skip
