@@ -39,7 +39,7 @@ def _without_wall_times(obj: Any) -> Any:
     """The JSON but its wall-clock fields and the command line (it names the backend)."""
     if isinstance(obj, dict):
         return {k: _without_wall_times(v) for k, v in obj.items()
-                if k not in ("wall_s", "flight_wall_s", "command")
+                if k not in ("wall_s", "flight_wall_s", "command", "realtime_factor", "warmup_s")
                 and not k.endswith("_ms")}  # fmt: skip
     if isinstance(obj, list):
         return [_without_wall_times(v) for v in obj]
@@ -68,6 +68,54 @@ def test_dask_and_the_local_pool_give_the_same_study(tmp_path: Path) -> None:
     # both wrote their checkpoint beside --json, one line per flight
     for d in (local_dir, dask_dir):
         assert len((d / "mc.flights.jsonl").read_text().splitlines()) == 1 + 3
+
+
+@pytest.fixture
+def dask_scheduler(tmp_path: Path) -> Any:
+    """A real ``dask scheduler`` and ``dask worker`` (1 process) on 127.0.0.1, the worker in
+    a directory of its own; the scheduler's address."""
+    dask = Path(sys.executable).with_name("dask")
+    info = tmp_path / "scheduler.json"
+    where = tmp_path / "worker-cwd"
+    where.mkdir()
+    http = ["--dashboard-address", "127.0.0.1:0", "--host", "127.0.0.1"]
+    procs = [subprocess.Popen([dask, "scheduler", "--port", "0", "--scheduler-file", info, *http],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]  # fmt: skip
+    try:
+        t0 = time.monotonic()
+        while not info.exists() and time.monotonic() - t0 < 30.0:
+            time.sleep(0.1)
+        procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", info, "--nworkers",
+                                       "1", "--nthreads", "1", *http], cwd=where,
+                                      stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))  # fmt: skip
+        yield json.loads(info.read_text())["address"]
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            p.wait(timeout=30)
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_a_running_scheduler_flies_a_walk_study_from_the_tasks_bytes(
+    tmp_path: Path, shared_data: Path, dask_scheduler: str
+) -> None:
+    """``--scheduler``: the walk is named relative to the client's directory, which the
+    workers (started elsewhere) do not share; the task's bytes are all they have."""
+    study = ["eval", "--scenario", "pilot-room", "--walks", "sylvia_diagonal.bag", "--methods",
+             "fixed:10", "--out", "out", "--quiet"]  # fmt: skip
+    runs = {}
+    for name, extra in (("local", []), ("dask", ["--backend", "dask", "--scheduler",
+                                                 dask_scheduler])):  # fmt: skip
+        d = tmp_path / name
+        d.mkdir()
+        shutil.copy(shared_data / "pilot_walks_same_room" / "sylvia_diagonal.bag", d)
+        proc = _wary([*study, *extra], d)
+        assert proc.returncode == 0, proc.stderr[-800:]
+        runs[name] = json.loads((d / "out" / "metrics.json").read_text())
+    assert runs["dask"][0]["walk"] == "sylvia_diagonal.bag" and runs["dask"][0]["plans"] > 5
+    assert _without_wall_times(runs["dask"]) == _without_wall_times(runs["local"])
 
 
 @pytest.mark.slow
