@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 
 from companion.errors import InputError
-from tools.backend import install_digests, remote_call, ship
+from tools.backend import install_digests, job_files, remote_call
 from tools.cli import main as wary_main
 from tools.evaluate import EvalSettings
 from tools.study import Job, _run_job
@@ -124,11 +124,11 @@ def test_a_dask_task_carries_its_walk_file(tmp_path: Path, shared_data: Path) ->
     walk = tmp_path / "sylvia_diagonal.bag"
     shutil.copy(shared_data / "pilot_walks_same_room" / walk.name, walk)
     job = Job("pilot-room", "pilot-room", walk.name, str(walk), 0, "fixed:10", EvalSettings())
-    shipped, files = ship(job)
+    files = job_files(job)
     assert files == {"walk_spec": {walk.name: walk.read_bytes()}}
     expected = _run_job(job)
     walk.unlink()  # no shared file system: the worker has only what the task carries
-    got = remote_call(_run_job, shipped, files, install_digests())
+    got = remote_call(_run_job, job, files, install_digests())
     assert got["walk"] == walk.name and got["sim_s"] > 3.0 and got["plans"] > 5
     for k in ("min_distance_m", "travel_time_s", "violations", "plans", "fallbacks", "notes"):
         assert got[k] == expected[k], k

@@ -13,10 +13,11 @@ keeps job order, ``tools.study.run_jobs``):
 
 Without a shared file system: each Dask task carries the bytes of the local files its job reads
 (a ``--walks`` file and the paper study's ``*_metrics.txt`` beside it, a ``--crossings`` scene
-file, a scenario TOML), which the worker writes to its own temporary directory under the same
-names; and the SHA-256 of this machine's calibration artifact and vehicle file, which the worker
-compares with its own installed ones before it flies (a worker with another artifact refuses the
-task: its flights would not be this study's).  Numba kernels compile on each worker's first
+file, a scenario TOML; scattered once per distinct set and sent to each worker once), which the
+worker writes to its own temporary directory under the same names; and the SHA-256 of this
+machine's calibration artifact and vehicle file, which the worker compares with its own
+installed ones before it flies (a worker with another artifact refuses the task: its flights
+would not be this study's).  Numba kernels compile on each worker's first
 flight (``run_one`` warms them up before its loop, a few seconds; later flights on that worker
 reuse them).
 """
@@ -132,9 +133,15 @@ def _run_dask(
     client, cluster = _client(backend)
     try:
         digests = install_digests()
-        futures = {
-            client.submit(remote_call, fn, *ship(job), digests, pure=False): i for i, job in jobs
-        }
+        shipped: dict[tuple[str, ...], Any] = {}  # each distinct set of files sent once
+        futures = {}
+        for i, job in jobs:
+            names = _file_values(job)
+            if names not in shipped:
+                files = job_files(job)
+                shipped[names] = client.scatter([files], hash=False)[0] if files else {}
+            fut = client.submit(remote_call, fn, job, shipped[names], digests, pure=False)
+            futures[fut] = i
         for fut in distributed.as_completed(futures):
             on_done(futures[fut], fut.result())
     finally:
@@ -165,8 +172,13 @@ def _local_files(value: str) -> list[Path]:
     return out
 
 
-def ship(job: Any) -> tuple[Any, dict[str, dict[str, bytes]]]:
-    """``job`` and, per file field, the bytes of the files it names (name -> bytes)."""
+def _file_values(job: Any) -> tuple[str, ...]:
+    """The values of the job's fields that may name a local file (the key of what it ships)."""
+    return tuple(str(getattr(job, name, "")) for name in _FILE_FIELDS)
+
+
+def job_files(job: Any) -> dict[str, dict[str, bytes]]:
+    """Per file field of ``job``, the bytes of the local files it names (name -> bytes)."""
     files: dict[str, dict[str, bytes]] = {}
     if dataclasses.is_dataclass(job) and not isinstance(job, type):
         for name in _FILE_FIELDS:
@@ -175,7 +187,7 @@ def ship(job: Any) -> tuple[Any, dict[str, dict[str, bytes]]]:
                 found = _local_files(value)
                 if found:
                     files[name] = {p.name: p.read_bytes() for p in found}
-    return job, files
+    return files
 
 
 def materialise(job: Any, files: dict[str, dict[str, bytes]]) -> Any:
