@@ -15,6 +15,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,7 @@ def dask_scheduler(tmp_path: Path) -> Any:
             time.sleep(0.1)
         procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", info, "--nworkers",
                                        "1", "--nthreads", "1", *http], cwd=where,
+                                      env={**os.environ, "TMPDIR": str(where)},
                                       stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL))  # fmt: skip
         yield json.loads(info.read_text())["address"]
@@ -119,8 +121,11 @@ def test_a_running_scheduler_flies_a_walk_study_from_the_tasks_bytes(
 
 
 @pytest.mark.slow
-def test_a_dask_task_carries_its_walk_file(tmp_path: Path, shared_data: Path) -> None:
+def test_a_dask_task_carries_its_walk_file(
+    tmp_path: Path, shared_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The worker's side of a task, here: its walk file exists only in the task's bytes."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the worker writes them
     walk = tmp_path / "sylvia_diagonal.bag"
     shutil.copy(shared_data / "pilot_walks_same_room" / walk.name, walk)
     job = Job("pilot-room", "pilot-room", walk.name, str(walk), 0, "fixed:10", EvalSettings())
@@ -129,6 +134,7 @@ def test_a_dask_task_carries_its_walk_file(tmp_path: Path, shared_data: Path) ->
     expected = _run_job(job)
     walk.unlink()  # no shared file system: the worker has only what the task carries
     got = remote_call(_run_job, job, files, install_digests())
+    assert list(tmp_path.glob("wary-dask-files/*/sylvia_diagonal.bag"))
     assert got["walk"] == walk.name and got["sim_s"] > 3.0 and got["plans"] > 5
     for k in ("min_distance_m", "travel_time_s", "violations", "plans", "fallbacks", "notes"):
         assert got[k] == expected[k], k
