@@ -62,9 +62,10 @@ from companion.intake import GoalIntake, PoseIntake
 from companion.mavlink.action import Action, CommandError, FlightMode
 from companion.mavlink.authority import Authority, Override
 from companion.mavlink.heartbeat import AutopilotInfo, AutopilotKind, Heartbeat, LinkEvent
-from companion.mavlink.link import Link, LinkSettings, Message, mavlink2
+from companion.mavlink.link import Link, LinkSettings, Message
 from companion.mavlink.offboard import SetpointStreamer
 from companion.mavlink.params import Params
+from companion.mavlink.streams import StreamRequester, companion_streams, wait_streams
 from companion.mavlink.telemetry import LandedState, Telemetry, local_position_enu
 from companion.pipeline import PipelineSettings, hold_plan
 from companion.planner import Plan
@@ -83,6 +84,8 @@ from companion.zenoh_io import Publisher, open_session
 ARRIVE_TOL_M = 0.1  # the vehicle within this of the goal (and the reference on it): arrived
 TAKEOFF_TOL_M = 0.05
 TAKEOFF_SETTLE_S = 2.0  # after the climb's reference ends, before an offset in wind is accepted
+GUIDED_TAKEOFF_TOL_M = 0.15  # ArduPilot: streaming resumes this close below the takeoff altitude
+GUIDED_TAKEOFF_TIMEOUT_S = 30.0
 CORE_PERIOD_S = 0.01
 SETTLE_S = 0.05  # the core runs this far behind now, so that late poses are not reordered
 STATE_PERIOD_S = 0.2
@@ -955,16 +958,7 @@ class Daemon:
         self.say(f"autopilot {info.kind.value} system {info.system_id}")
         self._check_certificate()
         self._link_lost.clear()
-        try:
-            self.action.command_long(
-                mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
-                float(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
-                1e6 / cfg.mavlink.telemetry_rate_hz,
-            )
-        except CommandError as exc:
-            self.say(f"telemetry rate not set: {exc}")
-        self._wait(lambda: self.telemetry.state().pos_enu_m is not None, 10.0,
-                   "no LOCAL_POSITION_NED")  # fmt: skip
+        self._request_streams()
         here = self.telemetry.state().pos_enu_m
         assert here is not None
         start = np.array([here[0], here[1], self.cfg.takeoff_alt_m])
@@ -986,6 +980,20 @@ class Daemon:
         if not airborne:
             self._hold_here()
             self._streaming_enabled = True
+
+    def _request_streams(self) -> None:
+        """Ask for the telemetry read here until it comes (ArduPilot streams only what is asked
+        for, and positions only once its EKF has one: companion/mavlink/streams.py)."""
+        timeout_s = self.cfg.mavlink.autopilot_timeout_s
+        req = StreamRequester(self.link, companion_streams(self.cfg.mavlink.telemetry_rate_hz))
+        try:
+            took_s = wait_streams(req, timeout_s, self._check)
+        finally:
+            req.close()
+        if took_s > 2.0:
+            self.say(f"first LOCAL_POSITION_NED after {took_s:.1f} s")
+        self._wait(lambda: self.telemetry.state().pos_enu_m is not None, 1.0,
+                   "no finite LOCAL_POSITION_NED")  # fmt: skip
 
     def _check_certificate(self) -> None:
         """Refuse (CertificateMismatch, a RuntimeError: exit 1) a vehicle flying another
@@ -1166,7 +1174,9 @@ class Daemon:
             here = self.telemetry.state().pos_enu_m
             assert here is not None
             if self.kind is AutopilotKind.ARDUPILOT:
-                action.takeoff(cfg.takeoff_alt_m)  # GUIDED takes off on the command
+                self._guided_takeoff(cfg.takeoff_alt_m)  # GUIDED takes off on the command
+                here = self.telemetry.state().pos_enu_m
+                assert here is not None
             ramp = ramp_plan(here, self.start_enu_m, cfg.scenario.robot_speed_mps, self.mono())
             self._put_plan(ramp)
             climb_s = ramp.duration_s + 10.0
@@ -1229,6 +1239,25 @@ class Daemon:
         else:
             self._set_phase("at_goal")
             self._wait_for_stop()  # (goals from Zenoh still fly: the core loop takes them)
+
+    def _guided_takeoff(self, alt_m: float) -> None:
+        """ArduPilot: GUIDED climbs on MAV_CMD_NAV_TAKEOFF, but ignores position targets on the
+        ground and leaves its climb for the first one it gets in the air (docs/ardupilot.md);
+        so nothing is streamed from the command until the vehicle is within 0.15 m of
+        ``alt_m``, then a hold where it is, and the ramp to the start follows."""
+        assert self.action is not None
+        self.streamer.pause()
+        try:
+            self.action.takeoff(alt_m)
+
+            def high_enough() -> bool:
+                p = self.telemetry.state().pos_enu_m
+                return p is not None and p[2] >= alt_m - GUIDED_TAKEOFF_TOL_M
+
+            self._wait(high_enough, GUIDED_TAKEOFF_TIMEOUT_S, "GUIDED takeoff did not climb")
+        finally:
+            self._hold_here()
+            self.streamer.resume()
 
     def _refuse_an_unseen_room(self) -> None:
         """``start_on = "first_pose"`` and no pose of anyone accepted in ``wait_for_person_s``

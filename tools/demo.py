@@ -8,9 +8,14 @@
    (scenario ``demo-crossing``: a generated walk, or ``--walk FILE``) on Zenoh.
 
 The companion flies to its goal round her and lands; the demo then prints a summary and draws
-the flight.  Free ports are picked, so several demos can run side by side.  The MAVLink link is
-signed: the demo writes a fresh key (``companion.mavlink.signing.make_key_file``, mode 0600) into
-its work dir and gives it to both the SITL and the companion (``Rig(signed=False)`` for unsigned).
+the flight.  ``--autopilot ardupilot`` flies ArduPilot's own Copter SITL (``arducopter``, its
+EKF3 and GUIDED position controller: ``tools.ardupilot_sitl``, docs/ardupilot.md) in place of
+``wary sitl``, unsigned (the SITL has no key), and adds the autopilot's tracking error against
+the reference the companion streamed, beside the bound the planner assumed.
+
+Free ports are picked, so several demos can run side by side.  The MAVLink link is signed: the
+demo writes a fresh key (``companion.mavlink.signing.make_key_file``, mode 0600) into its work dir
+and gives it to both the SITL and the companion (``Rig(signed=False)`` for unsigned).
 
 Where the numbers come from (all from the companion's MCAP flight log, ``flight.mcap``):
 
@@ -57,6 +62,7 @@ DEMO_SCENARIO = "demo-crossing"
 DEMO_CONFIG = "demo"
 ARRIVE_TOL_M = 0.1  # as tools.evaluate.EvalSettings.arrive_tol_m
 DEMO_KEY_NAME = "mavlink.key"
+AUTOPILOTS = ("sitl", "ardupilot")
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -191,11 +197,19 @@ class Rig:
     mav_port: int = 0
     zenoh_port: int = 0
     signed: bool = True  # a fresh key in work_dir for the SITL and the companion
+    autopilot: str = "sitl"  # or "ardupilot": arducopter (tools.ardupilot_sitl), unsigned
+    ardupilot_bin: str | None = None
 
     def __post_init__(self) -> None:
+        if self.autopilot not in AUTOPILOTS:
+            raise InputError(f"autopilot must be one of {AUTOPILOTS}, got {self.autopilot!r}")
+        if self.autopilot == "ardupilot":
+            self.signed = False
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.mav_port = self.mav_port or free_port(socket.SOCK_DGRAM)
         self.zenoh_port = self.zenoh_port or free_port()
+        self.mav_url = f"udpin:127.0.0.1:{self.mav_port}"
+        self.ardupilot: Any = None  # a tools.ardupilot_sitl.ArduCopterSitl once started
         self.sitl: Proc | None = None
         self.companion: Proc | None = None
         self.bridge: Proc | None = None
@@ -230,11 +244,26 @@ class Rig:
         )  # fmt: skip
         return self.sitl
 
+    def start_ardupilot(self, say: Callable[[str], None]) -> None:
+        """arducopter booted at the scenario's start (EKF ready, real time); the companion then
+        connects to its TCP port."""
+        from tools.ardupilot_sitl import ArduCopterSitl, ArduSettings, find_binary
+
+        x, y, _ = self.scenario.robot_start_m
+        settings = ArduSettings(find_binary(self.ardupilot_bin), self.work_dir / "ardupilot",
+                                (float(x), float(y)))  # fmt: skip
+        self.ardupilot = ArduCopterSitl(settings)
+        self.ardupilot.start()
+        self.mav_url = self.ardupilot.url
+        say(f"wary demo: ArduPilot SITL instance {self.ardupilot.instance} on {self.mav_url} "
+            "(booting at speedup 10, then real time)")  # fmt: skip
+        self.ardupilot.wait_ready(say)
+
     def start_companion(self, *extra: str) -> Proc:
         self.companion = Proc(
             "companion",
             ["companion", "--config", self.config, "--mavlink",
-             f"udpin:127.0.0.1:{self.mav_port}", "--listen", self.zenoh_endpoint,
+             self.mav_url, "--listen", self.zenoh_endpoint,
              "--log", str(self.log_path),
              *(self._sign_args() or ["--allow-unsigned"]), *extra],
             self.work_dir,
@@ -276,6 +305,8 @@ class Rig:
         for p in (self.bridge, self.companion, self.sitl):
             if p is not None and not p.closed:
                 p.stop()
+        if self.ardupilot is not None:
+            self.ardupilot.stop()
 
 
 # -- analysis ------------------------------------------------------------------------------------
@@ -346,6 +377,63 @@ def analyse_flight(
     return out
 
 
+def tracking_error(log_path: Path) -> dict[str, Any]:
+    """The vehicle's own position (``/telemetry``: its LOCAL_POSITION_NED) against the reference
+    the companion streamed (``/setpoint``, linearly interpolated at each telemetry time), from
+    the end of the takeoff (phase ``ready``) to the landing: per-axis max and mean |error| (m).
+    Telemetry is stamped when it arrived (a few ms after the autopilot measured it)."""
+    from companion.flightlog import read_log
+
+    sp_t, sp_p, tel_t, tel_p = [], [], [], []
+    t_from, t_to = math.inf, math.inf
+    for r in read_log(log_path):
+        t = r.log_time_ns * 1e-9
+        if r.topic == "/setpoint":
+            sp_t.append(t)
+            sp_p.append(r.data["p"])
+        elif r.topic == "/telemetry":
+            tel_t.append(t)
+            tel_p.append(r.data["p"])
+        elif r.topic == "/events" and r.data.get("text") == "phase ready":
+            t_from = min(t_from, t)
+        elif r.topic == "/events" and r.data.get("text") == "phase landing":
+            t_to = min(t_to, t)
+    if len(sp_t) < 2 or not tel_t or not math.isfinite(t_from):
+        return {"tracking_samples": 0}
+    st, sp = np.asarray(sp_t), np.asarray(sp_p)
+    order = np.argsort(st)
+    st, sp = st[order], sp[order]
+    tt, tp = np.asarray(tel_t), np.asarray(tel_p)
+    sel = (tt >= max(t_from, st[0])) & (tt <= min(t_to, st[-1]))
+    if not np.any(sel):
+        return {"tracking_samples": 0}
+    ref = np.stack([np.interp(tt[sel], st, sp[:, k]) for k in range(3)], axis=1)
+    err = np.abs(tp[sel] - ref)
+    return {
+        "tracking_samples": int(err.shape[0]),
+        "max_tracking_error_m": np.round(err.max(axis=0), 4).tolist(),
+        "mean_tracking_error_m": np.round(err.mean(axis=0), 4).tolist(),
+        "p99_tracking_error_m": np.round(np.percentile(err, 99, axis=0), 4).tolist(),
+    }
+
+
+def tracking_summary(log_path: Path, comp: dict[str, Any]) -> dict[str, Any]:
+    """``tracking_error`` plus the bound the planner assumed (the certificate's, per axis),
+    whether the error stayed within it, and the companion's own tracking check."""
+    from calibration.artifact import load_certificate
+
+    out: dict[str, Any] = tracking_error(log_path) if log_path.exists() else {}
+    bound = [round(float(b), 4) for b in load_certificate().bound_m]
+    out["bound_m"] = bound
+    err = out.get("max_tracking_error_m")
+    out["within_bound"] = None if err is None else bool(np.all(np.asarray(err) <= bound))
+    tr = comp.get("tracking", {})
+    out["companion_tracking"] = {k: tr.get(k) for k in ("guarantee_holds", "max_observed_error_m",
+                                                        "effective_bound_m", "widenings",
+                                                        "landings")}  # fmt: skip
+    return out
+
+
 def plot_flight(path: Path, scenario: Scenario, flight: dict[str, Any], title: str) -> None:
     import matplotlib
 
@@ -404,10 +492,13 @@ def fly_demo(
     out: IO[str] | None = None,
     during: Callable[[Rig], None] | None = None,
     companion_args: tuple[str, ...] = (),
+    autopilot: str = "sitl",
+    ardupilot_bin: str | None = None,
 ) -> dict[str, Any]:
     """One demo flight over real processes; returns the summary (and the traces for plotting).
 
     ``during(rig)`` (tests) runs once the bridge has started, e.g. to kill it or send garbage.
+    ``autopilot`` "ardupilot" flies arducopter (``ardupilot_bin``, default ../shared/ardupilot).
     """
     from tools.walkio import save_walk_csv
 
@@ -417,13 +508,16 @@ def fly_demo(
     walk_csv = work_dir / "walk.csv"
     work_dir.mkdir(parents=True, exist_ok=True)
     save_walk_csv(walk_csv, walk)
-    rig = Rig(scenario, work_dir)
+    rig = Rig(scenario, work_dir, autopilot=autopilot, ardupilot_bin=ardupilot_bin)
     t_start = time.monotonic()
     try:
-        say(f"wary demo: SITL (MAVLink udp 127.0.0.1:{rig.mav_port}, signed with "
-            f"{rig.key_file}), companion (Zenoh {rig.zenoh_endpoint}), work dir "
-            f"{work_dir}")  # fmt: skip
-        rig.start_sitl()
+        if autopilot == "ardupilot":
+            rig.start_ardupilot(say)
+        else:
+            say(f"wary demo: SITL (MAVLink udp 127.0.0.1:{rig.mav_port}, signed with "
+                f"{rig.key_file}), companion (Zenoh {rig.zenoh_endpoint}), work dir "
+                f"{work_dir}")  # fmt: skip
+            rig.start_sitl()
         rig.start_companion(*companion_args)
         if not rig.wait_phase("waiting_person", 240.0):  # (first run: numba compiles)
             raise RuntimeError(
@@ -467,6 +561,8 @@ def fly_demo(
         "sitl_bound_violations": rig.sitl_counters().get("bound_violations"),
         "companion_exit": rig.companion.proc.returncode if rig.companion else None,
         "wall_s": wall_s,
+        "autopilot": "ardupilot" if autopilot == "ardupilot" else "wary-sitl",
+        **tracking_summary(rig.log_path, comp),
     }
     summary["_flight"] = flight
     summary["_companion"] = comp
@@ -578,6 +674,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--compare", action="store_true", help="also run the lockstep evaluation on the same walk"
     )
+    parser.add_argument(
+        "--autopilot",
+        choices=AUTOPILOTS,
+        default="sitl",
+        help="the vehicle: wary's own SITL, or ArduPilot's Copter SITL [%(default)s]",
+    )
+    parser.add_argument(
+        "--ardupilot-bin",
+        metavar="PATH",
+        help="the arducopter binary (default ../shared/ardupilot/arducopter)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -588,6 +695,10 @@ def run(args: argparse.Namespace) -> int:
         if v is not None and not Path(v).resolve().parent.is_dir():
             raise InputError(f"--{opt} {v}: directory {Path(v).resolve().parent} does not exist")
     load_scenario(args.scenario)
+    if args.autopilot == "ardupilot":
+        from tools.ardupilot_sitl import find_binary
+
+        find_binary(args.ardupilot_bin)  # a missing binary: one line, before anything starts
     out = sys.stdout
     tmp = None
     if args.work_dir:
@@ -596,7 +707,8 @@ def run(args: argparse.Namespace) -> int:
         tmp = tempfile.TemporaryDirectory(prefix="wary-demo-")
         work = Path(tmp.name)
     try:
-        s = fly_demo(work, args.scenario, args.walk, args.seed, out=out)
+        s = fly_demo(work, args.scenario, args.walk, args.seed, out=out,
+                     autopilot=args.autopilot, ardupilot_bin=args.ardupilot_bin)  # fmt: skip
         pub = public(s)
         if args.compare:
             pub["lockstep"] = compare_with_lockstep(s)
@@ -637,6 +749,18 @@ def _print_summary(s: dict[str, Any], out: IO[str]) -> None:
         f"  poses              {s['poses_accepted']} accepted, {s['poses_dropped']} dropped",
         f"  plans              {s['plans']} ({s['fallbacks']} fallbacks); wall {s['wall_s']:.1f} s",
     ]
+    if s.get("max_tracking_error_m") is not None:
+        verdict = "within" if s["within_bound"] else "EXCEEDS"
+        lines.append(
+            f"  tracking ({s['autopilot']})  max {s['max_tracking_error_m']} m, mean "
+            f"{s['mean_tracking_error_m']} m per axis: {verdict} the bound the plan assumed "
+            f"{s['bound_m']} m"
+        )
+        if not s["within_bound"]:
+            lines.append(
+                "  guarantee          NOT shown for this vehicle: its tracking error left the "
+                "planner's box (docs/ardupilot.md)"
+            )
     if "lockstep" in s:
         ls = s["lockstep"]
         lines.append(
