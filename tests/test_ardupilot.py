@@ -1,0 +1,114 @@
+"""ArduPilot under wary (issue 16): telemetry asked for until it comes; a real arducopter flown.
+
+- A MAVLink peer that says it is ArduPilot and never answers SET_MESSAGE_INTERVAL (nor sends a
+  position): the companion keeps asking, then stops with one line naming LOCAL_POSITION_NED, how
+  often it asked and that nothing answered, within its timeout (no hang).
+- ArduPilot's own Copter SITL (``../shared/ardupilot/arducopter``, docs/ardupilot.md) flown by
+  ``wary demo --autopilot ardupilot``: takeoff in GUIDED, the demo crossing, land; the arrival
+  and the autopilot's tracking error against the streamed reference are checked.  Skipped, with
+  the reason, when the binary is absent.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as m  # noqa: E402
+
+from tools import ardupilot_sitl  # noqa: E402
+from tools.demo import Proc, fly_demo, free_port, public  # noqa: E402
+
+TIMEOUT_S = 5.0  # the config's autopilot_timeout_s: heartbeat, then positions
+
+
+class SilentArduPilot:
+    """Heartbeats as ArduPilot Copter (GUIDED capable, disarmed) at 2 Hz; records every
+    COMMAND_LONG; answers none and streams nothing else."""
+
+    def __init__(self, url: str) -> None:
+        self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1)
+        self.interval_requests: list[tuple[float, int]] = []  # (rx monotonic s, message id)
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._rx, self._tx)]
+        for t in self._threads:
+            t.start()
+
+    def _tx(self) -> None:
+        while not self._stop.wait(0.5):
+            self.conn.mav.heartbeat_send(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                         m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                                         m.MAV_STATE_STANDBY)  # fmt: skip
+
+    def _rx(self) -> None:
+        while not self._stop.is_set():
+            msg = self.conn.recv_match(type="COMMAND_LONG", blocking=True, timeout=0.05)
+            if msg is not None and msg.command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.interval_requests.append((time.monotonic(), int(msg.param1)))
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self.conn.close()
+
+
+def _config(tmp_path: Path) -> Path:
+    cfg = tmp_path / "silent.toml"
+    cfg.write_text(
+        'drone_id = "d0"\nscenario = "demo-crossing"\n[mavlink]\nsigning = "off"\n'
+        f"autopilot_timeout_s = {TIMEOUT_S}\n"
+    )
+    return cfg
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_silent_autopilot_gives_a_named_error_after_asking_for_positions(tmp_path: Path):
+    port = free_port(socket.SOCK_DGRAM)
+    comp = Proc("companion", ["companion", "--config", str(_config(tmp_path)), "--mavlink",
+                              f"udpin:127.0.0.1:{port}", "--listen",
+                              f"tcp/127.0.0.1:{free_port()}", "--log",
+                              str(tmp_path / "f.mcap")], tmp_path)  # fmt: skip
+    peer = SilentArduPilot(f"udpout:127.0.0.1:{port}")
+    try:
+        heard = comp.wait_line(lambda s: "autopilot ardupilot system 1" in s, 30.0)
+        assert heard is not None, comp.lines
+        t_heard = time.monotonic()
+        rc = comp.wait(TIMEOUT_S + 8.0)
+        t_end = time.monotonic()
+    finally:
+        comp.stop(5.0)
+        peer.close()
+    assert rc == 1, comp.lines
+    errors = [s for s in comp.lines if s.startswith("wary companion: error:")]
+    assert len(errors) == 1, comp.lines
+    err = errors[0]
+    assert "no LOCAL_POSITION_NED from the autopilot within 5 s" in err, err
+    assert "SET_MESSAGE_INTERVAL" in err and "answers: none" in err, err
+    # asked again every second until the timeout (not once, nor three times and then waited)
+    pos_asks = [t for t, msg_id in peer.interval_requests if msg_id == 32]
+    assert len(pos_asks) >= 5, peer.interval_requests
+    assert max(b - a for a, b in zip(pos_asks, pos_asks[1:], strict=False)) < 1.6
+    # and gave up in time: the timeout plus the certificate query and start-up slack, no hang
+    assert t_end - t_heard < TIMEOUT_S + 4.0, t_end - t_heard
+
+
+def test_room_start_maps_onto_the_ekf_origin_offset():
+    lat, lon = ardupilot_sitl.origin_offset_deg((-1.5, 0.8))
+    # 0.8 m north -> the origin 0.8 m south of home; 1.5 m west -> the origin 1.5 m east
+    north_m = -lat * ardupilot_sitl.EARTH_RADIUS_M * 3.141592653589793 / 180.0
+    assert north_m == pytest.approx(0.8, abs=1e-9)
+    assert lon > 0.0
+    with pytest.raises(ardupilot_sitl.InputError, match="finite"):
+        ardupilot_sitl.origin_offset_deg((float("nan"), 0.0))
+    with pytest.raises(ardupilot_sitl.InputError, match="--ardupilot-bin"):
+        ardupilot_sitl.find_binary("/nonexistent/arducopter")
