@@ -112,3 +112,28 @@ def test_room_start_maps_onto_the_ekf_origin_offset():
         ardupilot_sitl.origin_offset_deg((float("nan"), 0.0))
     with pytest.raises(ardupilot_sitl.InputError, match="--ardupilot-bin"):
         ardupilot_sitl.find_binary("/nonexistent/arducopter")
+
+
+# Measured on five demo flights here (docs/ardupilot.md): max |error| per axis 0.15-0.18 m (x),
+# <= 0.16 m (y), <= 0.06 m (z).  The test allows a margin for a loaded CI machine.
+MAX_ERROR_XY_M = 0.25
+MAX_ERROR_Z_M = 0.10
+
+
+@pytest.mark.network
+@pytest.mark.slow
+@pytest.mark.skipif(ardupilot_sitl.available() is not None,
+                    reason=f"ArduPilot SITL absent: {ardupilot_sitl.available()}")  # fmt: skip
+def test_wary_flies_arducopter_round_the_person_and_lands(tmp_path: Path):
+    s = fly_demo(tmp_path, tail_s=6.0, timeout_s=120.0, autopilot="ardupilot")
+    pub = public(s)
+    assert pub["autopilot"] == "ardupilot"
+    assert pub["companion_exit"] == 0, s["_companion"]
+    assert pub["reached_goal"] is True and pub["violations"] == 0, pub
+    assert pub["tracking_samples"] > 300, pub  # 50 Hz over the hover, the crossing, the hold
+    err = pub["max_tracking_error_m"]
+    assert err[0] <= MAX_ERROR_XY_M and err[1] <= MAX_ERROR_XY_M, err
+    assert err[2] <= MAX_ERROR_Z_M, err
+    assert pub["bound_m"] == pytest.approx([0.1464, 0.1464, 0.072], abs=1e-4)
+    # the vehicle landed and disarmed: its last position is on the floor
+    assert s["_flight"]["robot_p_m"][-1][2] < 0.1

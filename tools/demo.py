@@ -60,6 +60,7 @@ from companion.scenario import Scenario, load_scenario
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SCENARIO = "demo-crossing"
 DEMO_CONFIG = "demo"
+ARDUPILOT_CONFIG = "ardupilot"  # companion/configs/ardupilot.toml
 ARRIVE_TOL_M = 0.1  # as tools.evaluate.EvalSettings.arrive_tol_m
 DEMO_KEY_NAME = "mavlink.key"
 AUTOPILOTS = ("sitl", "ardupilot")
@@ -508,7 +509,8 @@ def fly_demo(
     walk_csv = work_dir / "walk.csv"
     work_dir.mkdir(parents=True, exist_ok=True)
     save_walk_csv(walk_csv, walk)
-    rig = Rig(scenario, work_dir, autopilot=autopilot, ardupilot_bin=ardupilot_bin)
+    config = ARDUPILOT_CONFIG if autopilot == "ardupilot" else DEMO_CONFIG
+    rig = Rig(scenario, work_dir, config, autopilot=autopilot, ardupilot_bin=ardupilot_bin)
     t_start = time.monotonic()
     try:
         if autopilot == "ardupilot":
