@@ -100,6 +100,7 @@ class ArduSettings:
     boot_speedup: float = 10.0
     flight_speedup: float = 1.0
     ready_timeout_s: float = 60.0  # wall
+    params: tuple[tuple[str, float], ...] = ()  # more parameters for the defaults file
 
 
 class ArduCopterSitl:
@@ -123,7 +124,12 @@ class ArduCopterSitl:
     def _write_params(self) -> Path:
         lat, lon = origin_offset_deg(self.settings.start_enu_m)
         path = self.settings.work_dir / "wary-origin.parm"
-        path.write_text(f"SIM_INIT_LAT_OFS {lat:.10f}\nSIM_INIT_LON_OFS {lon:.10f}\n")
+        lines = [f"SIM_INIT_LAT_OFS {lat:.10f}", f"SIM_INIT_LON_OFS {lon:.10f}"]
+        for name, value in self.settings.params:
+            if not (name.isascii() and name.replace("_", "").isalnum() and math.isfinite(value)):
+                raise InputError(f"bad ArduPilot parameter {name!r} = {value!r}")
+            lines.append(f"{name} {value:g}")
+        path.write_text("\n".join(lines) + "\n")
         return path
 
     def start(self) -> None:

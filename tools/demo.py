@@ -200,6 +200,7 @@ class Rig:
     signed: bool = True  # a fresh key in work_dir for the SITL and the companion
     autopilot: str = "sitl"  # or "ardupilot": arducopter (tools.ardupilot_sitl), unsigned
     ardupilot_bin: str | None = None
+    ardupilot_params: tuple[tuple[str, float], ...] = ()  # e.g. (("PSC_JERK_XY", 20.0),)
 
     def __post_init__(self) -> None:
         if self.autopilot not in AUTOPILOTS:
@@ -252,7 +253,7 @@ class Rig:
 
         x, y, _ = self.scenario.robot_start_m
         settings = ArduSettings(find_binary(self.ardupilot_bin), self.work_dir / "ardupilot",
-                                (float(x), float(y)))  # fmt: skip
+                                (float(x), float(y)), params=self.ardupilot_params)  # fmt: skip
         self.ardupilot = ArduCopterSitl(settings)
         self.ardupilot.start()
         self.mav_url = self.ardupilot.url
