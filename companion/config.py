@@ -15,7 +15,8 @@
     setpoint_rate_hz = 50.0
     heartbeat_timeout_s = 3.0       # no autopilot heartbeat this long = link lost (3 missed at
                                     # 1 Hz; MAVSDK 3 s, QGroundControl 3.5 s)
-    autopilot_timeout_s = 60.0      # wait this long for the first autopilot heartbeat
+    autopilot_timeout_s = 60.0      # wait this long for the first autopilot heartbeat, and
+                                    # again for its first LOCAL_POSITION_NED
     telemetry_rate_hz = 50.0        # LOCAL_POSITION_NED rate asked of the autopilot
     signing_key_file = "wary.key"   # MAVLink 2 signing (docs/signing.md); relative to this file
     signing = "required"            # no key (file or --sign-key): refuse to start, unless
