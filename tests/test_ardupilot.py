@@ -25,7 +25,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as m  # noqa: E402
 
 from tools import ardupilot_sitl  # noqa: E402
-from tools.demo import Proc, fly_demo, free_port, public  # noqa: E402
+from tools.demo import Proc, fly_demo, free_port, parse_params, public  # noqa: E402
 
 TIMEOUT_S = 5.0  # the config's autopilot_timeout_s: heartbeat, then positions
 
@@ -114,9 +114,22 @@ def test_room_start_maps_onto_the_ekf_origin_offset():
         ardupilot_sitl.find_binary("/nonexistent/arducopter")
 
 
-# Measured on five demo flights here (docs/ardupilot.md): max |error| per axis 0.15-0.18 m (x),
-# <= 0.16 m (y), <= 0.06 m (z).  The test allows a margin for a loaded CI machine.
-MAX_ERROR_XY_M = 0.25
+@pytest.mark.parametrize("bad", ["PSC_JERK_XY", "=3", "PSC JERK=3", "A=nan", "A=1e999", "A=x"])
+def test_bad_ardupilot_params_are_one_clear_error(bad: str):
+    with pytest.raises(ardupilot_sitl.InputError, match="want NAME=NUMBER"):
+        parse_params([bad])
+
+
+def test_ardupilot_params_override_the_demo_limits():
+    got = dict(parse_params(["psc_jerk_xy=5", "WPNAV_ACCEL=250", "ATC_RAT_RLL_P=0.2"]))
+    assert got == {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ATC_RAT_RLL_P": 0.2}
+
+
+# Measured on five demo flights here with the demo's shaping limits (docs/ardupilot.md): max
+# |error| 0.104-0.140 m (x), 0.057-0.127 m (y), 0.059-0.061 m (z), within the certificate's
+# 0.146 / 0.072 m, but by 6 mm at worst; with ArduPilot's defaults 0.150-0.210 m (x).  The test
+# asks for the measured range plus a margin for a loaded CI machine, not for the bound itself.
+MAX_ERROR_XY_M = 0.20
 MAX_ERROR_Z_M = 0.10
 
 
@@ -128,6 +141,7 @@ def test_wary_flies_arducopter_round_the_person_and_lands(tmp_path: Path):
     s = fly_demo(tmp_path, tail_s=6.0, timeout_s=120.0, autopilot="ardupilot")
     pub = public(s)
     assert pub["autopilot"] == "ardupilot"
+    assert pub["autopilot_params"] == {"WPNAV_ACCEL": 500.0, "PSC_JERK_XY": 20.0}
     assert pub["companion_exit"] == 0, s["_companion"]
     assert pub["reached_goal"] is True and pub["violations"] == 0, pub
     assert pub["tracking_samples"] > 300, pub  # 50 Hz over the hover, the crossing, the hold

@@ -61,6 +61,11 @@ REPO = Path(__file__).resolve().parents[1]
 DEMO_SCENARIO = "demo-crossing"
 DEMO_CONFIG = "demo"
 ARDUPILOT_CONFIG = "ardupilot"  # companion/configs/ardupilot.toml
+# ArduPilot's shaping limits for the planner's reference, whose velocity changes in steps: with
+# its defaults (WPNAV_ACCEL 250 cm/s/s, PSC_JERK_XY 5 m/s/s/s) the tracking error exceeded the
+# certificate's 0.146 m on 5 flights of 5, with these it stayed within on 5 of 5 (docs/ardupilot.md)
+ARDUPILOT_DEMO_PARAMS: tuple[tuple[str, float], ...] = (("WPNAV_ACCEL", 500.0),
+                                                        ("PSC_JERK_XY", 20.0))  # fmt: skip
 ARRIVE_TOL_M = 0.1  # as tools.evaluate.EvalSettings.arrive_tol_m
 DEMO_KEY_NAME = "mavlink.key"
 AUTOPILOTS = ("sitl", "ardupilot")
@@ -496,6 +501,7 @@ def fly_demo(
     companion_args: tuple[str, ...] = (),
     autopilot: str = "sitl",
     ardupilot_bin: str | None = None,
+    ardupilot_params: tuple[tuple[str, float], ...] = ARDUPILOT_DEMO_PARAMS,
 ) -> dict[str, Any]:
     """One demo flight over real processes; returns the summary (and the traces for plotting).
 
@@ -511,7 +517,8 @@ def fly_demo(
     work_dir.mkdir(parents=True, exist_ok=True)
     save_walk_csv(walk_csv, walk)
     config = ARDUPILOT_CONFIG if autopilot == "ardupilot" else DEMO_CONFIG
-    rig = Rig(scenario, work_dir, config, autopilot=autopilot, ardupilot_bin=ardupilot_bin)
+    rig = Rig(scenario, work_dir, config, autopilot=autopilot, ardupilot_bin=ardupilot_bin,
+              ardupilot_params=ardupilot_params)  # fmt: skip
     t_start = time.monotonic()
     try:
         if autopilot == "ardupilot":
@@ -565,6 +572,7 @@ def fly_demo(
         "companion_exit": rig.companion.proc.returncode if rig.companion else None,
         "wall_s": wall_s,
         "autopilot": "ardupilot" if autopilot == "ardupilot" else "wary-sitl",
+        "autopilot_params": dict(ardupilot_params),
         **tracking_summary(rig.log_path, comp),
     }
     summary["_flight"] = flight
@@ -688,6 +696,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="the arducopter binary (default ../shared/ardupilot/arducopter)",
     )
+    parser.add_argument(
+        "--ardupilot-param",
+        metavar="NAME=VALUE",
+        action="append",
+        default=[],
+        help="an ArduPilot parameter at boot (repeatable); the demo sets WPNAV_ACCEL=500 "
+        "PSC_JERK_XY=20 (ArduPilot's defaults: 250 and 5)",
+    )
+
+
+def parse_params(items: list[str]) -> tuple[tuple[str, float], ...]:
+    """``["PSC_JERK_XY=20", ...]`` over ``ARDUPILOT_DEMO_PARAMS`` -> ``(("PSC_JERK_XY", 20.0),
+    ...)``; InputError for anything but NAME=NUMBER."""
+    out: dict[str, float] = dict(ARDUPILOT_DEMO_PARAMS)
+    for item in items:
+        name, eq, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not (eq and name and name.replace("_", "").isalnum() and math.isfinite(number)):
+            raise InputError(f"--ardupilot-param {item!r}: want NAME=NUMBER, e.g. PSC_JERK_XY=20")
+        out[name.upper()] = number
+    return tuple(out.items())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -702,6 +734,7 @@ def run(args: argparse.Namespace) -> int:
         from tools.ardupilot_sitl import find_binary
 
         find_binary(args.ardupilot_bin)  # a missing binary: one line, before anything starts
+    params = parse_params(args.ardupilot_param)
     out = sys.stdout
     tmp = None
     if args.work_dir:
@@ -711,7 +744,8 @@ def run(args: argparse.Namespace) -> int:
         work = Path(tmp.name)
     try:
         s = fly_demo(work, args.scenario, args.walk, args.seed, out=out,
-                     autopilot=args.autopilot, ardupilot_bin=args.ardupilot_bin)  # fmt: skip
+                     autopilot=args.autopilot, ardupilot_bin=args.ardupilot_bin,
+                     ardupilot_params=params)  # fmt: skip
         pub = public(s)
         if args.compare:
             pub["lockstep"] = compare_with_lockstep(s)
@@ -754,8 +788,10 @@ def _print_summary(s: dict[str, Any], out: IO[str]) -> None:
     ]
     if s.get("max_tracking_error_m") is not None:
         verdict = "within" if s["within_bound"] else "EXCEEDS"
+        if s.get("autopilot_params"):
+            lines.append(f"  autopilot          {s['autopilot']} with {s['autopilot_params']}")
         lines.append(
-            f"  tracking ({s['autopilot']})  max {s['max_tracking_error_m']} m, mean "
+            f"  tracking           max {s['max_tracking_error_m']} m, mean "
             f"{s['mean_tracking_error_m']} m per axis: {verdict} the bound the plan assumed "
             f"{s['bound_m']} m"
         )
