@@ -98,6 +98,9 @@ def test_silent_autopilot_gives_a_named_error_after_asking_for_positions(tmp_pat
     pos_asks = [t for t, msg_id in peer.interval_requests if msg_id == 32]
     assert len(pos_asks) >= 5, peer.interval_requests
     assert max(b - a for a, b in zip(pos_asks, pos_asks[1:], strict=False)) < 1.6
+    # the landed state (optional) asked for too, from a retry period on, as it never came
+    ext_asks = [t for t, msg_id in peer.interval_requests if msg_id == 245]
+    assert len(ext_asks) >= 3 and ext_asks[0] - pos_asks[0] > 0.8, peer.interval_requests
     # and gave up in time: the timeout plus the certificate query and start-up slack, no hang
     assert t_end - t_heard < TIMEOUT_S + 4.0, t_end - t_heard
 
@@ -151,3 +154,30 @@ def test_wary_flies_arducopter_round_the_person_and_lands(tmp_path: Path):
     assert pub["bound_m"] == pytest.approx([0.1464, 0.1464, 0.072], abs=1e-4)
     # the vehicle landed and disarmed: its last position is on the floor
     assert s["_flight"]["robot_p_m"][-1][2] < 0.1
+
+
+@pytest.mark.network
+def test_streams_asked_once_when_they_come_and_an_optional_one_left_at_its_own_rate():
+    from companion.mavlink.link import Link, LinkSettings
+    from companion.mavlink.streams import StreamRequester, companion_streams, wait_streams
+    from tests.mavpeer import AutopilotPeer
+
+    port = free_port(socket.SOCK_DGRAM)
+    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
+    peer = AutopilotPeer(f"udpout:127.0.0.1:{port}", m.MAV_AUTOPILOT_ARDUPILOTMEGA, 20.0)
+    try:
+        assert link.wait_for("HEARTBEAT", timeout_s=5.0) is not None
+        req = StreamRequester(link, companion_streams(50.0))
+        took_s = wait_streams(req, 5.0)
+        time.sleep(1.5)  # past the retry period: nothing more is due
+        req.poll()
+        req.close()
+    finally:
+        link.close()
+        peer.close()
+    asks = [int(r.msg.param1) for r in peer.commands if r.msg.command == 511]
+    assert took_s < 0.5
+    # the position's rate set once (50 Hz = 20000 us); the landed state, streamed by the peer
+    # already, never asked for (PX4 and wary sitl keep their own rate)
+    assert asks == [32], asks
+    assert [r.msg.param2 for r in peer.commands if r.msg.command == 511] == [20000.0]

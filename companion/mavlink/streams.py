@@ -5,7 +5,9 @@ streams only what a client asks for (MAV_CMD_SET_MESSAGE_INTERVAL, or its SRx_ s
 sends LOCAL_POSITION_NED only once its EKF has a position (GPS lock or external navigation: about
 42 s after boot in its SITL), whatever was asked.  So one request is not enough: a
 :class:`StreamRequester` sends SET_MESSAGE_INTERVAL for each message not seen yet every
-``retry_s`` (the first request for every message, seen or not, sets its rate), and
+``retry_s`` (a required message is asked for at once, seen or not, which sets its rate; an
+optional one only if it has not come by itself within ``retry_s``, so an autopilot that streams
+it keeps its own rate), and
 :func:`wait_streams` waits until each has arrived, or raises :class:`StreamTimeout` naming the
 messages that never came and what the autopilot answered to the requests.
 
@@ -80,7 +82,8 @@ class StreamRequester:
         self._retry_s = retry_s
         self._lock = threading.Lock()
         self._seen: set[str] = set()
-        self._next_s: dict[str, float] = {r.name: 0.0 for r in self._requests}
+        later_s = time.monotonic() + retry_s
+        self._next_s = {r.name: 0.0 if r.required else later_s for r in self._requests}
         self.sent: dict[str, int] = {r.name: 0 for r in self._requests}
         self.acks: dict[str, int] = {}  # MAV_RESULT name -> count, for SET_MESSAGE_INTERVAL
         for r in self._requests:
@@ -112,7 +115,7 @@ class StreamRequester:
         now_s = time.monotonic() if now_s is None else now_s
         missing = self.missing()
         for r in self._requests:
-            first = self.sent[r.name] == 0
+            first = r.required and self.sent[r.name] == 0
             if not (first or (r.name in missing and now_s >= self._next_s[r.name])):
                 continue
             self._send(r)
