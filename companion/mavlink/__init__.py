@@ -6,5 +6,6 @@
 - :mod:`.offboard`: SET_POSITION_TARGET_LOCAL_NED (position + velocity) streamed at a steady rate.
 - :mod:`.action`: arm, disarm, modes (PX4 custom modes / ArduPilot GUIDED), takeoff, land.
 - :mod:`.telemetry`: position/velocity (room frame), mode, armed, landed state.
+- :mod:`.streams`: SET_MESSAGE_INTERVAL for the telemetry read, retried until it comes (ArduPilot).
 - :mod:`.authority`: a disarm, mode change or failsafe the companion did not command.
 """
