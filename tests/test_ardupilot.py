@@ -181,3 +181,28 @@ def test_streams_asked_once_when_they_come_and_an_optional_one_left_at_its_own_r
     # already, never asked for (PX4 and wary sitl keep their own rate)
     assert asks == [32], asks
     assert [r.msg.param2 for r in peer.commands if r.msg.command == 511] == [20000.0]
+
+
+@pytest.mark.network
+def test_an_optional_stream_that_does_not_come_is_asked_for_before_the_wait_ends():
+    from companion.mavlink.link import Link, LinkSettings
+    from companion.mavlink.streams import StreamRequest, StreamRequester, wait_streams
+    from tests.mavpeer import AutopilotPeer
+
+    port = free_port(socket.SOCK_DGRAM)
+    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
+    peer = AutopilotPeer(f"udpout:127.0.0.1:{port}", m.MAV_AUTOPILOT_ARDUPILOTMEGA, 20.0)
+    try:
+        assert link.wait_for("HEARTBEAT", timeout_s=5.0) is not None
+        wanted = (StreamRequest("LOCAL_POSITION_NED", 50.0),
+                  StreamRequest("ATTITUDE", 10.0, required=False))  # fmt: skip
+        req = StreamRequester(link, wanted)
+        took_s = wait_streams(req, 5.0)
+        req.close()
+        time.sleep(0.2)
+    finally:
+        link.close()
+        peer.close()
+    asks = [(int(r.msg.param1), r.msg.param2) for r in peer.commands if r.msg.command == 511]
+    assert asks == [(32, 20000.0), (30, 100000.0)], asks  # the peer sends no ATTITUDE
+    assert 0.9 < took_s < 1.5, took_s  # one retry period for the optional one, then done

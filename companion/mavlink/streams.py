@@ -111,7 +111,8 @@ class StreamRequester:
             ]
 
     def poll(self, now_s: float | None = None) -> bool:
-        """Send the requests that are due; True once every required message has arrived."""
+        """Send the requests that are due; True once every required message has arrived and
+        every optional one has arrived or been asked for."""
         now_s = time.monotonic() if now_s is None else now_s
         missing = self.missing()
         for r in self._requests:
@@ -120,7 +121,8 @@ class StreamRequester:
                 continue
             self._send(r)
             self._next_s[r.name] = now_s + self._retry_s
-        return not self.missing(required_only=True)
+        unasked = [n for n in self.missing() if self.sent[n] == 0]
+        return not self.missing(required_only=True) and not unasked
 
     def _send(self, r: StreamRequest) -> None:
         self._link.send(
