@@ -128,9 +128,9 @@ def test_ardupilot_params_override_the_demo_limits():
     assert got == {"WPNAV_ACCEL": 250.0, "PSC_JERK_XY": 5.0, "ATC_RAT_RLL_P": 0.2}
 
 
-# Measured on five demo flights here with the demo's shaping limits (docs/ardupilot.md): max
-# |error| 0.104-0.140 m (x), 0.057-0.127 m (y), 0.059-0.061 m (z), within the certificate's
-# 0.146 / 0.072 m, but by 6 mm at worst; with ArduPilot's defaults 0.150-0.210 m (x).  The test
+# Measured on six demo flights here with the demo's shaping limits (docs/ardupilot.md): max
+# |error| 0.104-0.145 m (x), 0.057-0.127 m (y), 0.059-0.063 m (z), within the certificate's
+# 0.146 / 0.072 m, but by 1.6 mm at worst; with ArduPilot's defaults 0.150-0.210 m (x).  The test
 # asks for the measured range plus a margin for a loaded CI machine, not for the bound itself.
 MAX_ERROR_XY_M = 0.20
 MAX_ERROR_Z_M = 0.10

@@ -63,7 +63,7 @@ DEMO_CONFIG = "demo"
 ARDUPILOT_CONFIG = "ardupilot"  # companion/configs/ardupilot.toml
 # ArduPilot's shaping limits for the planner's reference, whose velocity changes in steps: with
 # its defaults (WPNAV_ACCEL 250 cm/s/s, PSC_JERK_XY 5 m/s/s/s) the tracking error exceeded the
-# certificate's 0.146 m on 5 flights of 5, with these it stayed within on 5 of 5 (docs/ardupilot.md)
+# certificate's 0.146 m on 5 flights of 5, with these it stayed within on 6 of 6 (docs/ardupilot.md)
 ARDUPILOT_DEMO_PARAMS: tuple[tuple[str, float], ...] = (("WPNAV_ACCEL", 500.0),
                                                         ("PSC_JERK_XY", 20.0))  # fmt: skip
 ARRIVE_TOL_M = 0.1  # as tools.evaluate.EvalSettings.arrive_tol_m
@@ -441,7 +441,9 @@ def tracking_summary(log_path: Path, comp: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def plot_flight(path: Path, scenario: Scenario, flight: dict[str, Any], title: str) -> None:
+def plot_flight(
+    path: Path, scenario: Scenario, flight: dict[str, Any], title: str, vehicle: str = "SITL"
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -460,7 +462,7 @@ def plot_flight(path: Path, scenario: Scenario, flight: dict[str, Any], title: s
         ax.plot(h[:, 0], h[:, 1], "-", color="tab:red", label="person (replayed)")
     if "robot_p_m" in flight:
         p = flight["robot_p_m"]
-        ax.plot(p[:, 0], p[:, 1], "-", color="tab:blue", label="drone (SITL telemetry)")
+        ax.plot(p[:, 0], p[:, 1], "-", color="tab:blue", label=f"drone ({vehicle} telemetry)")
     for g in scenario.goals_m:
         ax.plot(g[0], g[1], "*", color="tab:red", ms=12)
     s, g = scenario.robot_start_m, scenario.robot_goal_m
@@ -755,7 +757,8 @@ def run(args: argparse.Namespace) -> int:
             plot_flight(Path(args.plot), s["_scenario"], f,
                         f"wary demo ({s['_scenario'].name}): min distance "
                         f"{_fmt(pub['min_distance_m'])} m, travel {_fmt(pub['travel_time_s'])} s, "
-                        f"{pub['violations']} violations")  # fmt: skip
+                        f"{pub['violations']} violations",
+                        "ArduPilot" if args.autopilot == "ardupilot" else "SITL")  # fmt: skip
             print(f"wary demo: picture {args.plot}", file=out)
         if args.json:
             Path(args.json).write_text(json.dumps(pub, indent=2, sort_keys=True) + "\n")
