@@ -1174,9 +1174,7 @@ class Daemon:
             here = self.telemetry.state().pos_enu_m
             assert here is not None
             if self.kind is AutopilotKind.ARDUPILOT:
-                self._guided_takeoff(cfg.takeoff_alt_m)  # GUIDED takes off on the command
-                here = self.telemetry.state().pos_enu_m
-                assert here is not None
+                here = self._guided_takeoff(cfg.takeoff_alt_m)  # GUIDED takes off on it
             ramp = ramp_plan(here, self.start_enu_m, cfg.scenario.robot_speed_mps, self.mono())
             self._put_plan(ramp)
             climb_s = ramp.duration_s + 10.0
@@ -1240,12 +1238,13 @@ class Daemon:
             self._set_phase("at_goal")
             self._wait_for_stop()  # (goals from Zenoh still fly: the core loop takes them)
 
-    def _guided_takeoff(self, alt_m: float) -> None:
+    def _guided_takeoff(self, alt_m: float) -> NDArray[np.float64]:
         """ArduPilot: GUIDED climbs on MAV_CMD_NAV_TAKEOFF, but ignores position targets on the
         ground and leaves its climb for the first one it gets in the air (docs/ardupilot.md);
         so nothing is streamed from the command until the vehicle is within 0.15 m of
-        ``alt_m``, then a hold where it is, and the ramp to the start follows."""
-        assert self.action is not None
+        ``alt_m``, then a hold where it is (returned), and the ramp to the start follows."""
+        if self.action is None:
+            raise RuntimeError("GUIDED takeoff before the autopilot was heard")
         self.streamer.pause()
         try:
             self.action.takeoff(alt_m)
@@ -1256,8 +1255,9 @@ class Daemon:
 
             self._wait(high_enough, GUIDED_TAKEOFF_TIMEOUT_S, "GUIDED takeoff did not climb")
         finally:
-            self._hold_here()
+            here = self._hold_here()
             self.streamer.resume()
+        return here
 
     def _refuse_an_unseen_room(self) -> None:
         """``start_on = "first_pose"`` and no pose of anyone accepted in ``wait_for_person_s``
