@@ -156,10 +156,12 @@ def test_wary_flies_arducopter_round_the_person_and_lands(tmp_path: Path):
     assert s["_flight"]["robot_p_m"][-1][2] < 0.1
 
 
-@pytest.mark.network
-def test_streams_asked_once_when_they_come_and_an_optional_one_left_at_its_own_rate():
+def _ask_peer(wanted, linger_s: float = 0.2) -> tuple[float, list[tuple[int, float]]]:
+    """``wait_streams`` for ``wanted`` against a real pymavlink peer (tests/mavpeer.py: it streams
+    LOCAL_POSITION_NED and EXTENDED_SYS_STATE, nothing else); then ``linger_s`` more of polling.
+    Returns the wait's seconds and the peer's SET_MESSAGE_INTERVAL requests (id, interval us)."""
     from companion.mavlink.link import Link, LinkSettings
-    from companion.mavlink.streams import StreamRequester, companion_streams, wait_streams
+    from companion.mavlink.streams import StreamRequester, wait_streams
     from tests.mavpeer import AutopilotPeer
 
     port = free_port(socket.SOCK_DGRAM)
@@ -167,42 +169,35 @@ def test_streams_asked_once_when_they_come_and_an_optional_one_left_at_its_own_r
     peer = AutopilotPeer(f"udpout:127.0.0.1:{port}", m.MAV_AUTOPILOT_ARDUPILOTMEGA, 20.0)
     try:
         assert link.wait_for("HEARTBEAT", timeout_s=5.0) is not None
-        req = StreamRequester(link, companion_streams(50.0))
+        req = StreamRequester(link, wanted)
         took_s = wait_streams(req, 5.0)
-        time.sleep(1.5)  # past the retry period: nothing more is due
+        time.sleep(linger_s)
         req.poll()
         req.close()
     finally:
         link.close()
         peer.close()
-    asks = [int(r.msg.param1) for r in peer.commands if r.msg.command == 511]
+    asks = [(int(r.msg.param1), r.msg.param2) for r in peer.commands if r.msg.command == 511]
+    return took_s, asks
+
+
+@pytest.mark.network
+def test_streams_asked_once_when_they_come_and_an_optional_one_left_at_its_own_rate():
+    from companion.mavlink.streams import companion_streams
+
+    took_s, asks = _ask_peer(companion_streams(50.0), linger_s=1.5)  # past the retry period
     assert took_s < 0.5
     # the position's rate set once (50 Hz = 20000 us); the landed state, streamed by the peer
     # already, never asked for (PX4 and wary sitl keep their own rate)
-    assert asks == [32], asks
-    assert [r.msg.param2 for r in peer.commands if r.msg.command == 511] == [20000.0]
+    assert asks == [(32, 20000.0)], asks
 
 
 @pytest.mark.network
 def test_an_optional_stream_that_does_not_come_is_asked_for_before_the_wait_ends():
-    from companion.mavlink.link import Link, LinkSettings
-    from companion.mavlink.streams import StreamRequest, StreamRequester, wait_streams
-    from tests.mavpeer import AutopilotPeer
+    from companion.mavlink.streams import StreamRequest
 
-    port = free_port(socket.SOCK_DGRAM)
-    link = Link(LinkSettings(url=f"udpin:127.0.0.1:{port}"))
-    peer = AutopilotPeer(f"udpout:127.0.0.1:{port}", m.MAV_AUTOPILOT_ARDUPILOTMEGA, 20.0)
-    try:
-        assert link.wait_for("HEARTBEAT", timeout_s=5.0) is not None
-        wanted = (StreamRequest("LOCAL_POSITION_NED", 50.0),
-                  StreamRequest("ATTITUDE", 10.0, required=False))  # fmt: skip
-        req = StreamRequester(link, wanted)
-        took_s = wait_streams(req, 5.0)
-        req.close()
-        time.sleep(0.2)
-    finally:
-        link.close()
-        peer.close()
-    asks = [(int(r.msg.param1), r.msg.param2) for r in peer.commands if r.msg.command == 511]
+    wanted = (StreamRequest("LOCAL_POSITION_NED", 50.0),
+              StreamRequest("ATTITUDE", 10.0, required=False))  # fmt: skip
+    took_s, asks = _ask_peer(wanted)
     assert asks == [(32, 20000.0), (30, 100000.0)], asks  # the peer sends no ATTITUDE
     assert 0.9 < took_s < 1.5, took_s  # one retry period for the optional one, then done
