@@ -37,9 +37,10 @@ def test_human_model_flag_chooses_the_paper_model_or_ours() -> None:
     p = argparse.ArgumentParser()
     add_arguments(p)
     ours = predictor_settings(p.parse_args([]))  # the defaults
-    assert ours.heading_goal is True and ours.standing_is_evidence is False
+    assert ours.heading_goal is True and ours.standing_is_evidence is False and ours.places == 2
     paper = predictor_settings(p.parse_args(["--human-model", "paper"]))
     assert paper.heading_goal is False and paper.standing_is_evidence is True
+    assert paper.places == 0  # the paper's goal set: the known goals only
     with pytest.raises(SystemExit):
         p.parse_args(["--human-model", "oracle"])
 

@@ -91,9 +91,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(PredictorSettings.heading_tau_s) "
                    "[the preset's: 0.7; cautious 0.2]")  # fmt: skip
     p.add_argument("--human-model", default="wary", choices=HUMAN_MODELS,
-                   help="companion option: wary (the known goals and a heading goal, a goal "
-                   "at infinity along her recent heading: the defaults) or paper (the paper's "
-                   "exact model: the known goals only, every step scored, standing too) "
+                   help="companion option: wary (the known goals, a heading goal, a goal at "
+                   "infinity along her recent heading, and the places she stood at: the "
+                   "defaults) or paper (the paper's exact model: the known goals only, every "
+                   "step scored, standing too) "
                    "[wary]")  # fmt: skip
     p.add_argument("--oracle", nargs="?", const="all", metavar="H_S",
                    help="evaluation floor, never flown: the planner gets her true future as its "
@@ -177,13 +178,14 @@ def predictor_settings(
 ) -> PredictorSettings:
     """``base`` (the companion's predictor) with ``--forecast-margin`` / ``--heading-tau`` /
     ``--human-model``."""
-    kw: dict[str, float | bool] = {}
+    kw: dict[str, float | bool | int] = {}
     model = getattr(args, "human_model", "wary")
     if model not in HUMAN_MODELS:
         raise InputError(f"--human-model {model!r}: one of {', '.join(HUMAN_MODELS)}")
     if model == "paper":  # the paper's goals and its Bayes update of every step, standing too
         kw["heading_goal"] = False
         kw["standing_is_evidence"] = True
+        kw["places"] = 0
     for flag, name in (("forecast_margin", "forecast_speed_margin"),
                        ("heading_tau", "heading_tau_s")):  # fmt: skip
         v = getattr(args, flag, None)
