@@ -260,7 +260,7 @@ def test_a_small_run_through_the_command(tmp_path: Path, room_scenario) -> None:
     # the companion settings the claim is about are recorded: the shipped defaults here
     assert d["companion"] == {"preset": "paper", "forecast": "model",
                               "forecast_speed_margin": 1.1, "heading_tau_s": 0.7,
-                              "nearfield_horizon_s": 1.0, "nearfield_accel_mps2": 0.5,
+                              "places": 2, "nearfield_horizon_s": 1.0, "nearfield_accel_mps2": 0.5,
                               "nearfield_n_sigma": 1.0, "fallback": "minimax"}  # fmt: skip
     assert [r["trial"]["index"] for r in d["rows"]] == [0, 1, 2, 3]
     assert all(r["sim_s"] > 3.0 and r["plans"] > 5 for r in d["rows"])  # real flights

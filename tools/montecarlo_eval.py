@@ -681,6 +681,7 @@ def companion_options(settings: EvalSettings) -> dict[str, float | str]:
         "forecast": settings.forecast,
         "forecast_speed_margin": ps.predictor.forecast_speed_margin,
         "heading_tau_s": ps.predictor.heading_tau_s,
+        "places": ps.predictor.places,
         "nearfield_horizon_s": ps.nearfield_horizon_s,
         "nearfield_accel_mps2": ps.nearfield_accel_mps2,
         "nearfield_n_sigma": ps.nearfield_n_sigma,
