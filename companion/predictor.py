@@ -121,7 +121,7 @@ class Predictor:
         self._last_t_s = None
         self._last_xy_m = None
         if self._stand is not None:  # a stand does not span the time she was not seen
-            self._stand.since_s = self._stand.at_m = None
+            self._stand.reset()
 
     def observe(
         self, t_s: float, xy_m: ArrayLike, update_speed: bool = True

@@ -28,23 +28,52 @@ def test_a_long_stand_away_from_every_goal_is_a_place_when_she_walks_off() -> No
     at = np.array([0.1, 0.2])
     for k in range(12):  # 1.1 s standing
         assert w.step(0.1 * k, at, False, GOALS) is None
-    place = w.step(1.2, at + 0.05, True, GOALS)
+    t = 1.1
+    for k in range(1, 11):  # she walks off at 0.5 m/s: a place once she is 0.5 m away
+        t += 0.1
+        place = w.step(t, at + [0.05 * k, 0.0], True, GOALS)
+        if k <= 10 and 0.05 * k <= 0.5:
+            assert place is None
+    place = w.step(t + 0.1, at + [0.55, 0.0], True, GOALS)
     assert place is not None and np.allclose(place, at)
-    assert w.since_s is None  # walking: no stand
+    assert w.at_m is None  # walking: no stand
+
+
+def _stand_then_leave(w: StandWatch, at: np.ndarray, stand_s: float, known: np.ndarray):
+    t = 0.0
+    for _ in range(round(stand_s / 0.1) + 1):
+        w.step(t, at, False, known)
+        t += 0.1
+    return w.step(t, at + [0.6, 0.0], True, known)
 
 
 def test_a_short_stand_or_one_at_a_known_goal_or_place_is_not_a_place() -> None:
     w = StandWatch(dwell_s=1.0, radius_m=0.5)
-    for k in range(9):  # 0.8 s
-        w.step(0.1 * k, np.array([0.1, 0.2]), False, GOALS)
-    assert w.step(0.9, np.array([0.15, 0.2]), True, GOALS) is None
+    assert _stand_then_leave(w, np.array([0.1, 0.2]), 0.8, GOALS) is None
     at_goal = GOALS[1] + [0.3, 0.2]  # 0.36 m from a known goal
-    for k in range(20):
-        w.step(1.0 + 0.1 * k, at_goal, False, GOALS)
-    assert w.step(3.1, at_goal + 0.05, True, GOALS) is None
-    for k in range(20):
-        w.step(4.0 + 0.1 * k, np.array([1.0, 1.0]), False, NONE)
-    assert w.step(6.1, np.array([1.05, 1.0]), True, NONE) is not None
+    assert _stand_then_leave(w, at_goal, 2.0, GOALS) is None
+    assert _stand_then_leave(w, np.array([1.0, 1.0]), 2.0, np.array([[1.2, 1.1]])) is None
+    assert _stand_then_leave(w, np.array([1.0, 1.0]), 2.0, NONE) is not None
+
+
+def test_a_burst_of_noise_in_a_stand_or_a_slow_walk_makes_no_place() -> None:
+    """Mocap noise (5-20 cm jumps) while she stands, then she stands on: no place; a walker who
+    slows below the walking threshold for 0.3 s and walks on: no place (0.3 s of standing)."""
+    w = StandWatch(dwell_s=1.0, radius_m=0.5)
+    rng = np.random.default_rng(2)
+    at = np.array([0.4, 0.4])
+    for k in range(60):  # 6 s; a burst of noise from 2 s to 2.5 s
+        noisy = 2.0 <= 0.1 * k < 2.5
+        xy = at + (rng.uniform(-0.2, 0.2, 2) if noisy else 0.0)
+        assert w.step(0.1 * k, xy, noisy, GOALS) is None
+    assert w.at_m is not None and w.stood_s == pytest.approx(5.4)  # still the same stand
+    slow = StandWatch(dwell_s=1.0, radius_m=0.5)
+    t, x = 0.0, -1.5
+    for k in range(40):  # 0.4 m/s, but 3 steps at 0.1 m/s round k = 10
+        v = 0.1 if 10 <= k < 13 else 0.4
+        x += v * 0.1
+        t += 0.1
+        assert slow.step(t, np.array([x, 0.0]), v >= 0.15, GOALS) is None
 
 
 @pytest.mark.parametrize("dwell_s, radius_m", [(0.0, 0.5), (1.0, -1.0), (float("nan"), 0.5)])
@@ -100,10 +129,9 @@ def _walk_back(settings: PredictorSettings) -> tuple[Predictor, list[float]]:
 
 def test_walking_back_to_where_she_stood_is_read_as_a_confident_walk_to_it() -> None:
     ours, back = _walk_back(PredictorSettings())
-    # S, and where she stood before turning back (a place from her first step back)
-    assert len(ours.places_m) == 2 and np.allclose(ours.places_m[0], [-1.0, 0.0], atol=0.01)
-    assert np.allclose(ours.places_m[1], [0.0, 0.0], atol=0.01)
-    assert ours.belief.probs.shape[0] == len(GOALS) + 3  # known goals, heading, the places
+    # S; where she stood before turning back is a place only once she is 0.5 m from it
+    assert len(ours.places_m) == 1 and np.allclose(ours.places_m[0], [-1.0, 0.0], atol=0.01)
+    assert ours.belief.probs.shape[0] == len(GOALS) + 2  # known goals, heading, the place
     # three steps back and the place holds most of her belief, confidently
     assert back[2] > 0.5 and back[-1] > 0.8
     assert ours.belief.mean_log_beta() > 1.0
