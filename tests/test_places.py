@@ -185,3 +185,15 @@ def test_the_drone_is_not_caught_on_her_way_back_to_where_she_started() -> None:
     now = replay(61, 642, base, record=False)  # the defaults
     assert now["violations"] == 0 and now["reached_goal"]
     assert now["min_distance_m"] > base.keep_out_side_m / 2 + 0.2
+
+
+def test_on_the_papers_triangle_walk_her_start_is_learned_and_her_return_is_confident() -> None:
+    """The paper's unmodelled-goal environment walked twice (``wary bench --only human_model``):
+    her start is a place as she leaves it, and her belief on her second walk back to it is
+    more confident than without places (docs/predict.md has the numbers)."""
+    from tools.human_model_bench import STAND_S, bench_triangle
+
+    r = bench_triangle()
+    assert r["discovered_after_s"] is not None and r["discovered_after_s"] < STAND_S + 3.0
+    assert r["mean_log_beta_lap2_with"] > r["mean_log_beta_lap2_without"] + 0.2
+    assert r["mean_log_beta_lap1_return"] > r["mean_log_beta_lap1_return_without"] + 0.2

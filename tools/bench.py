@@ -8,6 +8,8 @@ Sections:
 - fine_replayed: the fine problem over the updates of a replayed recorded walk.
 - planner: a full replan at 5 cm (added by the planner when present).
 - sitl: lockstep simulation speed of dynamics + controller (when present).
+- human_model: what the places she stood at do to her belief on the paper's triangle walk
+  (``tools/human_model_bench.py``).
 - latency (only with --only latency): a real demo flight over loopback; pose published ->
   setpoint that used it (median, p99) and the largest setpoint gap.
 
@@ -189,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     if args.repeat < 1:
         raise ValueError(f"--repeat must be at least 1, got {args.repeat}")
     wanted = {w for w in args.only.split(",") if w}
-    known = {"reference", "fine", "fine_replayed", "planner", "sitl", "latency"}
+    known = {"reference", "fine", "fine_replayed", "planner", "sitl", "latency", "human_model"}
     if wanted - known:
         raise ValueError(f"unknown section(s) {sorted(wanted - known)}; known: {sorted(known)}")
     sections: dict[str, Callable[[], dict[str, Any] | None]] = {
@@ -197,6 +199,9 @@ def run(args: argparse.Namespace) -> int:
         "fine": lambda: bench_fine(args.repeat),
         "fine_replayed": bench_fine_replayed,
     }
+    human = _optional("tools.human_model_bench", "bench_human_model")
+    if human is not None:
+        sections["human_model"] = human
     planner = _optional("tools.planner_bench", "bench_planner")
     if planner is not None:
         sections["planner"] = planner
