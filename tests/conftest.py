@@ -33,6 +33,7 @@ FLIGHT_FILES = (  # longest first
     "test_sitl_mavsdk.py",
     "test_files_hostile.py",
     "test_sitl_cli.py",
+    "test_ardupilot.py",
 )
 # every other file is a group of its own (a module's shared fixtures stay on one worker); the
 # long ones first, so that none is left to run alone at the end
@@ -48,7 +49,14 @@ LONG_FILES_FIRST = (
     "test_eval.py",
     "test_daemon.py",
     "test_oracle.py",
+    "test_study_backend.py",
+    "test_study_resume.py",
 )
+# under xdist the worker running anything but the flights does so at this niceness, so that the
+# real-time flights on the other worker (and the SITL, daemon and peers they start, which inherit
+# their worker's) get the CPU they need when both want it: at equal priority, the e2e demo's
+# lockstep comparison and a hostile-peer Zenoh test failed in two of five two-worker runs
+BACKGROUND_NICE = 10
 # the recorded walks live beside the checkout (../shared/data); WARY_SHARED_DATA overrides
 SHARED_DATA = Path(os.environ.get("WARY_SHARED_DATA", REPO.parent / "shared" / "data"))
 
@@ -99,3 +107,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         flight = item.path.name in FLIGHT_FILES
         item.add_marker(pytest.mark.xdist_group("flights" if flight else item.path.stem))
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Under xdist, a test that does not fly in real time runs at ``BACKGROUND_NICE``.  Only ever
+    raised (lowering needs privilege): the worker given the flights starts with them, at the
+    niceness it was started with."""
+    if "PYTEST_XDIST_WORKER" not in os.environ or item.path.name in FLIGHT_FILES:
+        return
+    if os.getpriority(os.PRIO_PROCESS, 0) < BACKGROUND_NICE:
+        os.setpriority(os.PRIO_PROCESS, 0, BACKGROUND_NICE)
