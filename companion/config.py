@@ -10,6 +10,14 @@
     listen = ["tcp/127.0.0.1:7447"]
     # mode, connect, multicast_scouting, config_file, tls = {...}, access_control = {...}, json5
 
+    [zenoh.ros2]                    # ROS 2 over Zenoh (docs/ecosystem.md); all optional
+    id_pattern = "wary/humans/{id}/pose"   # the topic a person's CDR poses come on
+    prefix = ""                     # zenoh-bridge-ros2dds namespace ("" none)
+    # domain_id = 0                 # rmw_zenoh domain read (absent: any)
+    frame_id = "room"               # the room frame's name in ROS headers
+    # plan_key = "wary/drones/d0/plan_path"   # nav_msgs/msg/Path out, CDR (absent: off)
+    # pose_key = "wary/drones/d0/pose"        # geometry_msgs/msg/PoseStamped out (absent: off)
+
     [mavlink]
     url = "udpin:127.0.0.1:14540"   # pymavlink URL
     setpoint_rate_hz = 50.0
@@ -69,6 +77,7 @@ from companion.grid import Room
 from companion.mavlink.heartbeat import HEARTBEAT_TIMEOUT_S
 from companion.mavlink.link import LinkSettings
 from companion.messages import check_id
+from companion.ros2_cdr import Ros2Settings
 from companion.scenario import Scenario, is_finite_number, load_scenario, parse_scenario
 from companion.zenoh_io import DEFAULT_ENDPOINT, ZenohSettings
 
@@ -331,6 +340,7 @@ class DaemonConfig:
     scenario: Scenario
     drone_id: str = "d0"
     zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings.listening())
+    ros2: Ros2Settings = field(default_factory=Ros2Settings)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     flight: FlightConfig = field(default_factory=FlightConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
@@ -375,7 +385,14 @@ def _scenario(data: Mapping[str, Any], source: str) -> Scenario:
         raise InputError(f"{source} scenario: {exc}") from None
 
 
+def _ros2(zt: Mapping[str, Any], source: str) -> Ros2Settings:
+    """The ``[zenoh.ros2]`` table (ROS 2 keys and frame), defaults when absent."""
+    return Ros2Settings.from_mapping(_table(zt, "ros2", f"{source} [zenoh]"),
+                                     f"{source} [zenoh.ros2]")  # fmt: skip
+
+
 def _zenoh(zt: Mapping[str, Any], source: str) -> ZenohSettings:
+    zt = {k: v for k, v in zt.items() if k != "ros2"}  # ours, not the zenoh session's
     if not zt:
         return ZenohSettings.listening(DEFAULT_ENDPOINT)
     try:
@@ -411,6 +428,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     drone_id = data.get("drone_id", "d0")
     check_id(drone_id, f"{source} drone_id")
     zenoh = _zenoh(_table(data, "zenoh", source), source)
+    ros2 = _ros2(_table(data, "zenoh", source), source)
     mav = MavlinkConfig.from_table(_table(data, "mavlink", source), source)
     flight = FlightConfig.from_table(_table(data, "flight", source), source, scenario.room)
     failsafe = FailsafeConfig.from_table(_table(data, "failsafe", source), source)
@@ -418,7 +436,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     log_path = _log_path(_table(data, "log", source), source)
     port = _foxglove_port(_table(data, "foxglove", source), source)
     return DaemonConfig(
-        scenario=scenario, drone_id=drone_id, zenoh=zenoh, mavlink=mav, flight=flight,
+        scenario=scenario, drone_id=drone_id, zenoh=zenoh, ros2=ros2, mavlink=mav, flight=flight,
         failsafe=failsafe, method=pipe.method, replan_period_s=pipe.replan_period_s,
         preset=pipe.preset, log_path=log_path, foxglove_port=port, source=source,
     )  # fmt: skip

@@ -69,6 +69,7 @@ from companion.mavlink.streams import StreamRequester, companion_streams, wait_s
 from companion.mavlink.telemetry import LandedState, Telemetry, local_position_enu
 from companion.pipeline import PipelineSettings, hold_plan
 from companion.planner import Plan
+from companion.ros2_cdr import Ros2Outlet
 from companion.supervision import (
     DEADLINES_S,
     Beat,
@@ -79,7 +80,7 @@ from companion.supervision import (
 )
 from companion.tracker import TrackerSettings
 from companion.tracking import TRACKING_TOL_M, TrackingMatcher
-from companion.zenoh_io import Publisher, open_session
+from companion.zenoh_io import CDR_ENCODING, Publisher, open_session
 
 ARRIVE_TOL_M = 0.1  # the vehicle within this of the goal (and the reference on it): arrived
 TAKEOFF_TOL_M = 0.05
@@ -230,6 +231,9 @@ class Daemon:
             self.say(f"foxglove live view ws://127.0.0.1:{self.fox.port}")
         self.session = open_session(cfg.zenoh)
         self.publisher = Publisher(self.session)
+        # the plan and the drone's pose for ROS 2 (nav_msgs/Path, PoseStamped; off by default)
+        self.ros2_publisher = Publisher(self.session, CDR_ENCODING)
+        self.ros2_out = Ros2Outlet(cfg.ros2, self.ros2_publisher.put)
         self._pose_lock = threading.Lock()
         self.core: CoreProcess | None = None
         self._pending: list[PoseItem] = []
@@ -244,7 +248,7 @@ class Daemon:
         self._goal_at_mono_s = 0.0
         self.newest_pose: tuple[float, float] | None = None  # (t_wall, rx_wall)
         self.poses_seen = 0  # accepted poses of anyone, since the start
-        self.intake = PoseIntake(self.session, sc.room, log=self.log)
+        self.intake = PoseIntake(self.session, sc.room, log=self.log, ros2=cfg.ros2)
         self.goal_intake = GoalIntake(self.session, cfg.drone_id, sc.room)
         self.goal_enu_m = np.asarray(cfg.goal_enu_m, dtype=np.float64)
         self.goal_changed = False
@@ -772,6 +776,15 @@ class Daemon:
         except Exception as exc:  # noqa: BLE001 - a transport hiccup must not stop the loop
             self.core_last_error = f"publish {what}: {exc}"
 
+    def _publish_ros2(self, what: str, send: Callable[[], None]) -> None:
+        """Send a ROS 2 copy (``[zenoh.ros2]`` plan_key / pose_key) if configured."""
+        if not self.ros2_out.enabled:
+            return
+        try:
+            send()
+        except Exception as exc:  # noqa: BLE001 - a transport hiccup must not stop the loop
+            self.core_last_error = f"publish ros2 {what}: {exc}"
+
     def _publish_plan(self, res: TickResult) -> None:
         plan = res.plan
         assert plan is not None
@@ -791,6 +804,8 @@ class Daemon:
         if forecast:
             forecast["t0"] = forecast["t0"] + off
         self._publish("plan", plan_obj)
+        self._publish_ros2("plan", lambda: self.ros2_out.plan(plan_obj["t0"], plan_obj["t"],
+                                                              plan_obj["p"]))  # fmt: skip
         self._publish("belief", belief)
         self._publish("forecast", forecast)
         t_ns = time.time_ns()
@@ -853,6 +868,8 @@ class Daemon:
     def _publish_state(self) -> None:
         obj = self._state_obj()
         self._publish("state", obj)
+        if obj["pos"] is not None:
+            self._publish_ros2("pose", lambda: self.ros2_out.pose(obj["t"], obj["pos"]))
         self._log("/state", _plain(obj))
         if self.fox is not None:
             try:
@@ -1371,7 +1388,8 @@ class Daemon:
         self._log("/summary", summary)
         for close in (self.streamer.close, self.heartbeat.close, self.telemetry.close,
                       self.link.close, self.intake.close, self.goal_intake.close,
-                      self.publisher.close, self.session.close):  # fmt: skip
+                      self.publisher.close, self.ros2_publisher.close,
+                      self.session.close):  # fmt: skip
             try:
                 close()
             except Exception:  # noqa: BLE001,S110 - best effort on the way out

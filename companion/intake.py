@@ -27,7 +27,6 @@ import zenoh
 from companion.flightlog import FlightLog
 from companion.grid import Room
 from companion.messages import (
-    POSE_KEY_EXPR,
     Drop,
     DropReason,
     GoalMessage,
@@ -38,6 +37,7 @@ from companion.messages import (
     decode_goal,
     goal_key,
 )
+from companion.ros2_cdr import Ros2Settings, pose_key_exprs
 from companion.zenoh_io import ReceiveQueue, Subscriber
 
 OnPose = Callable[[str, float, np.ndarray], None]
@@ -61,7 +61,8 @@ def _ns(t_s: float) -> int:
 
 
 class PoseIntake:
-    """Subscribes to ``wary/humans/*/pose``; :meth:`poll` validates and forwards."""
+    """Subscribes to ``wary/humans/*/pose`` (and its ROS 2 keys, :func:`pose_key_exprs` of
+    ``ros2``); :meth:`poll` validates (JSON or CDR, by encoding or content) and forwards."""
 
     def __init__(
         self,
@@ -71,14 +72,16 @@ class PoseIntake:
         log: FlightLog | None = None,
         settings: ValidatorSettings | None = None,
         queue_len: int = 8192,
+        ros2: Ros2Settings | None = None,
     ) -> None:
-        self.validator = PoseValidator(room, settings or ValidatorSettings())
+        ros2 = ros2 or Ros2Settings()
+        self.validator = PoseValidator(room, settings or ValidatorSettings(), ros2)
         self.queue = ReceiveQueue(queue_len)
         self._on_pose = on_pose
         self._log = log
         self.last_accepted: dict[str, PoseMessage] = {}
         self._held: dict[str, list[tuple[PoseMessage, float]]] = {}  # ids not yet a person
-        self._sub = Subscriber(session, POSE_KEY_EXPR, self.queue)
+        self._subs = [Subscriber(session, k, self.queue) for k in pose_key_exprs(ros2)]
 
     def poll(self) -> list[AcceptedPose]:
         """Handle everything queued; returns the poses handed on to the pipeline, in order, each
@@ -87,7 +90,8 @@ class PoseIntake:
         for item in self.queue.drain():
             key, payload, rx_s = item
             takeovers = self.validator.takeovers
-            out = self.validator.validate(payload, rx_s, key, getattr(item, "source", None))
+            source, encoding = getattr(item, "source", None), getattr(item, "encoding", None)
+            out = self.validator.validate(payload, rx_s, key, source, encoding)
             if isinstance(out, Drop):
                 self._dropped(out, key, payload, rx_s)
                 continue
@@ -160,11 +164,12 @@ class PoseIntake:
         """Accepted and per-reason drop counts, plus queue overflow and receive totals."""
         c = self.validator.counters()
         c["queue_overflow"] = self.queue.overflowed
-        c["received"] = self._sub.received
+        c["received"] = sum(sub.received for sub in self._subs)
         return c
 
     def close(self) -> None:
-        self._sub.close()
+        for sub in self._subs:
+            sub.close()
 
 
 @dataclass

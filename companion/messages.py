@@ -12,6 +12,12 @@ Goal (key ``wary/drones/<id>/goal``)::
 ``t`` is seconds on the receiver's wall clock (the bridge shifts the source time to "now", see
 docs/bridge.md); ``p`` is metres in the room frame (ENU); ``q`` an optional unit quaternion.
 
+A ROS 2 node may send the same pose as a CDR ``geometry_msgs/msg/PoseStamped`` or
+``TransformStamped`` instead (:mod:`companion.ros2_cdr`, docs/ecosystem.md): the id is then taken
+from the key, ``t`` from the header stamp, and ``frame_id`` must name the room.
+:func:`decode_pose_payload` tells the two apart (encoding, else content) and every later check
+is the same for both.
+
 Decoding is split in two so that every rule is testable without a clock:
 
 * :func:`decode_pose` checks what the bytes alone decide (JSON, schema, version, frame, finite
@@ -36,8 +42,10 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from companion import ros2_cdr
 from companion.errors import InputError
 from companion.grid import Room
+from companion.ros2_cdr import CdrError, Ros2Settings
 
 SCHEMA_VERSION = 1
 FRAME = "room"
@@ -94,6 +102,8 @@ class DropReason(enum.Enum):
     TELEPORT = "teleport"
     RATE_LIMIT = "rate_limit"
     TOO_MANY_PEOPLE = "too_many_people"
+    NOT_CDR = "not_cdr"  # a ROS 2 payload that is not a CDR PoseStamped / TransformStamped
+    WRONG_TYPE = "wrong_type"  # a ROS 2 key naming another message type (or its hash)
 
 
 class MessageError(InputError):
@@ -249,6 +259,46 @@ def decode_pose(data: bytes) -> PoseMessage:
     return PoseMessage(
         pid, t_s, seq, (p[0], p[1], p[2]), None if q is None else (q[0], q[1], q[2], q[3])
     )
+
+
+def decode_pose_ros2(data: bytes, key: str | None, settings: Ros2Settings) -> PoseMessage:
+    """A CDR geometry_msgs PoseStamped / TransformStamped on a ROS 2 key -> :class:`PoseMessage`
+    (id from the key, time from the header stamp, ``seq`` 0: ROS 2 headers carry none), or
+    :class:`MessageError` with the reason.  The same checks as :func:`decode_pose` apply: size,
+    frame, finite numbers, a unit quaternion."""
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise MessageError(
+            DropReason.BAD_SCHEMA, f"payload is {len(data)} bytes (limit {MAX_PAYLOAD_BYTES})"
+        )
+    if key is None:
+        raise MessageError(DropReason.BAD_SCHEMA, "a ROS 2 pose names its person by its key")
+    try:
+        pid, msgtype = ros2_cdr.person_and_type(key, settings)
+        pose = ros2_cdr.decode_pose_cdr(data, msgtype, settings.frame_id)
+    except CdrError as exc:
+        raise MessageError(DropReason(exc.reason), exc.detail) from None
+    norm = math.sqrt(sum(c * c for c in pose.q_wxyz))
+    if not 0.9 < norm < 1.1:
+        raise MessageError(DropReason.BAD_SCHEMA, f"orientation must be a unit quaternion, |q| = "
+                                                  f"{norm}")  # fmt: skip
+    return PoseMessage(pid, pose.t_s, 0, pose.p_m, pose.q_wxyz)
+
+
+def decode_pose_payload(
+    data: bytes, key: str | None, encoding: str | None = None, ros2: Ros2Settings | None = None
+) -> PoseMessage:
+    """A pose as JSON (:func:`decode_pose`, its id matching the key's) or as ROS 2 CDR
+    (:func:`decode_pose_ros2`), told apart by the encoding when set, else by content
+    (:func:`companion.ros2_cdr.payload_kind`)."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise MessageError(DropReason.NOT_JSON, f"payload is {type(data).__name__}, not bytes")
+    if ros2_cdr.payload_kind(data, encoding) == "cdr":
+        return decode_pose_ros2(data, key, ros2 or Ros2Settings())
+    msg = decode_pose(data)
+    if key is not None and id_from_key(key) != msg.person_id:
+        raise MessageError(DropReason.BAD_SCHEMA, f"id {msg.person_id!r} does not match key "
+                                                  f"{key!r}")  # fmt: skip
+    return msg
 
 
 def decode_goal(data: bytes, room: Room | None = None) -> GoalMessage:
@@ -528,6 +578,7 @@ class PoseValidator:
 
     room: Room
     settings: ValidatorSettings = field(default_factory=ValidatorSettings)
+    ros2: Ros2Settings = field(default_factory=Ros2Settings)
     people: dict[str, PersonState] = field(default_factory=dict)
     dropped: Counter[str] = field(default_factory=Counter)
     accepted: int = 0
@@ -537,19 +588,21 @@ class PoseValidator:
     first_refused: tuple[str, float] | None = None  # (id, arrival) of the first one refused
 
     def validate(
-        self, data: bytes, now_s: float, key: str | None = None, source: str | None = None
+        self,
+        data: bytes,
+        now_s: float,
+        key: str | None = None,
+        source: str | None = None,
+        encoding: str | None = None,
     ) -> PoseMessage | Drop:
-        """One payload -> the accepted pose, or a :class:`Drop` (also counted in ``dropped``)."""
+        """One payload (JSON or ROS 2 CDR, :func:`decode_pose_payload`) -> the accepted pose, or
+        a :class:`Drop` (also counted in ``dropped``)."""
         if not math.isfinite(now_s):
             raise ValueError(f"receiver time must be finite, got {now_s}")
         try:
-            msg = decode_pose(data)
+            msg = decode_pose_payload(data, key, encoding, self.ros2)
         except MessageError as exc:
             return self._drop(Drop(exc.reason, exc.detail))
-        if key is not None and id_from_key(key) != msg.person_id:
-            return self._drop(
-                Drop(DropReason.BAD_SCHEMA, f"id {msg.person_id!r} does not match key {key!r}")
-            )
         drop = check_static(msg, self.room, now_s, self.settings)
         if drop is not None:
             return self._drop(drop)

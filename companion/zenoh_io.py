@@ -39,6 +39,7 @@ MODES = ("peer", "client", "router")
 PASSTHROUGH_SECTIONS = {"tls": "transport/link/tls", "access_control": "access_control"}
 
 Handler = Callable[[str, bytes, float], None]
+CDR_ENCODING = zenoh.Encoding.APPLICATION_CDR  # ROS 2 messages (companion.ros2_cdr)
 
 # zenoh 1.10's transport/link/tls file keys -> the PEM block each must hold (docs/zenoh-security.md)
 TLS_FILE_KEYS = {
@@ -231,10 +232,14 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
 
 
 class Publisher:
-    """Puts JSON payloads on keys; one zenoh publisher per key, declared on first use."""
+    """Puts payloads on keys (JSON unless another ``encoding`` is given, e.g.
+    ``zenoh.Encoding.APPLICATION_CDR``); one zenoh publisher per key, declared on first use."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(
+        self, session: zenoh.Session, encoding: zenoh.Encoding = zenoh.Encoding.APPLICATION_JSON
+    ) -> None:
         self._session = session
+        self._encoding = encoding
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.sent = 0
 
@@ -242,7 +247,7 @@ class Publisher:
         """The publisher for ``key`` (declared now if new), e.g. to declare keys ahead of time."""
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+            pub = self._session.declare_publisher(key, encoding=self._encoding)
             self._publishers[key] = pub
         return pub
 
@@ -266,15 +271,23 @@ class Publisher:
 
 class Received(tuple[str, bytes, float]):
     """``(key, payload, receive_time_s)``, and ``source``: the publisher's zenoh id
-    ``"<zid>/<eid>"`` when the sample carries ``source_info``, else None."""
+    ``"<zid>/<eid>"`` when the sample carries ``source_info``, else None; ``encoding``: the
+    sample's encoding (e.g. ``application/json``, ``application/cdr``, ``zenoh/bytes``)."""
 
     source: str | None
+    encoding: str | None
 
     def __new__(
-        cls, key: str, payload: bytes, receive_time_s: float, source: str | None = None
+        cls,
+        key: str,
+        payload: bytes,
+        receive_time_s: float,
+        source: str | None = None,
+        encoding: str | None = None,
     ) -> Received:
         item = super().__new__(cls, (key, payload, receive_time_s))
         item.source = source
+        item.encoding = encoding
         return item
 
 
@@ -306,14 +319,19 @@ class ReceiveQueue:
         self.put(key, payload, receive_time_s)
 
     def put(
-        self, key: str, payload: bytes, receive_time_s: float, source: str | None = None
+        self,
+        key: str,
+        payload: bytes,
+        receive_time_s: float,
+        source: str | None = None,
+        encoding: str | None = None,
     ) -> None:
         """Queue one sample (the oldest is discarded, and counted, when full)."""
         with self._cond:
             if len(self._items) >= self._maxlen:
                 self._items.popleft()
                 self.overflowed += 1
-            self._items.append(Received(key, payload, receive_time_s, source))
+            self._items.append(Received(key, payload, receive_time_s, source, encoding))
             self._cond.notify()
 
     def get(self, timeout_s: float | None = None) -> Received | None:
@@ -340,8 +358,8 @@ class Subscriber:
 
     ``clock`` (seconds) stamps arrival; default wall time, the clock pose ``t`` is compared with.
     The handler runs on zenoh's thread: it must be quick (a :class:`ReceiveQueue` is, and gets
-    the sample's source too).  An exception in it is counted in ``handler_errors`` and the last
-    one kept, never propagated.
+    the sample's source and encoding too).  An exception in it is counted in ``handler_errors``
+    and the last one kept, never propagated.
     """
 
     def __init__(
@@ -364,7 +382,8 @@ class Subscriber:
         try:
             if isinstance(self._handler, ReceiveQueue):
                 key, payload = str(sample.key_expr), sample.payload.to_bytes()
-                self._handler.put(key, payload, now_s, sample_source(sample))
+                encoding = str(sample.encoding)
+                self._handler.put(key, payload, now_s, sample_source(sample), encoding)
             else:
                 self._handler(str(sample.key_expr), sample.payload.to_bytes(), now_s)
         except Exception as exc:  # noqa: BLE001 - a bad handler must not kill zenoh's thread
