@@ -112,7 +112,7 @@ def _route(pub: Publisher, intake: PoseIntake, keys: list[str]) -> None:
 
 
 def _collect(intake: PoseIntake, want: int, got: list) -> list:
-    assert wait_until(lambda: (got.extend(intake.poll()) or len(got) >= want), 10.0)
+    assert wait_until(lambda: got.extend(intake.poll()) or len(got) >= want, 10.0)
     return got
 
 
@@ -303,3 +303,76 @@ def test_config_zenoh_ros2_table():
         with pytest.raises(InputError, match=match) as exc:
             parse_config({**base, "zenoh": {"ros2": bad}}, "c.toml")
         assert str(exc.value).startswith("c.toml [zenoh.ros2]") and "\n" not in str(exc.value)
+
+
+def _daemon(ros2: dict, zenoh_port: int):
+    import io
+
+    from companion.daemon import Daemon
+
+    table = {"listen": [f"tcp/127.0.0.1:{zenoh_port}"], "ros2": ros2}
+    cfg = parse_config(
+        {
+            "scenario": "demo-crossing",
+            "zenoh": table,
+            "log": {"path": ""},
+            "mavlink": {"url": f"udpin:127.0.0.1:{free_port(2)}", "signing": "off"},
+        }
+    )
+    return Daemon(cfg, out=io.StringIO())  # fmt: skip
+
+
+def _close_daemon(d) -> None:
+    for close in (d.intake.close, d.publisher.close, d.ros2_publisher.close, d.session.close,
+                  d.link.close):  # fmt: skip
+        close()
+
+
+@pytest.mark.network
+def test_daemon_takes_ros2_poses_and_publishes_its_plan_as_a_path():
+    from companion.daemon import static_plan
+    from companion.daemon_core import TickResult
+
+    port = free_port()
+    d = _daemon({"prefix": "lab", "plan_key": "wary/drones/d0/plan_path"}, port)
+    peer = open_session(ZS.connecting(f"tcp/127.0.0.1:{port}"))
+    try:
+        queue = ReceiveQueue()
+        sub = Subscriber(peer, "wary/drones/d0/plan_path", queue)
+        pub = Publisher(peer, zenoh.Encoding.ZENOH_BYTES)
+        key = "lab/wary/humans/h5/pose"
+        assert wait_until(
+            lambda: (
+                pub.put(key, pose_stamped(time.time(), walk_xyz(0)))
+                or any(p.person_id == "h5" for p in d.intake.poll())
+            ),
+            10.0,
+            0.05,
+        )
+        hold_enu_m = np.array([0.2, -0.1, 1.5])
+
+        def plan_seen() -> bool:
+            now_s = time.monotonic()
+            d._publish_plan(TickResult(now_s, True, False, {}, plan=static_plan(hold_enu_m, now_s)))
+            return len(queue) > 0
+
+        assert wait_until(plan_seen, 10.0, 0.05)
+        item = queue.drain()[-1]
+        assert item.encoding == "application/cdr"
+        points = decode_path(item[1])
+        assert len(points) >= 1 and all(np.allclose(p, hold_enu_m) for _, p in points)
+        assert abs(points[0][0] - time.time()) < 5.0  # stamped on the wall clock
+        sub.close()
+    finally:
+        peer.close()
+        _close_daemon(d)
+
+
+@pytest.mark.network
+def test_daemon_publishes_nothing_for_ros2_by_default():
+    d = _daemon({}, free_port())
+    try:
+        d._publish_state()
+        assert not d.ros2_out.enabled and d.ros2_publisher.sent == 0
+    finally:
+        _close_daemon(d)
