@@ -128,6 +128,12 @@ class Ros2Settings:
             raise InputError(f"{where}: {exc}") from None
 
 
+@functools.cache
+def type_hash(msgtype: str) -> str:
+    """The type's ``RIHS01_<sha256>`` hash (rosbags computes it from the definition)."""
+    return typestore().hash_rihs01(msgtype)
+
+
 def dds_type_name(msgtype: str) -> str:
     """``geometry_msgs/msg/PoseStamped`` -> ``geometry_msgs::msg::dds_::PoseStamped_``."""
     pkg, kind, name = msgtype.split("/")
@@ -141,8 +147,7 @@ def _msgtype(dds_name: str) -> str:
 
 def rmw_zenoh_key(domain_id: int, topic: str, msgtype: str) -> str:
     """The data key rmw_zenoh (Jazzy on) uses for ``topic`` of ``msgtype`` in a domain."""
-    hash_ = typestore().hash_rihs01(msgtype)
-    return f"{domain_id}/{topic.strip('/')}/{dds_type_name(msgtype)}/{hash_}"
+    return f"{domain_id}/{topic.strip('/')}/{dds_type_name(msgtype)}/{type_hash(msgtype)}"
 
 
 def parse_rmw_zenoh_key(key: str) -> tuple[int, str, str, str] | None:
@@ -154,8 +159,9 @@ def parse_rmw_zenoh_key(key: str) -> tuple[int, str, str, str] | None:
     return int(m["domain"]), m["topic"], _msgtype(m["type"]), m["hash"]
 
 
-def _id_regex(settings: Ros2Settings) -> re.Pattern[str]:
-    return re.compile("^" + re.escape(settings.id_pattern).replace(r"\{id\}", _ID_CHUNK) + "$")
+@functools.cache
+def _id_regex(id_pattern: str) -> re.Pattern[str]:
+    return re.compile("^" + re.escape(id_pattern).replace(r"\{id\}", _ID_CHUNK) + "$")
 
 
 def person_and_type(key: str, settings: Ros2Settings) -> tuple[str, str | None]:
@@ -170,12 +176,12 @@ def person_and_type(key: str, settings: Ros2Settings) -> tuple[str, str | None]:
                                          f"{settings.domain_id}")  # fmt: skip
         if msgtype not in POSE_TYPES:
             raise CdrError("wrong_type", f"key {key!r} carries {msgtype}, not {POSE_TYPES}")
-        if hash_ not in (NO_TYPE_HASH, typestore().hash_rihs01(msgtype)):
+        if hash_ not in (NO_TYPE_HASH, type_hash(msgtype)):
             raise CdrError("wrong_type", f"key {key!r}: type hash {hash_} is not {msgtype}'s")
     else:
         prefix = settings.prefix.strip("/")
         topic = key[len(prefix) + 1 :] if prefix and key.startswith(prefix + "/") else key
-    m = _id_regex(settings).match(topic)
+    m = _id_regex(settings.id_pattern).match(topic)
     if m is None:
         raise CdrError("bad_schema", f"key {key!r} names no person ({settings.id_pattern!r})")
     return m["id"], msgtype

@@ -196,6 +196,33 @@ def test_garbage_cdr_is_refused_with_its_reason_pure():
         assert out.detail and "\n" not in out.detail
 
 
+def test_mutated_cdr_is_a_pose_or_a_counted_drop_never_an_exception():
+    import random
+
+    rng = random.Random(17)
+    now_s = time.time()
+    good = pose_stamped(now_s, walk_xyz(0)), transform_stamped(now_s, walk_xyz(0))
+    v = PoseValidator(ROOM, ValidatorSettings(max_rate_hz=1e6, burst=1e6))
+    for i in range(3000):
+        data = bytearray(rng.choice(good))
+        for _ in range(rng.randint(1, 4)):  # flip, cut or grow, past the 4-byte CDR header
+            if len(data) <= 5:
+                break
+            op, at = rng.randrange(3), rng.randrange(4, len(data))
+            if op == 0:
+                data[at] = rng.randrange(256)
+            elif op == 1:
+                del data[at:]
+            else:
+                data[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 12)))
+        key = rng.choice([pose_key("h0"), RMW_KEY_H2])
+        out = v.validate(bytes(data), now_s + i * 1e-3, key)
+        assert isinstance(out, PoseMessage) or isinstance(out.reason, DropReason)
+    counters = v.counters()
+    assert counters["accepted"] + sum(counters[r.value] for r in DropReason) == 3000
+    assert counters["not_cdr"] > 1000  # most mutations break the layout
+
+
 @pytest.mark.network
 def test_garbage_cdr_over_zenoh_is_counted_and_her_track_goes_on(sessions):
     daemon, sender = sessions
