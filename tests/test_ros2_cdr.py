@@ -332,18 +332,19 @@ def test_config_zenoh_ros2_table():
         assert str(exc.value).startswith("c.toml [zenoh.ros2]") and "\n" not in str(exc.value)
 
 
-def _daemon(ros2: dict, zenoh_port: int):
+def _daemon(ros2: dict, zenoh_port: int, mav_port: int | None = None):
     import io
 
     from companion.daemon import Daemon
 
     table = {"listen": [f"tcp/127.0.0.1:{zenoh_port}"], "ros2": ros2}
+    mav_url = f"udpin:127.0.0.1:{mav_port or free_port(2)}"
     cfg = parse_config(
         {
             "scenario": "demo-crossing",
             "zenoh": table,
             "log": {"path": ""},
-            "mavlink": {"url": f"udpin:127.0.0.1:{free_port(2)}", "signing": "off"},
+            "mavlink": {"url": mav_url, "signing": "off"},
         }
     )
     return Daemon(cfg, out=io.StringIO())  # fmt: skip
@@ -356,16 +357,21 @@ def _close_daemon(d) -> None:
 
 
 @pytest.mark.network
-def test_daemon_takes_ros2_poses_and_publishes_its_plan_as_a_path():
+def test_daemon_takes_ros2_poses_and_publishes_its_plan_and_pose():
     from companion.daemon import static_plan
     from companion.daemon_core import TickResult
+    from tests.mavpeer import AutopilotPeer
 
-    port = free_port()
-    d = _daemon({"prefix": "lab", "plan_key": "wary/drones/d0/plan_path"}, port)
+    port, mav_port = free_port(), free_port(2)
+    keys = {"plan_key": "wary/drones/d0/plan_path", "pose_key": "wary/drones/d0/pose_ros"}
+    d = _daemon({"prefix": "lab", **keys}, port, mav_port)
+    autopilot = AutopilotPeer(f"udpout:127.0.0.1:{mav_port}", heartbeat_hz=20.0)
+    autopilot.pos_ned = [0.4, 0.3, -1.5]  # north, east, down: ENU (0.3, 0.4, 1.5)
     peer = open_session(ZS.connecting(f"tcp/127.0.0.1:{port}"))
     try:
-        queue = ReceiveQueue()
+        queue, pose_queue = ReceiveQueue(), ReceiveQueue()
         sub = Subscriber(peer, "wary/drones/d0/plan_path", queue)
+        pose_sub = Subscriber(peer, "wary/drones/d0/pose_ros", pose_queue)
         pub = Publisher(peer, zenoh.Encoding.ZENOH_BYTES)
         key = "lab/wary/humans/h5/pose"
         assert wait_until(
@@ -389,17 +395,34 @@ def test_daemon_takes_ros2_poses_and_publishes_its_plan_as_a_path():
         points = decode_path(item[1])
         assert len(points) >= 1 and all(np.allclose(p, hold_enu_m) for _, p in points)
         assert abs(points[0][0] - time.time()) < 5.0  # stamped on the wall clock
+        assert wait_until(lambda: d._publish_state() or len(pose_queue) > 0, 10.0, 0.05)
+        pose = TS.deserialize_cdr(pose_queue.drain()[-1][1], POSE_STAMPED)
+        xyz = (pose.pose.position.x, pose.pose.position.y, pose.pose.position.z)
+        assert xyz == pytest.approx((0.3, 0.4, 1.5), abs=1e-6) and pose.header.frame_id == "room"
         sub.close()
+        pose_sub.close()
     finally:
         peer.close()
+        autopilot.close()
         _close_daemon(d)
 
 
 @pytest.mark.network
 def test_daemon_publishes_nothing_for_ros2_by_default():
-    d = _daemon({}, free_port())
+    from companion.daemon import static_plan
+    from companion.daemon_core import TickResult
+    from tests.mavpeer import AutopilotPeer
+
+    mav_port = free_port(2)
+    d = _daemon({}, free_port(), mav_port)
+    autopilot = AutopilotPeer(f"udpout:127.0.0.1:{mav_port}", heartbeat_hz=20.0)
     try:
+        assert wait_until(lambda: d.telemetry.state().pos_enu_m is not None, 10.0)
+        now_s = time.monotonic()
+        d._publish_plan(TickResult(now_s, True, False, {}, plan=static_plan(np.zeros(3), now_s)))
         d._publish_state()
+        assert d.publisher.sent == 4  # plan, belief, forecast, state: JSON as before
         assert not d.ros2_out.enabled and d.ros2_publisher.sent == 0
     finally:
+        autopilot.close()
         _close_daemon(d)
