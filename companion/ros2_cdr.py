@@ -119,9 +119,9 @@ class Ros2Settings:
         if unknown:
             raise InputError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(known)})")
         for name, value in table.items():
-            wanted = int if name == "domain_id" else str
+            wanted, what = (int, "an integer") if name == "domain_id" else (str, "a string")
             if isinstance(value, bool) or not isinstance(value, wanted):
-                raise InputError(f"{where} {name}: expected a {wanted.__name__}, got {value!r}")
+                raise InputError(f"{where} {name}: expected {what}, got {value!r}")
         try:
             return Ros2Settings(**dict(table))
         except InputError as exc:

@@ -223,6 +223,35 @@ def test_mutated_cdr_is_a_pose_or_a_counted_drop_never_an_exception():
     assert counters["not_cdr"] > 1000  # most mutations break the layout
 
 
+def test_every_check_after_decoding_is_the_same_for_cdr_and_json():
+    """A hostile mix (teleports, repeats, old and future stamps, floods, fresh ids) as JSON into
+    one validator and as CDR into another, same arrival times: the same verdict for each."""
+    import random
+
+    rng = random.Random(5)
+    settings = ValidatorSettings(max_rate_hz=20.0, burst=2.0, max_people=3)
+    as_json, as_cdr = PoseValidator(ROOM, settings), PoseValidator(ROOM, settings)
+    t0_s, t_s, rx_s = time.time(), time.time(), time.time()
+    for i in range(1500):
+        pid = rng.choice(["h0", "h0", "h0", "h1", f"x{rng.randrange(6)}"])
+        rx_s += rng.choice([0.0, 0.001, 0.01, 0.02])
+        t_s = rng.choice([rx_s, rx_s, t_s, t_s - 0.5, rx_s + 1.0, rx_s + 3.0])
+        x = -1.5 + 0.8 * (t_s - t0_s) % 3.0 + rng.choice([0.0, 0.0, 0.0, 2.5])
+        xyz = (x, rng.choice([0.5, 0.5, 9.0]), 1.7)
+        verdicts = []
+        for v, data in ((as_json, encode_pose(PoseMessage(pid, t_s, 0, xyz))),
+                        (as_cdr, pose_stamped(t_s, xyz))):  # fmt: skip
+            out = v.validate(data, rx_s, pose_key(pid))
+            verdicts.append(getattr(out, "reason", "accepted"))
+        assert verdicts[0] == verdicts[1], (i, verdicts)
+    counters = as_cdr.counters()
+    assert counters == as_json.counters(), counters
+    assert counters["accepted"] > 100 and counters["rate_limit"] > 0 and counters["teleport"] > 0
+    assert counters["time_ahead"] + counters["time_far_from_now"] > 0
+    assert counters["too_many_people"] > 0 and counters["time_backwards"] > 0
+    assert counters["duplicate"] > 0 and counters["outside_room"] > 0
+
+
 @pytest.mark.network
 def test_garbage_cdr_over_zenoh_is_counted_and_her_track_goes_on(sessions):
     daemon, sender = sessions
@@ -322,7 +351,7 @@ def test_config_zenoh_ros2_table():
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
     for bad, match in [
         ({"colour": 1}, "unknown keys"),
-        ({"domain_id": "0"}, "domain_id: expected a int"),
+        ({"domain_id": "0"}, "domain_id: expected an integer"),
         ({"domain_id": 999}, "0-232"),
         ({"id_pattern": "wary/humans/pose"}, "'{id}' once"),
         ({"plan_key": "a/*/plan"}, "plan_key"),
