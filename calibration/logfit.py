@@ -6,6 +6,12 @@ Inputs:
 
 * our CSV log: a header with columns ``t,ref_x,ref_y,ref_z,x,y,z`` (seconds; metres, room frame
   ENU); other columns are ignored;
+* wary's MCAP flight log (``companion/flightlog.py``, JSON messages): the measured position of
+  ``/telemetry`` against the setpoint of ``/setpoint`` (both ``p``, room frame ENU), the setpoint
+  held (zero-order) to each telemetry sample's log time, from the end of the takeoff to the
+  landing (``/events``: ``phase ready``, ``phase landing``) while setpoints stream (a sample more
+  than 0.2 s after the last setpoint is not counted); a log cut short by a killed writer is read
+  to its last complete record;
 * a PX4 ULog (``.ulg``, read with pyulog): measured ``vehicle_local_position.{x,y,z}`` against the
   setpoint ``trajectory_setpoint.position[0..2]`` (newer PX4) or
   ``vehicle_local_position_setpoint.{x,y,z}``, both in PX4's local NED frame, the setpoint held
@@ -21,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +38,18 @@ from numpy.typing import NDArray
 
 from calibration.errors import CalibrationError
 
+log = logging.getLogger(__name__)
+
 CSV_COLUMNS = ("t", "ref_x", "ref_y", "ref_z", "x", "y", "z")
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: The flight log's channels of the measured position and of the setpoint (companion/flightlog).
+MCAP_POSITION_TOPIC = "/telemetry"
+MCAP_SETPOINT_TOPIC = "/setpoint"
+#: The channel whose ``phase ready`` / ``phase landing`` events bound the flight measured.
+MCAP_EVENTS_TOPIC = "/events"
+#: A telemetry sample counts only this soon after a setpoint (the stream is 50 Hz): after the
+#: stream stops (landing, a failsafe) the vehicle no longer tracks the last one.
+MCAP_SETPOINT_HOLD_S = 0.2
 DEFAULT_MARGIN = 0.25
 MIN_SAMPLES = 10
 NOT_A_GUARANTEE = (
@@ -196,18 +214,131 @@ def read_ulog(path: Path, margin: float = DEFAULT_MARGIN) -> LogEstimate:
     return est
 
 
+@dataclass
+class _McapFlight:
+    """What a flight log holds for the estimate: per topic (log time ns, p); every topic seen;
+    the first ``phase ready`` and ``phase landing`` events (ns); why the stream ended early."""
+
+    points: dict[str, list[tuple[int, list[float]]]]
+    topics: set[str]
+    ready_ns: int | None = None
+    landing_ns: int | None = None
+    cut: str = ""
+
+    def note_event(self, t_ns: int, data: bytes) -> None:
+        try:
+            text = json.loads(data).get("text")
+        except (ValueError, AttributeError):
+            return  # an event is only a marker here; a damaged one marks nothing
+        if text == "phase ready" and self.ready_ns is None:
+            self.ready_ns = t_ns
+        elif text == "phase landing" and self.landing_ns is None:
+            self.landing_ns = t_ns
+
+
+def _mcap_flight(path: Path) -> _McapFlight:
+    """Read the flight log at ``path`` to its last complete record."""
+    from mcap.records import Channel, Footer, Message
+    from mcap.stream_reader import StreamReader
+
+    out = _McapFlight({MCAP_POSITION_TOPIC: [], MCAP_SETPOINT_TOPIC: []}, set())
+    topics: dict[int, str] = {}
+    with path.open("rb") as fh:
+        records = StreamReader(fh).records
+        while True:
+            try:
+                r = next(records)
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - mcap's types for a cut or damaged stream
+                out.cut = " ".join(str(exc).split()) or type(exc).__name__
+                break
+            if isinstance(r, Channel):
+                topics[r.id] = r.topic
+                out.topics.add(r.topic)
+            elif isinstance(r, Message) and topics.get(r.channel_id) in out.points:
+                p = _json_position(path, r.data)
+                if p is not None:
+                    out.points[topics[r.channel_id]].append((r.log_time, p))
+            elif isinstance(r, Message) and topics.get(r.channel_id) == MCAP_EVENTS_TOPIC:
+                out.note_event(r.log_time, r.data)
+            elif isinstance(r, Footer):
+                break
+    return out
+
+
+def _json_position(path: Path, data: bytes) -> list[float] | None:
+    """The ``p`` of a JSON log message (None when it has none: a velocity-only setpoint)."""
+    try:
+        p = json.loads(data).get("p")
+    except (ValueError, AttributeError):
+        raise CalibrationError(f"{path}: a flight-log message is not a JSON object") from None
+    if p is None:
+        return None
+    if not (isinstance(p, list) and len(p) == 3):
+        raise CalibrationError(f"{path}: a flight-log position is not [x, y, z]: {str(p)[:40]}")
+    return [math.nan if v is None else float(v) for v in p]
+
+
+def _sorted_points(pts: list[tuple[int, list[float]]]) -> tuple[NDArray[np.int64], NDArray[Any]]:
+    pts = sorted(pts, key=lambda x: x[0])
+    return np.array([t for t, _ in pts], dtype=np.int64), np.array([p for _, p in pts], float)
+
+
+def _check_flight(path: Path, f: _McapFlight) -> None:
+    missing = [k for k in (MCAP_POSITION_TOPIC, MCAP_SETPOINT_TOPIC) if not f.points[k]]
+    why = f"truncated MCAP ({f.cut}); " if f.cut else ""
+    if missing:
+        raise CalibrationError(
+            f"{path}: {why}no {' or '.join(missing)} positions (a wary flight log of a flight "
+            f"has both); channels: {', '.join(sorted(f.topics)) or 'none'}"
+        )
+    if f.ready_ns is None:
+        raise CalibrationError(f"{path}: {why}no 'phase ready' on {MCAP_EVENTS_TOPIC}: the "
+                               "takeoff never ended, so nothing was flown to measure")  # fmt: skip
+    if f.cut:
+        log.warning("%s: cut short (%s); read up to its last complete record", path, f.cut)
+
+
+def read_mcap_log(path: Path, margin: float = DEFAULT_MARGIN) -> LogEstimate:
+    """wary's MCAP flight log: /telemetry position against the held /setpoint (room ENU), from
+    the end of the takeoff to the landing, while setpoints stream (:data:`MCAP_SETPOINT_HOLD_S`)."""
+    f = _mcap_flight(path)
+    _check_flight(path, f)
+    sp_t, sp_xyz = _sorted_points(f.points[MCAP_SETPOINT_TOPIC])
+    p_t, p_xyz = _sorted_points(f.points[MCAP_POSITION_TOPIC])
+    idx = np.searchsorted(sp_t, p_t, side="right") - 1  # latest setpoint at or before each
+    end_ns = f.landing_ns if f.landing_ns is not None else np.iinfo(np.int64).max
+    use = (idx >= 0) & (p_t >= int(f.ready_ns or 0)) & (p_t <= end_ns)
+    # the setpoint is the reference only while it streams (not after a failsafe stopped it)
+    use[use] = (p_t[use] - sp_t[idx[use]]) <= int(MCAP_SETPOINT_HOLD_S * 1e9)
+    log.info("%s: %d of %d telemetry samples between takeoff and landing", path,
+             int(use.sum()), use.size)  # fmt: skip
+    return estimate_from_errors(
+        (p_t[use] - p_t[0]) * 1e-9,
+        p_xyz[use] - sp_xyz[idx[use]],
+        source=f"{path} ({MCAP_POSITION_TOPIC} against {MCAP_SETPOINT_TOPIC})",
+        frame="room ENU",
+        axes=("x", "y", "z"),
+        margin=margin,
+    )
+
+
 def read_log(path: str | Path, margin: float = DEFAULT_MARGIN) -> LogEstimate:
-    """Dispatch on content: a ULog starts with the bytes 'ULog'; anything else is read as CSV."""
+    """Dispatch on content: a ULog starts with the bytes 'ULog', an MCAP with its magic;
+    anything else is read as CSV."""
     p = Path(path)
     if not p.is_file():
         raise CalibrationError(f"{p}: no such log file")
     try:
         with p.open("rb") as fh:
-            magic = fh.read(4)
+            magic = fh.read(8)
     except OSError as exc:
         raise CalibrationError(f"{p}: cannot read ({exc.strerror})") from None
-    if magic == b"ULog":
+    if magic[:4] == b"ULog":
         return read_ulog(p, margin)
+    if magic == MCAP_MAGIC:
+        return read_mcap_log(p, margin)
     return read_csv_log(p, margin)
 
 

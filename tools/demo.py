@@ -36,10 +36,12 @@ Where the numbers come from (all from the companion's MCAP flight log, ``flight.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -47,7 +49,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
@@ -527,8 +529,7 @@ def fly_demo(
             rig.start_ardupilot(say)
         else:
             say(f"wary demo: SITL (MAVLink udp 127.0.0.1:{rig.mav_port}, signed with "
-                f"{rig.key_file}), companion (Zenoh {rig.zenoh_endpoint}), work dir "
-                f"{work_dir}")  # fmt: skip
+                f"{rig.key_file}), companion (Zenoh {rig.zenoh_endpoint})")  # fmt: skip
             rig.start_sitl()
         rig.start_companion(*companion_args)
         if not rig.wait_phase("waiting_person", 240.0):  # (first run: numba compiles)
@@ -683,7 +684,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="wary-demo.png",
         help="the flight's picture [wary-demo.png]; --plot '' for none",
     )
-    parser.add_argument("--work-dir", metavar="DIR", help="keep logs here (default: a temp dir)")
+    parser.add_argument(
+        "--work-dir",
+        metavar="DIR",
+        help="write the flight log and the processes' output here, and keep them (default: a "
+        "temporary directory, deleted at the end)",
+    )
+    parser.add_argument(
+        "--keep",
+        action="store_true",
+        help="keep the temporary work directory (its path is printed at the end)",
+    )
     parser.add_argument(
         "--compare", action="store_true", help="also run the lockstep evaluation on the same walk"
     )
@@ -724,6 +735,30 @@ def parse_params(items: list[str]) -> tuple[tuple[str, float], ...]:
     return tuple(out.items())
 
 
+@contextlib.contextmanager
+def demo_work_dir(work_dir: str | None, keep: bool, out: IO[str]) -> Iterator[Path]:
+    """The demo's work directory: ``work_dir`` (made if needed, always kept), else a temporary
+    one, deleted at the end unless ``keep``.  Says which at the start, and at the end where the
+    flight log is (kept) or that the directory is gone (so no printed path leads nowhere)."""
+    if work_dir:
+        work, tmp = Path(work_dir), None
+        print(f"wary demo: work dir {work} (kept)", file=out, flush=True)
+    else:
+        tmp = tempfile.mkdtemp(prefix="wary-demo-")
+        work = Path(tmp)
+        what = "kept (--keep)" if keep else "deleted at the end; --keep or --work-dir DIR keeps it"
+        print(f"wary demo: work dir {work} (temporary, {what})", file=out, flush=True)
+    try:
+        yield work
+    finally:
+        if tmp is None or keep:
+            print(f"wary demo: flight log {work / 'flight.mcap'} (work dir {work} kept)",
+                  file=out, flush=True)  # fmt: skip
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+            print(f"wary demo: deleted the temporary work dir {work}", file=out, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.walk is not None and not Path(args.walk).exists():
         raise InputError(f"--walk {args.walk}: no such file")
@@ -738,13 +773,7 @@ def run(args: argparse.Namespace) -> int:
         find_binary(args.ardupilot_bin)  # a missing binary: one line, before anything starts
     params = parse_params(args.ardupilot_param)
     out = sys.stdout
-    tmp = None
-    if args.work_dir:
-        work = Path(args.work_dir)
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="wary-demo-")
-        work = Path(tmp.name)
-    try:
+    with demo_work_dir(args.work_dir, bool(getattr(args, "keep", False)), out) as work:
         s = fly_demo(work, args.scenario, args.walk, args.seed, out=out,
                      autopilot=args.autopilot, ardupilot_bin=args.ardupilot_bin,
                      ardupilot_params=params)  # fmt: skip
@@ -763,11 +792,6 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(pub, indent=2, sort_keys=True) + "\n")
             print(f"wary demo: summary {args.json}", file=out)
-        if args.work_dir:
-            print(f"wary demo: flight log {work / 'flight.mcap'}", file=out)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
     ok = bool(pub["reached_goal"]) and pub["violations"] == 0
     return 0 if ok else 1
 

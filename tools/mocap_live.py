@@ -225,6 +225,43 @@ def _require(module: str, extra: str) -> Any:
         ) from None
 
 
+#: The mock backend's own frame rate (a frame every 10 ms): a faster ``rate`` cannot be paced.
+MOCK_MAX_RATE_HZ = 100.0
+
+
+def _describe(exc: BaseException) -> str:
+    """An exception as ``Type: message`` (just ``Type`` when its message is empty)."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _mock_pacer(options: Mapping[str, str] | None) -> Callable[[], None] | None:
+    """A callable that sleeps to the next tick of ``rate`` Hz (the mock's ``rate`` option), or
+    None when none is given.  Ticks are on a fixed schedule from the first call (no drift); after
+    a stall of more than one period the schedule restarts from now rather than bursting."""
+    text = (options or {}).get("rate")
+    if text is None:
+        return None
+    try:
+        rate_hz = float(text)
+    except ValueError:
+        rate_hz = math.nan
+    if not (math.isfinite(rate_hz) and 0.0 < rate_hz <= MOCK_MAX_RATE_HZ):
+        raise InputError(f"mock rate={text!r}: want a number of Hz in (0, {MOCK_MAX_RATE_HZ:g}]")
+    period_s = 1.0 / rate_hz
+    next_s = [math.nan]
+
+    def pace() -> None:
+        now_s = time.monotonic()
+        if not now_s - next_s[0] <= period_s:  # first call (nan) or a stall: restart
+            next_s[0] = now_s
+        elif next_s[0] > now_s:
+            time.sleep(next_s[0] - now_s)
+        next_s[0] += period_s
+
+    return pace
+
+
 def run_motioncapture(
     mocap_type: str,
     host: str,
@@ -236,18 +273,23 @@ def run_motioncapture(
 
     ``options`` are added to the backend's configuration (``hostname`` is ``host``); the
     ``mock`` backend, for trying the bridge without a system, takes ``rigid_bodies`` such as
-    ``"hat(1.0,2.0,1.7,1,0,0,0)"`` (name(x, y, z, qw, qx, qy, qz)) and ``rate`` (Hz).
+    ``"hat(1.0,2.0,1.7,1,0,0,0)"`` (name(x, y, z, qw, qx, qy, qz)) and ``rate`` (Hz, at most
+    :data:`MOCK_MAX_RATE_HZ`).  libmotioncapture's mock ignores ``rate`` and sends a frame every
+    10 ms, so its frames are paced here to ``rate`` on a fixed monotonic schedule.
     """
     if mocap_type not in MOCAP_TYPES:
         raise InputError(f"unknown mocap type {mocap_type!r} (known: {', '.join(MOCAP_TYPES)})")
+    pace = _mock_pacer(options) if mocap_type == "mock" else None
     mc_mod = _require("motioncapture", "mocap")
     cfg = {"hostname": host, **(options or {})}
     try:
         mc = mc_mod.connect(mocap_type, cfg)
     except Exception as exc:  # noqa: BLE001 - the C++ backend raises plain RuntimeErrors
-        raise InputError(f"cannot connect to {mocap_type} at {host}: {exc}") from None
+        raise InputError(f"cannot connect to {mocap_type} at {host}: {_describe(exc)}") from None
     while not should_stop():
         mc.waitForNextFrame()
+        if pace is not None:
+            pace()
         frame = []
         for name, body in mc.rigidBodies.items():
             p = np.asarray(body.position, dtype=np.float64)
@@ -316,7 +358,7 @@ def run_natnet(
         client.connect(timeout=timeout_s)
     except (TimeoutError, OSError, natnet.NatNetError) as exc:
         raise InputError(
-            f"no NatNet server answered at {host} within {timeout_s:g} s ({exc or 'timeout'})"
+            f"no NatNet server answered at {host} within {timeout_s:g} s ({_describe(exc)})"
         ) from None
     connected_s[0] = time.monotonic()
     try:

@@ -13,7 +13,13 @@ walk CSV into :class:`Walk` objects (room frame, ENU, metres, seconds):
 ``thor``  THÖR CSV without header: time_s, person_id, x, y, speed, heading
 ``study`` the paper's user-study logs, ``pN_<cond>_<model>_positions.pkl`` (a Python 2 pickle
           read by an unpickler that allows numpy's array classes only; ``tools/paper_study.py``)
+``flightlog`` wary's own MCAP flight log (``companion/flightlog.py``): every person on its
+          ``/poses`` channel (room frame, source time ``t``); a log cut short by a killed writer is
+          read to its last complete chunk, with a warning
 ========  =========================================================================================
+
+An ``.mcap`` file is a ROS 2 bag when its MCAP header's profile is ``ros2`` or a ``metadata.yaml``
+lies beside it, and a flight log otherwise.
 
 Time.  ``Walk.t_s`` is seconds since the earliest sample in the *file* (one origin shared by every
 person in it, so people stay in step); the absolute time of that origin is ``Walk.t_origin_s``
@@ -35,6 +41,8 @@ from __future__ import annotations
 
 import csv
 import io
+import json
+import logging
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -45,9 +53,15 @@ from typing import Any
 import numpy as np
 
 from companion.errors import InputError
+from companion.flightlog import MCAP_MAGIC
 from tools.paper_study import StudyFormatError, looks_like_pickle, read_study_run, robot_start_s
 
-FORMATS = ("csv", "bag", "eth", "ucy", "thor", "study")
+FORMATS = ("csv", "bag", "eth", "ucy", "thor", "study", "flightlog")
+
+log = logging.getLogger(__name__)
+
+#: The flight log's channel of accepted poses (companion/flightlog.py).
+FLIGHTLOG_POSE_TOPIC = "/poses"
 
 #: Seconds per annotated ETH/UCY frame (EWAP info.txt: annotation at 2.5 fps).
 ETH_UCY_STEP_S = 0.4
@@ -185,10 +199,12 @@ def detect_format(path: str | Path) -> str:
         if (p / "metadata.yaml").exists():
             return "bag"
         raise _fail(p, "a directory but not a ROS 2 bag (no metadata.yaml)")
-    if p.suffix.lower() in (".bag", ".db3", ".mcap"):
-        return "bag"
     with p.open("rb") as fh:
         head = fh.read(4096)
+    if p.suffix.lower() == ".mcap" or head.startswith(MCAP_MAGIC):
+        return _mcap_kind(p, head)
+    if p.suffix.lower() in (".bag", ".db3"):
+        return "bag"
     if head.startswith(b"#ROSBAG"):
         return "bag"
     if p.suffix.lower() == ".pkl" or looks_like_pickle(head):
@@ -228,6 +244,14 @@ def detect_format(path: str | Path) -> str:
     if ncol == 4:
         return "ucy"
     raise _fail(p, f"unknown format: {ncol} whitespace-separated columns (ETH has 8, UCY 4)")
+
+
+def _mcap_kind(p: Path, head: bytes) -> str:
+    """``bag`` for a ROS 2 bag's MCAP (profile ``ros2``, or a metadata.yaml beside it), else
+    ``flightlog`` (whose reader names what is missing in any other MCAP)."""
+    if (p.parent / "metadata.yaml").exists() or mcap_profile(head) == "ros2":
+        return "bag"
+    return "flightlog"
 
 
 # ------------------------------------------------------------------------------------ text readers
@@ -278,8 +302,11 @@ def _group(
     z: np.ndarray | None,
     lines: np.ndarray,
     offset: np.ndarray,
+    what: str = "line",
 ) -> list[Walk]:
-    """Split rows by person (first-appearance order), check time order, rebase the clock."""
+    """Split rows by person (first-appearance order), check time order, rebase the clock.
+
+    ``lines`` locates each row in the file for an error: a line number, or a ``what`` index."""
     t0 = float(t.min())
     order: dict[str, list[int]] = {}
     for k, pid in enumerate(ids):
@@ -293,7 +320,7 @@ def _group(
             k = idx[bad[0] + 1]
             raise _fail(
                 p,
-                f"line {int(lines[k])}: time goes backwards for person {pid!r} "
+                f"{what} {int(lines[k])}: time goes backwards for person {pid!r} "
                 f"({t[idx[bad[0]]]:.6g} s then {t[k]:.6g} s); the file must be sorted by time",
             )
         walks.append(
@@ -519,6 +546,101 @@ def _read_bag(p: Path, topic: str | None, offset: np.ndarray) -> list[Walk]:
     return [_walk(p, pid, t - t[0], xy + offset, z, f"bag:{p}:{topic}", float(t[0]))]
 
 
+# ------------------------------------------------------------------------------ flight-log reader
+
+
+def mcap_profile(head: bytes) -> str | None:
+    """The profile of an MCAP file's Header record from its first bytes (``ros2`` for a ROS 2
+    bag, empty for wary's flight logs), or None when they hold no complete Header."""
+    from mcap.records import Header
+    from mcap.stream_reader import StreamReader
+
+    try:
+        first = next(StreamReader(io.BytesIO(head)).records)
+    except Exception:  # noqa: BLE001 - mcap raises several types for a short or damaged head
+        return None
+    return first.profile if isinstance(first, Header) else None
+
+
+@dataclass
+class _LogPoses:
+    """What a flight log's pose channel held: per message (index, person id, t, p)."""
+
+    topics: list[str] = field(default_factory=list)
+    rows: list[tuple[int, str, float, list[float]]] = field(default_factory=list)
+    cut_at: str | None = None  # why the stream ended early (a killed writer's tail)
+
+
+def _scan_mcap(p: Path, topic: str) -> _LogPoses:
+    """Every message on ``topic`` of the MCAP at ``p``, to its last complete record."""
+    from mcap.records import Channel, Footer, Message
+    from mcap.stream_reader import StreamReader
+
+    out = _LogPoses()
+    pose_ids: set[int] = set()
+    n = 0
+    with p.open("rb") as fh:
+        if fh.read(8) != MCAP_MAGIC:
+            raise _fail(p, "not an MCAP file (no MCAP magic)")
+        fh.seek(0)
+        records = StreamReader(fh).records
+        while True:
+            try:
+                r = next(records)
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - mcap's types for a cut or damaged stream
+                out.cut_at = _one_line(exc) or type(exc).__name__
+                break
+            if isinstance(r, Channel):
+                out.topics.append(r.topic)
+                if r.topic == topic:
+                    pose_ids.add(r.id)
+            elif isinstance(r, Message) and r.channel_id in pose_ids:
+                out.rows.append(_pose_row(p, n, r.data))
+                n += 1
+            elif isinstance(r, Footer):
+                break
+    return out
+
+
+def _pose_row(p: Path, n: int, data: bytes) -> tuple[int, str, float, list[float]]:
+    """One /poses message (``{"id", "t", "p": [x, y, z], ...}``, room frame) or the error."""
+    try:
+        obj = json.loads(data)
+        pid, t, pos = obj["id"], float(obj["t"]), [float(v) for v in obj["p"]]
+    except (ValueError, TypeError, KeyError) as exc:
+        raise _fail(p, f"pose message {n}: not a wary pose ({_one_line(exc)[:60]})") from None
+    if not isinstance(pid, str) or len(pos) != 3:
+        raise _fail(p, f"pose message {n}: want a string id and p = [x, y, z]")
+    if not (math.isfinite(t) and all(math.isfinite(v) for v in pos)):
+        raise _fail(p, f"pose message {n}: non-finite time or position")
+    return n, pid, t, pos
+
+
+def _read_flightlog(p: Path, topic: str | None, offset: np.ndarray) -> list[Walk]:
+    """Every person of a wary flight log's pose channel, in first-appearance order."""
+    topic = topic or FLIGHTLOG_POSE_TOPIC
+    scan = _scan_mcap(p, topic)
+    if not scan.rows:
+        listing = ", ".join(sorted(set(scan.topics))) or "none"
+        if scan.cut_at is not None:
+            raise _fail(p, f"truncated MCAP ({scan.cut_at}) with no complete {topic} messages "
+                        f"before the cut; channels: {listing}")  # fmt: skip
+        if topic not in scan.topics:
+            raise _fail(p, f"no {topic} channel in this MCAP (not a wary flight log?); "
+                        f"channels: {listing}")  # fmt: skip
+        raise _fail(p, f"channel {topic} has no messages")
+    if scan.cut_at is not None:
+        log.warning("%s: cut short (%s); read the %d poses of its complete chunks", p,
+                    scan.cut_at, len(scan.rows))  # fmt: skip
+    ids = [r[1] for r in scan.rows]
+    t = np.array([r[2] for r in scan.rows])
+    pos = np.array([r[3] for r in scan.rows])
+    index = np.array([r[0] for r in scan.rows])
+    return _group(p, "flightlog", ids, t, pos[:, :2], pos[:, 2], index, offset, what="message")
+
+
 # ------------------------------------------------------------------------------------ public API
 
 
@@ -558,11 +680,14 @@ def load_walks(
         return _read_thor(p, off)
     if fmt == "study":
         return _read_study(p, off)
+    if fmt == "flightlog":
+        return _read_flightlog(p, topic, off)
     return _read_bag(p, topic, off)
 
 
 def load_walk(path: str | Path, *, person: str | None = None, **kw: Any) -> Walk:
-    """One person's walk: the one named ``person``; else the file's only one; else the longest.
+    """One person's walk: the one named ``person``; else the file's only one; else the longest
+    (a flight log: the first seen), and a log line saying which and how to choose.
 
     "Longest" is the largest duration, ties broken by more samples, then by first appearance.
     ``kw`` is passed to :func:`load_walks`.
@@ -572,10 +697,21 @@ def load_walk(path: str | Path, *, person: str | None = None, **kw: Any) -> Walk
         for w in walks:
             if w.person_id == person:
                 return w
-        some = ", ".join(w.person_id for w in walks[:20])
-        more = f" (and {len(walks) - 20} more)" if len(walks) > 20 else ""
-        raise WalkFormatError(f"{path}: no person {person!r}; persons: {some}{more}")
-    return max(walks, key=lambda w: (w.duration_s, len(w)))  # max keeps the first of equals
+        raise WalkFormatError(f"{path}: no person {person!r}; persons: {_some_ids(walks)}")
+    if len(walks) == 1:
+        return walks[0]
+    if walks[0].source.startswith("flightlog:"):
+        chosen, how = walks[0], "the first seen"
+    else:  # max keeps the first of equals
+        chosen, how = max(walks, key=lambda w: (w.duration_s, len(w))), "the longest"
+    log.info("%s holds %d people (%s): using %r, %s; choose one with --person", path,
+             len(walks), _some_ids(walks), chosen.person_id, how)  # fmt: skip
+    return chosen
+
+
+def _some_ids(walks: Sequence[Walk], most: int = 20) -> str:
+    some = ", ".join(w.person_id for w in walks[:most])
+    return some + (f" (and {len(walks) - most} more)" if len(walks) > most else "")
 
 
 def save_walk_csv(path: str | Path, walks: Walk | Iterable[Walk]) -> None:
