@@ -84,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=",".join(f"{v:g}" for v in DEFAULT_START_ENU_M),
         metavar="X,Y,Z",
         help="start position, room frame ENU metres (default: the paper's robot start, on the "
-        "floor); negative first value: --start=-0.27,2.24,0",
+        "floor); e.g. --start -0.27,2.24,0 (with or without =)",
     )
     parser.add_argument(
         "--geofence",

@@ -17,6 +17,7 @@ import argparse
 import importlib
 import importlib.util
 import os
+import re
 import signal
 import sys
 from collections.abc import Sequence
@@ -84,6 +85,38 @@ def _leading_log_level(top: argparse.ArgumentParser, args_list: list[str]) -> tu
         top.error(f"argument --log-level: {exc}")
 
 
+#: A value that starts with '-' and is a number or a comma list of numbers.  argparse's own rule
+#: knows only ``-1`` and ``-1.5``, so it took ``--start -1,2,0`` for an unknown option ``-1,2,0``.
+_NEGATIVE_VALUE = re.compile(r"-\.?\d[\d.eE+\-]*(,-?\.?\d[\d.eE+\-]*)*")
+
+
+def join_negative_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -> list[str]:
+    """``--opt -1,2,0`` as ``--opt=-1,2,0`` for each long option of ``parser`` that takes one
+    value, so a negative number (or list) needs no ``=``; up to a ``--``, the rest as given."""
+    one_value = {
+        flag
+        for action in parser._actions  # noqa: SLF001 - argparse lists its actions nowhere else
+        if action.nargs is None and action.option_strings
+        for flag in action.option_strings
+        if flag.startswith("--")
+    }
+    out: list[str] = []
+    items = list(argv)
+    k = 0
+    while k < len(items):
+        tok = items[k]
+        if tok == "--":
+            return out + items[k:]
+        if (tok in one_value and k + 1 < len(items)
+                and _NEGATIVE_VALUE.fullmatch(items[k + 1])):  # fmt: skip
+            out.append(f"{tok}={items[k + 1]}")
+            k += 2
+            continue
+        out.append(tok)
+        k += 1
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     available = _available()
@@ -101,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     module.add_arguments(parser)
     add_log_level_argument(parser)
     parser.set_defaults(log_level=level)
-    args = parser.parse_args(rest)
+    args = parser.parse_args(join_negative_values(parser, rest))
     configure(args.log_level)
     args.command_line = "wary " + " ".join([name, *rest])  # for reports that quote the command
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:

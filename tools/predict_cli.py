@@ -175,61 +175,72 @@ def replay(
     return rep
 
 
+#: Heading-goal note of the plot's legend (the predictor's goal "heading": Sec. III-C's goal set
+#: plus her current direction; it has no fixed point, so the plot cannot mark it).
+HEADING_GOAL_NOTE = 'goal "heading": she keeps her current direction (not a point)'
+
+
 def plot_report(rep: dict[str, Any], xy_m: np.ndarray, scenario: Any, out: Path) -> None:
+    """Write the PNG of ``wary predict --plot`` (see :func:`report_figure`)."""
+    import matplotlib.pyplot as plt
+
+    fig = report_figure(rep, xy_m, scenario)
+    fig.savefig(out, dpi=110, bbox_inches="tight")  # "tight": the legend below the room
+    plt.close(fig)
+
+
+def report_figure(rep: dict[str, Any], xy_m: np.ndarray, scenario: Any) -> Any:
+    """The figure: the walk with three forecasts (their times in the legend, one colour each)
+    and the goals; beside it the posterior over beta."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5.2))
-    room = scenario.room
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5.6))
+    _forecast_panel(ax, rep, xy_m, scenario.room)
+    _beta_panel(bx, rep)
+    fig.tight_layout()
+    return fig
+
+
+def _forecast_panel(ax: Any, rep: dict[str, Any], xy_m: np.ndarray, room: Any) -> None:
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    handles: list[Any] = []
     snaps = rep["_snapshots"]
     if snaps:
         pick = [snaps[int(round(q * (len(snaps) - 1)))] for q in (0.15, 0.5, 0.85)]
-        cmaps = ["Blues", "Oranges", "Greens"]
-        for (t, occ), cm in zip(pick, cmaps, strict=False):
+        for (t, occ), cm in zip(pick, ("Blues", "Oranges", "Greens"), strict=False):
             g = occ.grid
             mass = sum(occ.grid_at(k) for k in range(occ.n_steps + 1)) / (occ.n_steps + 1)
-            extent = (g.x0_m, g.x_max_m, g.y0_m, g.y_max_m)
-            ax.imshow(
-                np.ma.masked_less(mass, 1e-4),
-                origin="lower",
-                extent=extent,
-                cmap=cm,
-                alpha=0.7,
-                vmin=0,
-            )
-            ax.annotate(f"t={t:.1f}s", xy=(extent[0] + 0.05, extent[3] - 0.15), color="k")
-    ax.plot(xy_m[:, 0], xy_m[:, 1], "k-", lw=1.2, label="walk")
+            ax.imshow(np.ma.masked_less(mass, 1e-4), origin="lower", cmap=cm, alpha=0.7, vmin=0,
+                      extent=(g.x0_m, g.x_max_m, g.y0_m, g.y_max_m))  # fmt: skip
+            handles.append(Patch(color=plt.get_cmap(cm)(0.7), label=f"forecast at t={t:.1f} s"))
+    (walk,) = ax.plot(xy_m[:, 0], xy_m[:, 1], "k-", lw=1.2, label="walk")
     ax.plot(xy_m[0, 0], xy_m[0, 1], "ko", ms=5)
     goals = np.asarray(rep["goals"])
-    ax.plot(goals[:, 0], goals[:, 1], "r*", ms=14, label="known goals")
-    ax.add_patch(
-        plt.Rectangle(
-            (room.x_min_m, room.y_min_m),
-            room.x_max_m - room.x_min_m,
-            room.y_max_m - room.y_min_m,
-            fill=False,
-            lw=1.5,
-        )
-    )
+    (known,) = ax.plot(goals[:, 0], goals[:, 1], "r*", ms=14, label="known goals")
+    handles = [walk, known, *handles]
+    if "heading" in rep["goal_labels"]:
+        handles.append(plt.Line2D([], [], ls="none", label=HEADING_GOAL_NOTE))
+    ax.add_patch(plt.Rectangle((room.x_min_m, room.y_min_m), room.x_max_m - room.x_min_m,
+                               room.y_max_m - room.y_min_m, fill=False, lw=1.5))  # fmt: skip
     ax.set_aspect("equal")
     ax.set_xlabel("x (east), m")
     ax.set_ylabel("y (north), m")
     ax.set_title("walk and forecast occupancy (mean over horizon) at three times")
-    ax.legend(loc="lower right", fontsize=8)
+    # below the room, in two columns: inside, it hid the walk
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.11), ncol=2, fontsize=8)
+
+
+def _beta_panel(bx: Any, rep: dict[str, Any]) -> None:
     post = np.asarray(rep["beta_posterior"]).T
     t = np.asarray(rep["t"])
     betas = np.asarray(rep["beta_values"])
-    bx.imshow(
-        post,
-        aspect="auto",
-        origin="lower",
-        extent=(t[0], t[-1], -0.5, len(betas) - 0.5),
-        cmap="viridis",
-        vmin=0,
-        vmax=1,
-    )
+    bx.imshow(post, aspect="auto", origin="lower", extent=(t[0], t[-1], -0.5, len(betas) - 0.5),
+              cmap="viridis", vmin=0, vmax=1)  # fmt: skip
     bx.set_yticks(range(len(betas)), [f"{b:.2g}" for b in betas])
     bx.set_xlabel("time, s")
     bx.set_ylabel("beta")
@@ -238,9 +249,6 @@ def plot_report(rep: dict[str, Any], xy_m: np.ndarray, scenario: Any, out: Path)
     bx2.plot(t, rep["mean_log_beta"], "w-", lw=1.5)
     bx2.set_ylabel("E[log beta] (white)")
     bx2.set_ylim(math.log(betas[0]) - 0.2, math.log(betas[-1]) + 0.2)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:
