@@ -6,6 +6,7 @@ import io
 import logging
 import math
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -337,3 +338,45 @@ def test_natnet_through_the_bridge_against_a_loopback_server(listener):
     assert {o.person_id for o in out} == {"h0"}
     np.testing.assert_allclose(out[-1].p_room_m, (1.0, 2.0, 1.7), atol=1e-6)
     np.testing.assert_allclose(out[-1].q_wxyz, (h, 0.0, 0.0, h), atol=1e-6)  # yaw about room z
+
+
+@pytest.mark.network
+def test_motioncapture_mock_sends_at_its_rate_option(listener):
+    """libmotioncapture's mock ignores ``rate`` (a frame every 10 ms): the bridge paces it."""
+    pytest.importorskip("motioncapture", reason="optional extra 'motioncapture' not installed")
+    argv = ["mocap-bridge", "--motioncapture", "mock", "localhost", "--duration", "2.0"]
+    argv += ["--mocap-option", "rigid_bodies=hat(1.0,0.5,1.7,1,0,0,0)", "--mocap-option", "rate=50"]
+    assert wary_main([*argv, "--body", "hat=h0", "--quiet", "--connect", listener.ep]) == 0
+    assert wait_until(lambda: listener.collect(60), 5.0)
+    time.sleep(0.2)
+    listener.collect(0)
+    t = np.array([decode_pose(p).t_s for _, p, _ in listener.got])
+    rate_hz = (t.size - 1) / (t[-1] - t[0])
+    assert 45.0 <= rate_hz <= 55.0, f"{t.size} poses at {rate_hz:.1f} Hz, asked for 50"
+
+
+def test_motioncapture_mock_rate_out_of_range_is_one_line():
+    pytest.importorskip("motioncapture", reason="optional extra 'motioncapture' not installed")
+    from companion.errors import InputError
+    from tools.mocap_live import run_motioncapture
+
+    for bad in ("0", "500", "fast"):
+        with pytest.raises(
+            InputError, match=rf"mock rate={bad!r}: want a number of Hz in \(0, 100\]"
+        ):
+            run_motioncapture("mock", "localhost", lambda f: None, lambda: True, {"rate": bad})
+
+
+def test_natnet_timeout_names_the_exception():
+    """No NatNet server on the port: the error ends with the exception's type, not ``()``."""
+    pytest.importorskip("natnet", reason="optional extra 'natnet' not installed")
+    from companion.errors import InputError
+    from tools.mocap_live import run_natnet
+
+    opts = {"multicast": "0", "command_port": str(free_port(socket.SOCK_DGRAM)), "timeout_s": "0.3"}
+    with pytest.raises(InputError) as info:
+        run_natnet("127.0.0.1", lambda f: None, lambda: True, opts)
+    msg = str(info.value)
+    assert "within 0.3 s (" in msg and "()" not in msg, msg
+    reason = msg.rsplit("(", 1)[1].rstrip(")")
+    assert reason[:1].isupper() and reason.split(":")[0].isidentifier(), msg  # e.g. TimeoutError
