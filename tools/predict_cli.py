@@ -33,7 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--walk",
         required=True,
-        help="walk file (CSV t,x,y[,id], ROS 1/2 bag, ETH obsmat, UCY, THOR CSV, the paper "
+        help="walk file (CSV t,x,y[,id], ROS 1/2 bag, wary's MCAP flight log, ETH obsmat, UCY, "
+        "THOR CSV, the paper "
         "study's *_positions.pkl) or "
         "generate:KIND (straight, detour, triangle, turn-away)",
     )
@@ -43,7 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"built-in scenario ({', '.join(builtin_names())}) or a TOML file [paper-room]",
     )
     p.add_argument("--topic", help="bag topic of the person (default: the bag's pose topic)")
-    p.add_argument("--person", help="person id in a multi-person file (default: the longest)")
+    p.add_argument("--person", help="person id in a multi-person file (default: the longest; in "
+                   "a flight log, the first seen)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed for generated walks [0]")
     p.add_argument("--dt", type=float, default=None, help="update period, s [0.1]")
     p.add_argument("--horizon", type=float, default=None, help="forecast horizon, s [4.0]")
