@@ -742,6 +742,10 @@ def demo_work_dir(work_dir: str | None, keep: bool, out: IO[str]) -> Iterator[Pa
     flight log is (kept) or that the directory is gone (so no printed path leads nowhere)."""
     if work_dir:
         work, tmp = Path(work_dir), None
+        try:
+            work.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"--work-dir {work}: cannot make it ({exc.strerror})") from None
         print(f"wary demo: work dir {work} (kept)", file=out, flush=True)
     else:
         tmp = tempfile.mkdtemp(prefix="wary-demo-")
