@@ -25,7 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     mode.add_argument("--check", metavar="FILE", help="print what an artifact holds")
     mode.add_argument(
-        "--from-log", metavar="FILE", help="estimate the error box from a flight log (CSV, PX4 ULog or wary's MCAP)"
+        "--from-log",
+        metavar="FILE",
+        help="estimate the error box from a flight log (CSV, PX4 ULog or wary's MCAP)",
     )
     parser.add_argument("--out", metavar="FILE", help="artifact to write (.npz)")
     parser.add_argument(

@@ -29,9 +29,10 @@ import csv
 import json
 import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -236,23 +237,42 @@ class _McapFlight:
             self.landing_ns = t_ns
 
 
+class McapRecords:
+    """The records of an MCAP stream up to its footer or its first incomplete record (a killed
+    writer's tail, a truncated copy); afterwards ``cut`` says why it stopped early ('' if not).
+    Also used by tools/walkio.py to read flight logs as walks."""
+
+    def __init__(self, fh: IO[bytes]) -> None:
+        from mcap.stream_reader import StreamReader
+
+        self._records = StreamReader(fh).records
+        self.cut = ""
+
+    def __iter__(self) -> Iterator[Any]:
+        from mcap.records import Footer
+
+        while True:
+            try:
+                r = next(self._records)
+            except StopIteration:
+                return
+            except Exception as exc:  # noqa: BLE001 - mcap's types for a cut or damaged stream
+                self.cut = " ".join(str(exc).split()) or type(exc).__name__
+                return
+            if isinstance(r, Footer):
+                return
+            yield r
+
+
 def _mcap_flight(path: Path) -> _McapFlight:
     """Read the flight log at ``path`` to its last complete record."""
-    from mcap.records import Channel, Footer, Message
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Message
 
     out = _McapFlight({MCAP_POSITION_TOPIC: [], MCAP_SETPOINT_TOPIC: []}, set())
     topics: dict[int, str] = {}
     with path.open("rb") as fh:
-        records = StreamReader(fh).records
-        while True:
-            try:
-                r = next(records)
-            except StopIteration:
-                break
-            except Exception as exc:  # noqa: BLE001 - mcap's types for a cut or damaged stream
-                out.cut = " ".join(str(exc).split()) or type(exc).__name__
-                break
+        records = McapRecords(fh)
+        for r in records:
             if isinstance(r, Channel):
                 topics[r.id] = r.topic
                 out.topics.add(r.topic)
@@ -262,8 +282,7 @@ def _mcap_flight(path: Path) -> _McapFlight:
                     out.points[topics[r.channel_id]].append((r.log_time, p))
             elif isinstance(r, Message) and topics.get(r.channel_id) == MCAP_EVENTS_TOPIC:
                 out.note_event(r.log_time, r.data)
-            elif isinstance(r, Footer):
-                break
+    out.cut = records.cut
     return out
 
 

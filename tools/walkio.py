@@ -573,34 +573,25 @@ class _LogPoses:
 
 def _scan_mcap(p: Path, topic: str) -> _LogPoses:
     """Every message on ``topic`` of the MCAP at ``p``, to its last complete record."""
-    from mcap.records import Channel, Footer, Message
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Message
+
+    from calibration.logfit import McapRecords
 
     out = _LogPoses()
     pose_ids: set[int] = set()
-    n = 0
     with p.open("rb") as fh:
         if fh.read(8) != MCAP_MAGIC:
             raise _fail(p, "not an MCAP file (no MCAP magic)")
         fh.seek(0)
-        records = StreamReader(fh).records
-        while True:
-            try:
-                r = next(records)
-            except StopIteration:
-                break
-            except Exception as exc:  # noqa: BLE001 - mcap's types for a cut or damaged stream
-                out.cut_at = _one_line(exc) or type(exc).__name__
-                break
+        records = McapRecords(fh)
+        for r in records:
             if isinstance(r, Channel):
                 out.topics.append(r.topic)
                 if r.topic == topic:
                     pose_ids.add(r.id)
             elif isinstance(r, Message) and r.channel_id in pose_ids:
-                out.rows.append(_pose_row(p, n, r.data))
-                n += 1
-            elif isinstance(r, Footer):
-                break
+                out.rows.append(_pose_row(p, len(out.rows), r.data))
+    out.cut_at = records.cut or None
     return out
 
 
