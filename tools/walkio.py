@@ -13,9 +13,10 @@ walk CSV into :class:`Walk` objects (room frame, ENU, metres, seconds):
 ``thor``  THÖR CSV without header: time_s, person_id, x, y, speed, heading
 ``study`` the paper's user-study logs, ``pN_<cond>_<model>_positions.pkl`` (a Python 2 pickle
           read by an unpickler that allows numpy's array classes only; ``tools/paper_study.py``)
-``flightlog`` wary's own MCAP flight log (``companion/flightlog.py``): every person on its
-          ``/poses`` channel (room frame, source time ``t``); a log cut short by a killed writer is
-          read to its last complete chunk, with a warning
+``flightlog``
+          wary's own MCAP flight log (``companion/flightlog.py``): every person on its ``/poses``
+          channel (room frame, source time ``t``); a log cut short by a killed writer is read to
+          its last complete chunk, with a warning
 ========  =========================================================================================
 
 An ``.mcap`` file is a ROS 2 bag when its MCAP header's profile is ``ros2`` or a ``metadata.yaml``
