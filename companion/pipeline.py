@@ -111,6 +111,13 @@ class PipelineSettings:
     nearfield_horizon_s: float = 1.0
     nearfield_accel_mps2: float = 0.5
     nearfield_n_sigma: float = 1.0
+    # the mass of a near-field cell, as a multiple of the planner's p_th: > 1, so that a plan
+    # touching one is rejected exactly as at mass 1 (the search and the hold decide the same),
+    # but small enough that when every motion touches her reach, the min-risk fallback's
+    # largest marginal is her forecast's, not a count of reachable cells: it leaves the way she
+    # is predicted to walk instead of trading cells of where she could be (docs/montecarlo.md,
+    # seed 63: 8 violating flights at mass 1, 5 at 2 p_th, none new).  None: mass 1
+    nearfield_mass_p_th: float | None = 2.0
     # a track whose position is this uncertain (largest std, m) is forecast by reach, not by the
     # model: a fresh track coasting on repeated mocap samples (its velocity std is 1 m/s), or a
     # dropout.  The model's forecast from so wide a start costs 40-80 ms (every cell of the room
@@ -127,6 +134,9 @@ class PipelineSettings:
                 f"escape_reaction must be one of {', '.join(ESCAPE_REACTIONS)}, "
                 f"got {self.escape_reaction!r}"
             )
+        m = self.nearfield_mass_p_th
+        if m is not None and not (math.isfinite(m) and m > 1.0):
+            raise ValueError(f"nearfield_mass_p_th must be above 1 (or None), got {m}")
         for name in ("escape_tol_m", "splice_tol_m", "reinit_ghost_s", "nearfield_horizon_s",
                      "nearfield_accel_mps2", "nearfield_n_sigma", "wide_start_m",
                      "plan_ahead_s"):  # fmt: skip
@@ -750,6 +760,8 @@ class Pipeline:
             self.grid, xy, tracker.velocity(), cov, vel_cov, dt, occ.n_steps,
             st.nearfield_horizon_s, st.nearfield_accel_mps2, st.nearfield_n_sigma,
         )  # fmt: skip
+        if st.nearfield_mass_p_th is not None:
+            nf = nf * (st.nearfield_mass_p_th * st.planner.p_th)
         sat = occ.sat.copy()
         sat[: nf.shape[0]] += nf  # union bound: the masses add (the near-field's steps only)
         return replace(occ, sat=sat)

@@ -90,8 +90,9 @@ def _standing(core: Pipeline, xy: tuple[float, float], t_end_s: float = 2.0) -> 
 
 def test_pipeline_forecast_is_the_predictor_forecast_plus_the_near_field() -> None:
     # the paper predictor (its 0.1 s steps put one on t = 1 s), 1 m/s^2, 3 sigma
+    # at mass 1 a cell (the geometry; the defaults' 2 p_th a cell: the test below)
     nf = {"predictor": PredictorSettings.paper(), "nearfield_accel_mps2": 1.0,
-          "nearfield_n_sigma": 3.0}  # fmt: skip
+          "nearfield_n_sigma": 3.0, "nearfield_mass_p_th": None}  # fmt: skip
     on, off = _pipeline(nearfield_horizon_s=1.0, **nf), _pipeline(nearfield_horizon_s=0.0, **nf)
     xy = (0.5, 0.5)
     _standing(on, xy)
@@ -181,3 +182,41 @@ def test_the_defaults_near_field_keeps_clear_of_a_person_setting_off_from_a_stan
     now = replay(40, 14, base, record=False)  # the defaults
     assert now["violations"] == 0 and now["reached_goal"]
     assert now["min_distance_m"] > base.keep_out_side_m / 2 + 0.1
+
+
+def test_a_near_field_cell_weighs_twice_p_th_and_still_rejects_a_plan_touching_it() -> None:
+    """The defaults: a cell of her reach holds 2 p_th (a plan touching one is rejected, as at
+    mass 1); ``nearfield_mass_p_th=None`` keeps mass 1; 1 or less is refused."""
+    on = _pipeline(nearfield_horizon_s=1.0)
+    one = _pipeline(nearfield_horizon_s=1.0, nearfield_mass_p_th=None)
+    off = _pipeline(nearfield_horizon_s=0.0)
+    for p in (on, one, off):
+        _standing(p, (0.5, 0.5))
+    f_on, f_one, f_off = on.forecast(2.0), one.forecast(2.0), off.forecast(2.0)
+    p_th = on.settings.planner.p_th
+    cell = (0.52, 0.53, 0.52, 0.53)  # one cell at her feet, step 1
+    assert f_on.rect_mass(1, *cell) - f_off.rect_mass(1, *cell) == pytest.approx(2 * p_th)
+    assert f_one.rect_mass(1, *cell) - f_off.rect_mass(1, *cell) == pytest.approx(1.0)
+    assert f_on.rect_mass(1, *cell) > p_th  # rejected, as at mass 1
+    for bad in (1.0, 0.5, float("nan")):
+        with pytest.raises(ValueError, match="nearfield_mass_p_th"):
+            PipelineSettings(nearfield_mass_p_th=bad)
+
+
+@pytest.mark.slow
+def test_when_every_motion_touches_her_reach_the_drone_leaves_her_predicted_way() -> None:
+    """Trial 564 of Monte-Carlo seed 62 (straight walker, the worst-case disturbance): she walks
+    at the drone, every motion touches her one-second reach, and the min-risk fallback chose by
+    how many cells of that reach it touched (each at mass 1), not by her forecast: 9 control
+    steps inside, 0.14 m.  At 2 p_th a cell, the fallback's largest marginal is her forecast's
+    and the drone leaves the way she is predicted to walk."""
+    from companion.scenario import load_scenario
+    from tools.evaluate import EvalSettings
+    from tools.montecarlo_eval import replay
+
+    base = load_scenario("paper-room")
+    one = EvalSettings(pipeline=PipelineSettings(nearfield_mass_p_th=None))
+    before = replay(62, 564, base, record=False, settings=one)
+    assert before["violations"] > 3 and before["min_distance_m"] < 0.15
+    now = replay(62, 564, base, record=False)  # the defaults
+    assert now["violations"] == 0 and now["min_distance_m"] > base.keep_out_side_m / 2 + 0.05
