@@ -27,8 +27,12 @@ def test_core_soak_rows_are_meaningful(tmp_path):
     assert last["largest_memo"] <= last["stencil_sets"]
     assert last["numba_signatures"] >= 1
     assert math.isfinite(last["rss_mb"]) and last["rss_mb"] > 0
-    # the sets built during the run are traced (sets shared from earlier tests are not)
-    assert last["traced_mb"] - rows[0]["traced_mb"] >= last["stencil_mb"] - rows[0]["stencil_mb"]
+    # the sets built during the run are traced (sets shared from earlier tests are not; when
+    # earlier tests built them all, none is built and the traced memory may shrink as their
+    # garbage goes)
+    built_mb = last["stencil_mb"] - rows[0]["stencil_mb"]
+    if built_mb > 0:
+        assert last["traced_mb"] - rows[0]["traced_mb"] >= built_mb
     assert "top_growth" in last and "top_growth" not in rows[0]
 
 

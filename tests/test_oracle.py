@@ -69,8 +69,12 @@ def test_a_flight_the_model_loses_is_clean_with_her_true_future() -> None:
     Measured: 30 violating steps, min 0.120 m with the model; 0 and 0.338 m with the oracle;
     oracle:1 0 and 0.228 m; oracle:2 0 and 0.426 m.  (With the old walkers this was trial 43,
     where oracle:1 still violated: 58 steps, 0.048 m; the walks of every trial changed.)"""
+    from companion.settings import PredictorSettings
+
     base = load_scenario("paper-room")
-    paper = PipelineSettings(nearfield_horizon_s=0.0)  # the model's forecast alone
+    # the model's forecast alone, without the places she stood at (with them this flight is
+    # clean)
+    paper = PipelineSettings(nearfield_horizon_s=0.0, predictor=PredictorSettings(places=0))
     runs = {
         f: replay(0, 35, base, record=False, settings=EvalSettings(pipeline=paper, forecast=f))
         for f in ("model", "oracle", "oracle:1", "oracle:2")
