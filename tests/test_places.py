@@ -179,7 +179,11 @@ def test_the_drone_is_not_caught_on_her_way_back_to_where_she_started() -> None:
     from tools.montecarlo_eval import replay
 
     base = load_scenario("paper-room")
-    off = EvalSettings(pipeline=PipelineSettings(predictor=PredictorSettings(places=0)))
+    # the defaults before this sitting: no places, a near-field cell at mass 1 (with the cell at
+    # 2 p_th this flight is clean without places too: tests/test_nearfield.py)
+    off = EvalSettings(
+        pipeline=PipelineSettings(predictor=PredictorSettings(places=0), nearfield_mass_p_th=None)
+    )
     before = replay(61, 642, base, record=False, settings=off)
     assert before["violations"] > 5 and before["min_distance_m"] < 0.15
     now = replay(61, 642, base, record=False)  # the defaults
