@@ -3,12 +3,12 @@
 The scenario names the goals the robot knows; a person also goes where it does not - back to
 where she came from, to a place she stopped at before.  The robot cannot know those places in
 advance, but it sees her stand at them.  A *place* is where she stood for at least ``dwell_s``
-(consecutive standing steps, slower than the model's walking speed threshold) that no known goal
-explains (farther than ``radius_m`` from every known goal) and no place already remembered
-covers (farther than ``radius_m`` from each).  It becomes a place when she has walked off, more
-than ``radius_m`` from where the stand began (a burst of mocap noise, or her shuffling on the
-spot, does not end a stand): from then
-on "she walks back to it" is a goal hypothesis of her belief (``companion.predictor``), so that
+(the time of her standing steps, slower than the model's walking speed threshold, within
+``radius_m`` of where the stand began) that no known goal explains (farther than ``radius_m``
+from every known goal) and no place already remembered covers (farther than ``radius_m`` from
+each).  It becomes a place when she has walked off, more than ``radius_m`` from where the stand
+began (a burst of mocap noise, or her shuffling on the spot, does not end a stand): from then on
+"she walks back to it" is a goal hypothesis of her belief (``companion.predictor``), so that
 the first steps of her return are read as a confident walk towards it, not as a low-confidence
 random walk round where she stands (docs/montecarlo.md: the drone hovering on her way back to
 her start; 6 of seed 61's 7 violating flights).

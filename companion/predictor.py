@@ -92,8 +92,7 @@ class Predictor:
             raise ValueError(f"goals must be finite (x, y) pairs, got {self.goals_m.tolist()}")
         self.betas = np.asarray(settings.beta_values, dtype=np.float64)
         self.grid = grid if grid is not None else Grid.over_room(room, settings.cell_m)
-        n_goals = self.goals_m.shape[0] + (1 if settings.heading_goal else 0)
-        self.belief = Belief(settings.beta_values, n_goals, settings.beta_prior)
+        self.belief = Belief(settings.beta_values, self.fixed_goal_rows, settings.beta_prior)
         # the heading hypothesis: an exponential average of her unit steps (None: not walked yet)
         self._heading_vec: NDArray[np.float64] | None = None
         self._memo: dict[tuple[bytes, int], Stencils] = {}  # this predictor's stencil lookups
@@ -107,8 +106,11 @@ class Predictor:
         self.skipped_repeats = 0
         self.standing_steps = 0
         self.stencils_built = 0  # stencil sets this predictor had to build (not found shared)
-        # places she stood at (companion.places): goal rows after the known goals and heading
+        # places she stood at (companion.places): goal rows after the known goals and heading;
+        # as arrays for the Bayes update and the stand watch (changed only when a place is made)
         self.places_m: list[NDArray[np.float64]] = []
+        self._places_arr_m = np.zeros((0, 2))
+        self._known_m = self.goals_m
         self._stand = (
             StandWatch(settings.place_dwell_s, settings.standing_goal_radius_m)
             if settings.places > 0
@@ -177,7 +179,7 @@ class Predictor:
                 self._update_heading(step, step_len, dt)
             if self.places_m:
                 ll_p = observed_step_loglik(
-                    self._last_xy_m, step, np.array(self.places_m), self.betas, model_step_m,
+                    self._last_xy_m, step, self._places_arr_m, self.betas, model_step_m,
                     self._dirs,
                 )  # fmt: skip
                 ll = np.vstack([ll, ll_p])
@@ -193,19 +195,26 @@ class Predictor:
         forgotten when ``places`` are already held)."""
         if self._stand is None:
             return
-        known = np.vstack([self.goals_m, *self.places_m]) if self.places_m else self.goals_m
-        place = self._stand.step(t_s, xy_m, walking, known)
+        place = self._stand.step(t_s, xy_m, walking, self._known_m)
         if place is None:
             return
         if len(self.places_m) >= self.settings.places:
-            self.belief.drop_goal(self._first_place_row)
+            self.belief.drop_goal(self.fixed_goal_rows)  # the oldest place's row
             self.places_m.pop(0)
         self.belief.add_goal(self.settings.place_prior)
         self.places_m.append(place)
+        self._places_arr_m = np.array(self.places_m)
+        self._known_m = np.vstack([self.goals_m, self._places_arr_m])
 
     @property
-    def _first_place_row(self) -> int:
+    def fixed_goal_rows(self) -> int:
+        """The belief's goal rows that are always there: the known goals and, with
+        ``heading_goal``, the heading hypothesis; the places' rows follow them."""
         return self.goals_m.shape[0] + (1 if self.settings.heading_goal else 0)
+
+    def _quantum(self, angle_rad: float) -> int:
+        """The quantised heading (of ``heading_quanta``) nearest ``angle_rad``."""
+        return round(angle_rad / (2.0 * math.pi / self.settings.heading_quanta))
 
     def _at_a_goal(self, xy_m: NDArray[np.float64]) -> bool:
         """Within ``standing_goal_radius_m`` of a known goal: standing there is having arrived,
@@ -275,8 +284,7 @@ class Predictor:
         d = np.asarray(place_m, dtype=np.float64) - np.asarray(xy_m, dtype=np.float64)
         if float(np.hypot(d[0], d[1])) <= self.settings.standing_goal_radius_m:
             return self.heading_stencils()
-        n = self.settings.heading_quanta
-        return self.heading_stencils(round(math.atan2(d[1], d[0]) / (2.0 * math.pi / n)))
+        return self.heading_stencils(self._quantum(math.atan2(d[1], d[0])))
 
     def heading_stencils(self, quantum: int | None = None) -> Stencils:
         """The heading hypothesis' stencils: a far goal along her heading quantised to
@@ -285,8 +293,7 @@ class Predictor:
         n = self.settings.heading_quanta
         if quantum is None:
             h = self.heading_unit()
-            ang = 0.0 if h is None else math.atan2(h[1], h[0])
-            quantum = round(ang / (2.0 * math.pi / n))
+            quantum = self._quantum(0.0 if h is None else math.atan2(h[1], h[0]))
         aq = 2.0 * math.pi * quantum / n
         centre = np.array(
             [

@@ -31,9 +31,7 @@ def test_a_long_stand_away_from_every_goal_is_a_place_when_she_walks_off() -> No
     t = 1.1
     for k in range(1, 11):  # she walks off at 0.5 m/s: a place once she is 0.5 m away
         t += 0.1
-        place = w.step(t, at + [0.05 * k, 0.0], True, GOALS)
-        if k <= 10 and 0.05 * k <= 0.5:
-            assert place is None
+        assert w.step(t, at + [0.05 * k, 0.0], True, GOALS) is None
     place = w.step(t + 0.1, at + [0.55, 0.0], True, GOALS)
     assert place is not None and np.allclose(place, at)
     assert w.at_m is None  # walking: no stand

@@ -56,9 +56,11 @@ def two_laps(seed: int = 3) -> tuple[Walk, list[tuple[float, float]]]:
     return walk, spans
 
 
-def _replay(walk: Walk, settings: PredictorSettings) -> tuple[Predictor, list[tuple[float, float]]]:
-    """The predictor over the walk at ``dt_s``: (its state at the end, (t, E[log beta]) per
-    update), and when each place was made in ``predictor.places_made_s``."""
+def _replay(
+    walk: Walk, settings: PredictorSettings
+) -> tuple[Predictor, list[tuple[float, float]], list[float]]:
+    """The predictor over the walk at ``dt_s``: its state at the end, (t, E[log beta]) per
+    update, and when each place was made (s from the walk's start)."""
     from tools.replay import resample
 
     sc = load_scenario("paper-triangle")
@@ -71,8 +73,7 @@ def _replay(walk: Walk, settings: PredictorSettings) -> tuple[Predictor, list[tu
         if len(p.places_m) > n:
             made.append(float(t - t_s[0]))
         trace.append((float(t - t_s[0]), p.belief.mean_log_beta()))
-    p.places_made_s = made  # type: ignore[attr-defined]
-    return p, trace
+    return p, trace, made
 
 
 def _mean_over(trace: list[tuple[float, float]], span: tuple[float, float]) -> float:
@@ -82,9 +83,8 @@ def _mean_over(trace: list[tuple[float, float]], span: tuple[float, float]) -> f
 
 def bench_triangle() -> dict[str, Any]:
     walk, spans = two_laps()
-    with_p, tr_with = _replay(walk, PredictorSettings())
-    _, tr_without = _replay(walk, PredictorSettings(places=0))
-    made = with_p.places_made_s  # type: ignore[attr-defined]
+    with_p, tr_with, made = _replay(walk, PredictorSettings())
+    _, tr_without, _ = _replay(walk, PredictorSettings(places=0))
     start = np.asarray(load_scenario("paper-triangle").human_start_m)
     first = next(
         (t for t, p in zip(made, with_p.places_m, strict=False) if np.hypot(*(p - start)) < 0.3),

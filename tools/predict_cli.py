@@ -306,6 +306,6 @@ def _goal_row(predictor: Predictor) -> list[float]:
     """Her goal posterior over the report's ``goal_labels``: the known goals, the heading goal,
     and the places she stood at summed into one (they come and go as she walks)."""
     gm = predictor.belief.goal_marginal()
-    n_fixed = predictor.goals_m.shape[0] + (1 if predictor.settings.heading_goal else 0)
+    n_fixed = predictor.fixed_goal_rows
     tail = [float(gm[n_fixed:].sum())] if predictor.settings.places > 0 else []
     return gm[:n_fixed].tolist() + tail
