@@ -17,6 +17,7 @@ from companion.pipeline import PipelineSettings
 from companion.places import StandWatch
 from companion.predictor import Predictor
 from companion.settings import PredictorSettings
+from tests.mcflights import before_and_now
 
 ROOM = Room(-2.0, 1.66, -1.04, 2.62, 0.0, 2.0)
 GOALS = np.array([[-0.17, 2.60], [0.83, -0.70]])
@@ -172,19 +173,11 @@ def test_the_drone_is_not_caught_on_her_way_back_to_where_she_started() -> None:
     the last corner to her start; without places her first steps back read as a random walk and
     the drone was a second late: 13 control steps inside, 0.11 m.  With the place her steps are
     a confident walk to it from the third one on."""
-    from companion.scenario import load_scenario
-    from tools.evaluate import EvalSettings
-    from tools.montecarlo_eval import replay
-
-    base = load_scenario("paper-room")
     # the defaults before this sitting: no places, a near-field cell at mass 1 (with the cell at
     # 2 p_th this flight is clean without places too: tests/test_nearfield.py)
-    off = EvalSettings(
-        pipeline=PipelineSettings(predictor=PredictorSettings(places=0), nearfield_mass_p_th=None)
-    )
-    before = replay(61, 642, base, record=False, settings=off)
+    off = PipelineSettings(predictor=PredictorSettings(places=0), nearfield_mass_p_th=None)
+    base, before, now = before_and_now(61, 642, off)
     assert before["violations"] > 5 and before["min_distance_m"] < 0.15
-    now = replay(61, 642, base, record=False)  # the defaults
     assert now["violations"] == 0 and now["reached_goal"]
     assert now["min_distance_m"] > base.keep_out_side_m / 2 + 0.2
 
