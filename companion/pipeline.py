@@ -745,7 +745,7 @@ class Pipeline:
             # cells per step along a diagonal (one cell per step left a diagonal rim uncovered)
             reach = (
                 math.sqrt(2.0)
-                * p.predictor.speed.used_mps
+                * p.predictor.speed.forecast_mps
                 * self._pred_settings.forecast_speed_margin
             )
             box_m = math.sqrt(2.0) * (4.0 * sigma_m + self.grid.cell_m)

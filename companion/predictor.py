@@ -45,10 +45,17 @@ class SpeedEstimator:
     standing still does not drag the walking speed to zero):
         v <- v + (1 - exp(-dt/tau)) (|step| / dt - v).
     ``used_mps`` is the raw estimate held within [min_mps, max_mps]; ``clipped`` says when.
+
+    Her cruise speed (the forecast's, ``PredictorSettings.speed_cruise_tau_s`` = tau_c): a peak
+    of the estimate that decays towards it over the same walking steps,
+        c <- max(v, c + (1 - exp(-dt/tau_c)) (v - c)),
+    so a slow-down into a stop or a corner lowers it by a fraction dt/tau_c of the drop, not all
+    of it; ``forecast_mps`` is max(v, c) held within [min_mps, max_mps] (v with tau_c = 0).
     """
 
     def __init__(self, s: PredictorSettings) -> None:
         self.raw_mps = s.speed_prior_mps
+        self.cruise_mps = s.speed_prior_mps
         self._s = s
 
     def update(self, step_m: float, dt_s: float) -> None:
@@ -58,10 +65,21 @@ class SpeedEstimator:
         if v >= self._s.speed_walking_min_mps:
             alpha = 1.0 - math.exp(-dt_s / self._s.speed_tau_s)
             self.raw_mps += alpha * (v - self.raw_mps)
+            tau_c = self._s.speed_cruise_tau_s
+            if tau_c > 0:
+                decay = 1.0 - math.exp(-dt_s / tau_c)
+                self.cruise_mps += decay * (self.raw_mps - self.cruise_mps)
+            self.cruise_mps = max(self.cruise_mps, self.raw_mps) if tau_c > 0 else self.raw_mps
 
     @property
     def used_mps(self) -> float:
         return min(max(self.raw_mps, self._s.speed_min_mps), self._s.speed_max_mps)
+
+    @property
+    def forecast_mps(self) -> float:
+        """The speed the forecast walks at (before its margin): her cruise speed (class doc)."""
+        v = max(self.raw_mps, self.cruise_mps)
+        return min(max(v, self._s.speed_min_mps), self._s.speed_max_mps)
 
     @property
     def clipped(self) -> bool:
@@ -256,7 +274,7 @@ class Predictor:
     def forecast_clock(self) -> tuple[float, int, int, float]:
         """(forecast dt_s, number of steps, speed key, step length m) for the current speed.
 
-        The forecast walks at ``forecast_speed_margin`` times the estimated speed (the estimate
+        The forecast walks at ``forecast_speed_margin`` times her cruise speed (the estimate
         lags a person who speeds up; a forecast whose support ends short of her protects nothing
         there).  In ``forecast_step = "cell"`` mode (default) one forecast step is one cell:
         dt = cell / (margin * speed), so the stencils never depend on the speed and are built
@@ -264,7 +282,7 @@ class Predictor:
         ``dt_s`` and the step length margin * speed * dt_s is rounded up to ``speed_quantum``.
         """
         s = self.settings
-        v = self.speed.used_mps * s.forecast_speed_margin
+        v = self.speed.forecast_mps * s.forecast_speed_margin
         if s.forecast_step == "cell":
             dt = self.grid.cell_m / v
             return dt, max(1, math.ceil(s.horizon_s / dt - 1e-9)), 0, self.grid.cell_m
@@ -303,6 +321,26 @@ class Predictor:
         )
         g = heading_goal(centre, np.array([math.cos(aq), math.sin(aq)]))
         return self._stencils_for(np.round(g[None, :], 6))
+
+    def _heading_mixture(
+        self, probs: NDArray[np.float64]
+    ) -> tuple[list[Stencils], NDArray[np.float64]]:
+        """The heading row's forecast as a binomial mixture over the 2s + 1 quanta round hers
+        (``PredictorSettings.heading_spread_quanta``): their stencil sets, and the belief with
+        that row split into weighted copies (the weights sum to 1: no mass made or lost)."""
+        s = self.settings.heading_spread_quanta
+        if s == 0:
+            return [self.heading_stencils()], probs
+        n = self.settings.heading_quanta
+        h = self.heading_unit()
+        q0 = self._quantum(0.0 if h is None else math.atan2(h[1], h[0]))
+        w = np.array([math.comb(2 * s, k) for k in range(2 * s + 1)], dtype=np.float64) / 4.0**s
+        # wrapped into the quanta warm_stencils builds (-n/2 .. n/2)
+        quanta = [((q0 + j + n // 2) % n) - n // 2 for j in range(-s, s + 1)]
+        row = self.goals_m.shape[0]
+        split = w[:, None] * probs[row][None, :]
+        mixed = np.concatenate([probs[:row], split, probs[row + 1 :]])
+        return [self.heading_stencils(q) for q in quanta], mixed
 
     def warm_stencils(self) -> int:
         """Build (or find shared) every stencil set a flight may ask for, before take-off: the
@@ -374,14 +412,16 @@ class Predictor:
                 raise ValueError(f"shared forecast step {clock[0]:.4f} s exceeds hers {dt_f:.4f} s")
             dt_f, n_f = clock
         groups = [self.stencils()]
+        probs = self.belief.probs
         if s.heading_goal:
-            groups.append(self.heading_stencils())
+            heading_groups, probs = self._heading_mixture(probs)
+            groups += heading_groups
         xy_now = np.asarray(xy_m, dtype=np.float64).reshape(2)
         groups += [self.place_stencils(p, xy_now) for p in self.places_m]
         return forecast_occupancy(
             self.grid,
             groups,
-            self.belief.probs,
+            probs,
             np.asarray(xy_m, dtype=np.float64).reshape(2),
             t_s,
             dt_f,
@@ -400,5 +440,6 @@ class Predictor:
             "mean_log_beta": self.belief.mean_log_beta(),
             "speed_mps": self.speed.used_mps,
             "speed_raw_mps": self.speed.raw_mps,
+            "speed_forecast_mps": self.speed.forecast_mps,
             "places_m": [p.tolist() for p in self.places_m],
         }

@@ -30,6 +30,12 @@ class PredictorSettings:
         (exponential average with time constant speed_tau_s over steps faster than
         speed_walking_min_mps); the estimate is held within [speed_min_mps, speed_max_mps]
         and the raw value is reported beside it.
+    speed_cruise_tau_s: the forecast walks at her cruise speed, the larger of that estimate and
+        its peak, which decays towards it with this time constant over walking steps only (0: the
+        forecast walks at the estimate, as in the paper).  She slows into every stop and corner and
+        the estimate falls with her (a 0.6 m/s walker read 0.34 m/s standing at a corner); she sets
+        off again at her cruise speed, and a forecast at the fallen estimate is 40 % short of her
+        (docs/montecarlo.md, seed 64).  The belief's Q keeps the estimate: this is the forecast's.
     forecast_step: "cell" (one forecast step = one cell at the forecast speed, so stencils never
         depend on the speed) or "dt" (steps of dt_s; the bench's reference problem).
     forecast_speed_margin: the forecast walks at this multiple of the estimated speed (rounded up
@@ -40,6 +46,13 @@ class PredictorSettings:
         Our extension of the paper's goal set (its Sec. IV-C "online model updates"): a person
         walking straight to a goal the robot does not know is then explained, and forecast,
         instead of being read as a random walk round where she stands.
+    heading_spread_quanta: s, the heading hypothesis' forecast walks a binomial mixture of the
+        2s + 1 quantised headings round hers (weights C(2s, k) / 4^s, a standard deviation of
+        sqrt(s / 2) quanta: 8 degrees at s = 1 of 32 quanta); 0: her one quantum.  Her heading
+        1-3 s later differs from the estimate by a median 4-24 degrees on recorded walks (p90
+        12-58 degrees: ETH, the paper's study, the pilot walks; docs/predict.md, "Heading"), while
+        the confident heading lobe, a fresh draw of the step's heading every step, spreads her
+        about 0.08 m sideways in 2 s: the real 0.07-0.27 m median.  The belief keeps one row.
     standing_is_evidence: whether a step slower than ``speed_walking_min_mps`` (she stands; what
         moves is sensor jitter and the filter's drift) is scored by the Bayes update.  The paper's
         Q ties "stay" with the best heading, so scoring a standing person drives the belief to
@@ -74,6 +87,7 @@ class PredictorSettings:
     speed_max_mps: float = 2.0
     speed_tau_s: float = 1.0
     speed_walking_min_mps: float = 0.15
+    speed_cruise_tau_s: float = 10.0
     drop_weight: float = 1e-3
     trim_line_mass: float = 1e-7
     speed_quantum: float = 0.1
@@ -82,6 +96,7 @@ class PredictorSettings:
     heading_goal: bool = True
     heading_tau_s: float = 0.7
     heading_quanta: int = 32
+    heading_spread_quanta: int = 1
     standing_is_evidence: bool = False
     standing_goal_radius_m: float = 0.5
     places: int = 2
@@ -110,6 +125,8 @@ class PredictorSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
+        if not (math.isfinite(self.speed_cruise_tau_s) and self.speed_cruise_tau_s >= 0):
+            raise ValueError(f"speed_cruise_tau_s must be >= 0, got {self.speed_cruise_tau_s}")
         if not 0 < self.speed_min_mps <= self.speed_prior_mps <= self.speed_max_mps:
             raise ValueError("need 0 < speed_min_mps <= speed_prior_mps <= speed_max_mps")
         if isinstance(self.places, bool) or not (isinstance(self.places, int) and self.places >= 0):
@@ -118,6 +135,11 @@ class PredictorSettings:
             raise ValueError(f"place_dwell_s must be positive, got {self.place_dwell_s}")
         if not 0.0 < self.place_prior < 1.0:
             raise ValueError(f"place_prior must be in (0, 1), got {self.place_prior}")
+        hs = self.heading_spread_quanta
+        if isinstance(hs, bool) or not (isinstance(hs, int) and 0 <= 2 * hs < self.heading_quanta):
+            raise ValueError(
+                f"heading_spread_quanta must be an integer in [0, heading_quanta/2), got {hs!r}"
+            )
         if self.n_headings < 4:
             raise ValueError(f"n_headings must be at least 4, got {self.n_headings}")
         if self.forecast_step not in ("cell", "dt"):
@@ -156,6 +178,7 @@ class PredictorSettings:
             cell_m=0.146,
             forecast_step="dt",
             forecast_speed_margin=1.0,
+            speed_cruise_tau_s=0.0,
         )
 
     @staticmethod
