@@ -56,6 +56,7 @@ from companion import planner_kernel as kern
 from companion.errors import InputError
 from companion.grid import Grid, Room
 from companion.occupancy import Occupancy
+from companion.roundabout import cost_to_go
 from companion.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -78,6 +79,9 @@ class PlannerSettings:
     fallback: str = "minimax"  # min-risk motion: "minimax" | "escape" (docs/planner.md)
     free_z: bool = False  # False: z moves only stay or head to the goal altitude (see astar)
     count_off_grid_mass: bool = True  # add Occupancy.out_of_room when the rectangle leaves the grid
+    # leaf-only searches score a progress leaf by the way round where she is at the window's end,
+    # not the straight line through her (companion.roundabout); False: the straight line
+    round_her: bool = True
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "speed_mps", "horizon_s", "fallback_horizon_s"):
@@ -253,6 +257,10 @@ class _Problem:
     zvalid: NDArray[np.bool_]
     goal_marginals: FloatArray  # (K+1,)
     k_goal: int  # first step from which holding at the goal passes to K (K+1: never)
+    # leaf-only searches: the cost-to-go round where she will be (companion.roundabout), (ny, nx)
+    # on the lattice; a (1, 1) array and use_round False otherwise
+    round_cost: FloatArray = field(default_factory=lambda: np.zeros((1, 1)))
+    use_round: bool = False
 
     def marginals(self, ks: NDArray[np.int64], pos: FloatArray) -> FloatArray:
         g = self.occ.grid
@@ -379,7 +387,33 @@ def _make_problem(
     k_goal = int(bad[-1]) + 1 if bad.size else 0
     object.__setattr__(prob, "goal_marginals", gm)
     object.__setattr__(prob, "k_goal", k_goal)
+    if settings.round_her and allow_leaf and _leaf_only(prob):
+        object.__setattr__(prob, "round_cost", _round_cost(prob))
+        object.__setattr__(prob, "use_round", True)
     return prob
+
+
+def _leaf_only(prob: _Problem) -> bool:
+    """No goal plan is possible inside the window: the goal cannot be held to its end, or it
+    is more lattice steps away than the window has."""
+    d = np.abs(prob.goal - prob.start)
+    steps = math.ceil(float(d.max()) / prob.settings.cell_m - 1e-9)
+    return prob.k_goal > prob.n_steps or steps > prob.n_steps
+
+
+def _round_cost(prob: _Problem) -> FloatArray:
+    """The leaves' cost-to-go round every lattice cell whose marginal at the window's last
+    step exceeds p_th (``companion.roundabout``)."""
+    nx, ny = prob.x_of.size, prob.y_of.size
+    xs = np.tile(prob.x_of, ny)
+    ys = np.repeat(prob.y_of, nx)
+    ks = np.full(nx * ny, prob.n_steps, dtype=np.int64)
+    m = prob.marginals(ks, np.column_stack([xs, ys, np.zeros(nx * ny)])).reshape(ny, nx)
+    st = prob.settings
+    valid = prob.yvalid[:, None] & prob.xvalid[None, :]
+    return cost_to_go(
+        prob.x_of, prob.y_of, valid, m > st.p_th, prob.goal[:2], st.cell_m, st.c0_m_per_s * st.dt_s
+    )
 
 
 def _octile_delta(cell: float) -> float:
@@ -529,6 +563,7 @@ class Planner:
             sx, sy, sz, float(prob.goal[0]), float(prob.goal[1]), float(prob.goal[2]),
             prob.n_steps, prob.k_goal, prob.allow_leaf, s.free_z, s.p_th, s.cell_m,
             s.c0_m_per_s * s.dt_s, self._delta_oct, s.max_expansions,
+            prob.round_cost, prob.use_round,
             b.n_ix, b.n_iy, b.n_iz, b.n_k, b.n_parent, b.n_g, b.n_closed, b.n_isgoal,
             b.hkey, b.hg, b.hnode, b.tkeys, b.tvals, b.tstamp, b.stamp,
         )  # fmt: skip
@@ -699,7 +734,8 @@ def _reference_search(
         oc = d[2] * math.sqrt(3) + (d[1] - d[2]) * math.sqrt(2) + (d[0] - d[1]) - delta_oct
         k_goal_h = prob.k_goal if prob.k_goal <= prob.n_steps else 0
         steps = max(math.ceil(d[0] / cell - 1e-9), k_goal_h - st[3])
-        return max(eu, oc) + c0dt * steps
+        h = max(eu, oc) + c0dt * steps
+        return max(h, float(prob.round_cost[st[1], st[0]])) if prob.use_round else h
 
     def pos(st: State) -> tuple[float, float, float]:
         return float(prob.x_of[st[0]]), float(prob.y_of[st[1]]), float(prob.z_of[st[2]])

@@ -95,13 +95,16 @@ def _octile(ax, ay, az):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True)
-def _heuristic(x, y, z, gx, gy, gz, cell, c0dt, delta_oct, k, k_goal):  # type: ignore[no-untyped-def]
+def _heuristic(x, y, z, gx, gy, gz, cell, c0dt, delta_oct, k, k_goal, round_cost):  # type: ignore[no-untyped-def]
     """Admissible, consistent cost-to-go: length lower bound + c0*dt * steps lower bound.
 
     length >= max(|d|_2, octile(d) - delta_oct) (the last move to the off-lattice goal is
     free-form);
     steps >= max(ceil(|d|_inf / cell), k_goal - k) (per-axis speed; the goal is not safe to hold
     before planner step k_goal).
+    ``round_cost`` > 0 (leaf-only searches, ``companion.roundabout``): the cost-to-go is at
+    least the way round where she will be (not a lower bound any more: it orders the progress
+    leaves).
     """
     ax = abs(gx - x)
     ay = abs(gy - y)
@@ -117,7 +120,8 @@ def _heuristic(x, y, z, gx, gy, gz, cell, c0dt, delta_oct, k, k_goal):  # type: 
     steps = math.ceil(m / cell - 1e-9)
     if k_goal - k > steps:
         steps = k_goal - k
-    return length + c0dt * steps
+    h = length + c0dt * steps
+    return round_cost if round_cost > h else h
 
 
 @njit(cache=True, inline="always")
@@ -233,6 +237,8 @@ def astar(  # type: ignore[no-untyped-def]
     c0dt,
     delta_oct,
     max_expansions,
+    round_len,
+    use_round,
     # work buffers
     n_ix,
     n_iy,
@@ -286,7 +292,18 @@ def astar(  # type: ignore[no-untyped-def]
     tvals[slot] = 0
     tstamp[slot] = stamp
     h0 = _heuristic(
-        x_of[sx], y_of[sy], z_of[sz], goal_x, goal_y, goal_z, cell, c0dt, delta_oct, 0, k_goal_h
+        x_of[sx],
+        y_of[sy],
+        z_of[sz],
+        goal_x,
+        goal_y,
+        goal_z,
+        cell,
+        c0dt,
+        delta_oct,
+        0,
+        k_goal_h,
+        round_len[sy, sx] if use_round else 0.0,
     )
     size = _heap_push(hkey, hg, hnode, size, _key(h0, 0.0), 0.0, 0)
 
@@ -426,6 +443,7 @@ def astar(  # type: ignore[no-untyped-def]
                         delta_oct,
                         k1,
                         k_goal_h,
+                        round_len[jy, jx] if use_round else 0.0,
                     )
                     size = _heap_push(
                         hkey,

@@ -14,7 +14,7 @@ from companion.occupancy import Occupancy
 from companion.pipeline import Pipeline, PipelineSettings
 from companion.planner import PAPER_ROBOT_GOAL_ENU_M, PAPER_ROBOT_START_ENU_M, PAPER_ROOM
 from companion.settings import PredictorSettings
-from tests.mcflights import before_and_now
+from tests.mcflights import before_and_now, fourth_sitting
 
 CELL_M = 0.05
 
@@ -172,7 +172,7 @@ def test_the_defaults_near_field_keeps_clear_of_a_person_setting_off_from_a_stan
     (0.25 m/s) cannot get out of the way: 31 control steps inside, 0.03 m.  The near-field (she
     is within a_max t^2 / 2 of where she stands over the next second) keeps the drone out of her
     reach while she stands, so it has the second it needs."""
-    base, before, now = before_and_now(40, 14, PipelineSettings(nearfield_horizon_s=0.0))
+    base, before, now = before_and_now(40, 14, fourth_sitting(nearfield_horizon_s=0.0))
     assert before["violations"] > 10 and before["min_distance_m"] < 0.1
     assert now["violations"] == 0 and now["reached_goal"]
     assert now["min_distance_m"] > base.keep_out_side_m / 2 + 0.1
@@ -204,6 +204,6 @@ def test_when_every_motion_touches_her_reach_the_drone_leaves_her_predicted_way(
     how many cells of that reach it touched (each at mass 1), not by her forecast: 9 control
     steps inside, 0.14 m.  At 2 p_th a cell, the fallback's largest marginal is her forecast's
     and the drone leaves the way she is predicted to walk."""
-    base, before, now = before_and_now(62, 564, PipelineSettings(nearfield_mass_p_th=None))
+    base, before, now = before_and_now(62, 564, fourth_sitting(nearfield_mass_p_th=None))
     assert before["violations"] > 3 and before["min_distance_m"] < 0.15
     assert now["violations"] == 0 and now["min_distance_m"] > base.keep_out_side_m / 2 + 0.05

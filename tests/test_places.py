@@ -13,11 +13,10 @@ import pytest
 
 from companion.belief import Belief
 from companion.grid import Room
-from companion.pipeline import PipelineSettings
 from companion.places import StandWatch
 from companion.predictor import Predictor
 from companion.settings import PredictorSettings
-from tests.mcflights import before_and_now
+from tests.mcflights import before_and_now, fourth_sitting
 
 ROOM = Room(-2.0, 1.66, -1.04, 2.62, 0.0, 2.0)
 GOALS = np.array([[-0.17, 2.60], [0.83, -0.70]])
@@ -175,7 +174,7 @@ def test_the_drone_is_not_caught_on_her_way_back_to_where_she_started() -> None:
     a confident walk to it from the third one on."""
     # the defaults before this sitting: no places, a near-field cell at mass 1 (with the cell at
     # 2 p_th this flight is clean without places too: tests/test_nearfield.py)
-    off = PipelineSettings(predictor=PredictorSettings(places=0), nearfield_mass_p_th=None)
+    off = fourth_sitting({"places": 0}, nearfield_mass_p_th=None)
     base, before, now = before_and_now(61, 642, off)
     assert before["violations"] > 5 and before["min_distance_m"] < 0.15
     assert now["violations"] == 0 and now["reached_goal"]
