@@ -402,18 +402,19 @@ def _leaf_only(prob: _Problem) -> bool:
 
 
 def _round_cost(prob: _Problem) -> FloatArray:
-    """The leaves' cost-to-go round every lattice cell whose marginal at the window's last
-    step exceeds p_th (``companion.roundabout``)."""
+    """The leaves' cost-to-go round every lattice cell whose marginal exceeds p_th at some step
+    of the window (``companion.roundabout``): her disk if she stands, her way if she walks."""
     nx, ny = prob.x_of.size, prob.y_of.size
-    xs = np.tile(prob.x_of, ny)
-    ys = np.repeat(prob.y_of, nx)
-    ks = np.full(nx * ny, prob.n_steps, dtype=np.int64)
-    m = prob.marginals(ks, np.column_stack([xs, ys, np.zeros(nx * ny)])).reshape(ny, nx)
+    pts = np.column_stack([np.tile(prob.x_of, ny), np.repeat(prob.y_of, nx), np.zeros(nx * ny)])
+    blocked = np.zeros(nx * ny, dtype=bool)
     st = prob.settings
+    for k in range(1, prob.n_steps + 1):
+        blocked |= prob.marginals(np.full(nx * ny, k, dtype=np.int64), pts) > st.p_th
     valid = prob.yvalid[:, None] & prob.xvalid[None, :]
     return cost_to_go(
-        prob.x_of, prob.y_of, valid, m > st.p_th, prob.goal[:2], st.cell_m, st.c0_m_per_s * st.dt_s
-    )
+        prob.x_of, prob.y_of, valid, blocked.reshape(ny, nx), prob.goal[:2], st.cell_m,
+        st.c0_m_per_s * st.dt_s,
+    )  # fmt: skip
 
 
 def _octile_delta(cell: float) -> float:

@@ -104,3 +104,16 @@ def test_the_spread_across_the_heading_wrap_builds_no_stencil_in_flight() -> Non
     built = p.stencils_built
     p.forecast(t, x)
     assert p.stencils_built == built
+
+
+@pytest.mark.slow
+def test_a_walker_setting_off_from_her_corner_at_her_cruise_speed_does_not_catch_the_drone() -> None:
+    """Seed 64, trial 92 (docs/montecarlo.md, "Seed 65"): a triangle walker (0.48 m/s) stands at
+    her last corner; the estimate has fallen to 0.34 m/s, and the drone waits at P_th 0.67 m
+    from her on her way back to her start.  She sets off; the forecast, at 0.37 m/s, lets the
+    min-risk motion run ahead of her along her line: 10 control steps inside, 0.15 m."""
+    from tests.mcflights import before_and_now, fourth_sitting
+
+    _, before, now = before_and_now(64, 92, fourth_sitting())
+    assert before["violations"] > 5 and before["min_distance_m"] < 0.2
+    assert now["violations"] == 0 and now["min_distance_m"] > 0.3 and now["reached_goal"]

@@ -307,3 +307,13 @@ def test_command_refuses_a_non_integer_count(capsys) -> None:  # type: ignore[no
         wary_main(["eval", "--monte-carlo", "many"])
     assert exc.value.code == 2
     assert "invalid int value: 'many'" in capsys.readouterr().err
+
+
+def test_an_error_on_the_bound_to_the_last_bits_is_not_an_escape_and_one_a_micron_past_is() -> None:
+    from tools.montecarlo_eval import tracking_escaped
+
+    bound = np.array([0.14639489772271275, 0.14639489772271275, 0.07195882883705436])
+    on_face = bound * np.array([1.0 + 1.6e-15, 0.5, 0.2])  # seed 65 trial 46, worst disturbance
+    assert not tracking_escaped(on_face, bound)
+    assert tracking_escaped(bound + np.array([0.0, 1e-6, 0.0]), bound)
+    assert tracking_escaped(np.array([0.0, 0.0, 0.08]), bound)

@@ -6,7 +6,8 @@ SITL's 6D dynamics and FaSTrack controller), each drawn from its own seed, then 
 * **violation runs**: flights with at least one 20 ms control step with the robot's true position
   inside the keep-out square of side l round the person's true position (``violations > 0``);
 * **tracking escapes**: flights in which the true tracking error left the certified box E on any
-  axis (``max_tracking_error_m[a] > bound_m[a]``).  The disturbances drawn stay within the
+  axis (``max_tracking_error_m[a] > bound_m[a] (1 + ESCAPE_RTOL)``: an error within 1e-9 of
+  its bound is on it, floating-point rounding).  The disturbances drawn stay within the
   calibrated bound, so the certificate says this count is zero.
 
 The violation fraction is reported with its exact two-sided 95 % Clopper-Pearson interval
@@ -388,6 +389,19 @@ def scenario_for(trial: Trial, base: Scenario) -> Scenario:
     )
 
 
+# an error within this fraction of the bound is on it: the worst-case disturbance drives the
+# error onto the certified box's face, and its last bits are floating-point rounding (seed 65
+# trial 46 read 1 + 1.6e-15 of its bound)
+ESCAPE_RTOL = 1e-9
+
+
+def tracking_escaped(err_m: np.ndarray, bound_m: np.ndarray) -> bool:
+    """Whether the true tracking error left the certified box, per axis, beyond rounding."""
+    err = np.asarray(err_m, dtype=np.float64)
+    bound = np.asarray(bound_m, dtype=np.float64)
+    return bool(np.any(err > bound * (1.0 + ESCAPE_RTOL)))
+
+
 def run_trial(
     trial: Trial, base: Scenario, settings: EvalSettings | None = None, record: bool = False
 ) -> dict[str, Any]:
@@ -398,7 +412,7 @@ def run_trial(
     res = run_one(sc, walk, trial.method, es, record=record)
     err = np.asarray(res["max_tracking_error_m"])
     bound = np.asarray(res["bound_m"])
-    res["tracking_escape"] = bool(np.any(err > bound))
+    res["tracking_escape"] = tracking_escaped(err, bound)
     res["tracking_ratio"] = float(np.max(err / bound))
     res["violated"] = res["violations"] > 0
     res["walk_s"] = float(walk.t_s[-1] - walk.t_s[0])

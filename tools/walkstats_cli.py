@@ -260,11 +260,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--n-paper", type=int, default=24, help="walkgen walkers on the paper's start/goal [24]"
     )
+    p.add_argument(
+        "--forecast",
+        action="store_true",
+        help="instead: how far the forecast's heading and speed are from where they then walk "
+        "(tools/forecast_errors.py; docs/predict.md)",
+    )
+
+
+def forecast_comparison(data_dir: str | Path = DEFAULT_DATA, n: int = 200, seed: int = 0) -> str:
+    """The forecast-error table (``tools.forecast_errors``) of the recorded sets and of the
+    Monte-Carlo walkers (all, and per kind), with the predictor's default settings."""
+    from companion.settings import PredictorSettings
+    from tools.forecast_errors import forecast_table
+
+    groups: list[tuple[str, Sequence[Track]]] = list(recorded_sets(data_dir))
+    mc = montecarlo_tracks(n, seed)
+    groups.append((f"Monte-Carlo walkers, all (seed {seed})", [tr for _, tr in mc]))
+    for kind in sorted({k for k, _ in mc}):
+        groups.append((f"MC {kind}", [tr for k, tr in mc if k == kind]))
+    return forecast_table(groups, PredictorSettings())
 
 
 def run(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise ValueError(f"-n must be at least 1, got {args.n}")
+    if args.forecast:
+        print(f"<!-- {getattr(args, 'command_line', 'wary walkstats --forecast')} -->")
+        print(forecast_comparison(args.data, args.n, args.seed), end="")
+        return 0
     out = comparison(
         args.data, args.n, args.seed, by_kind=not args.no_by_kind, n_paper=max(0, args.n_paper)
     )
