@@ -107,7 +107,7 @@ def test_the_spread_across_the_heading_wrap_builds_no_stencil_in_flight() -> Non
 
 
 @pytest.mark.slow
-def test_a_walker_setting_off_from_her_corner_at_her_cruise_speed_does_not_catch_the_drone() -> None:
+def test_a_walker_setting_off_from_her_corner_at_cruise_speed_does_not_catch_the_drone() -> None:
     """Seed 64, trial 92 (docs/montecarlo.md, "Seed 65"): a triangle walker (0.48 m/s) stands at
     her last corner; the estimate has fallen to 0.34 m/s, and the drone waits at P_th 0.67 m
     from her on her way back to her start.  She sets off; the forecast, at 0.37 m/s, lets the
