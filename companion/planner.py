@@ -404,17 +404,15 @@ def _leaf_only(prob: _Problem) -> bool:
 def _round_cost(prob: _Problem) -> FloatArray:
     """The leaves' cost-to-go round every lattice cell whose marginal exceeds p_th at some step
     of the window (``companion.roundabout``): her disk if she stands, her way if she walks."""
-    nx, ny = prob.x_of.size, prob.y_of.size
-    pts = np.column_stack([np.tile(prob.x_of, ny), np.repeat(prob.y_of, nx), np.zeros(nx * ny)])
-    blocked = np.zeros(nx * ny, dtype=bool)
     st = prob.settings
-    for k in range(1, prob.n_steps + 1):
-        blocked |= prob.marginals(np.full(nx * ny, k, dtype=np.int64), pts) > st.p_th
+    blocked = kern.blocked_in_window(
+        prob.occ.sat, prob.occ.slack, prob.off, prob.ka, prob.kb,
+        prob.xc0, prob.xc1, prob.xout, prob.yc0, prob.yc1, prob.yout, prob.n_steps, st.p_th,
+    )  # fmt: skip
     valid = prob.yvalid[:, None] & prob.xvalid[None, :]
     return cost_to_go(
-        prob.x_of, prob.y_of, valid, blocked.reshape(ny, nx), prob.goal[:2], st.cell_m,
-        st.c0_m_per_s * st.dt_s,
-    )  # fmt: skip
+        prob.x_of, prob.y_of, valid, blocked, prob.goal[:2], st.cell_m, st.c0_m_per_s * st.dt_s
+    )
 
 
 def _octile_delta(cell: float) -> float:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from companion.grid import Grid
+from companion.pipeline import PipelineSettings
 from companion.planner import PAPER_ROOM, Planner, PlannerSettings, blob_occupancy
 from companion.roundabout import BLOCKED_FACTOR, cost_to_go
 
@@ -127,3 +128,16 @@ def test_cost_to_go_refuses_bad_input(bad: dict) -> None:
     kw.update(bad)
     with pytest.raises(ValueError):
         cost_to_go(**kw)
+
+
+@pytest.mark.slow
+def test_a_drone_stalled_behind_a_person_who_stood_reaches_its_goal_round_her() -> None:
+    """Seed 65, trial 561 (docs/montecarlo.md, "Seed 65"): a straight walker stops 1.2 m from
+    the drone's goal and stands for the rest of the flight; the drone, behind her, waited at
+    P_th for 25 s.  Round her it reaches the goal, without entering."""
+    from tests.mcflights import before_and_now
+
+    off = PipelineSettings(planner=dataclasses.replace(PlannerSettings.paper(), round_her=False))
+    _, before, now = before_and_now(65, 561, off)
+    assert not before["reached_goal"] and before["violations"] == 0
+    assert now["reached_goal"] and now["violations"] == 0 and now["min_distance_m"] > 0.3
