@@ -93,6 +93,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PORT",
         help="serve the live view over the Foxglove WebSocket protocol (default port 8765)",
     )
+    parser.add_argument(
+        "--places",
+        metavar="FILE",
+        help="override [places] file: the places people stood at, read at start and written at "
+        "the end for the next flight ('' for none; docs/companion.md)",
+    )
     parser.add_argument("--drone-id", metavar="ID", help="override drone_id")
     parser.add_argument(
         "--wait-for-person", type=float, metavar="S", help="override [flight] wait_for_person_s"
@@ -129,6 +135,15 @@ def build_config(args: argparse.Namespace) -> Any:
         if not 0 <= args.foxglove < 65536:
             raise InputError(f"--foxglove port must be 0-65535, got {args.foxglove}")
         over["foxglove_port"] = args.foxglove
+    if args.places is not None:
+        from companion.places_file import load_places
+
+        over["places_file"] = args.places or None
+        over["places_m"] = (
+            tuple(map(tuple, load_places(args.places, cfg.scenario.room).tolist()))
+            if args.places
+            else ()
+        )
     if args.drone_id is not None:
         from companion.messages import check_id
 

@@ -85,7 +85,7 @@ CONFIG_DIR = Path(__file__).with_name("configs")
 START_ON = ("first_pose", "ready")
 _SCENARIO_TABLES = ("room", "human", "robot", "safety", "obstacles", "name")
 _TOP = {"drone_id", "scenario", "zenoh", "mavlink", "flight", "failsafe", "pipeline", "log",
-        "foxglove", *_SCENARIO_TABLES}  # fmt: skip
+        "foxglove", "places", *_SCENARIO_TABLES}  # fmt: skip
 
 
 SIGNING_MODES = ("required", "off")
@@ -350,6 +350,10 @@ class DaemonConfig:
     log_path: str | None = "wary-flight.mcap"
     foxglove_port: int | None = None
     source: str = "<config>"
+    # [places] file: the places people stood at, read at start, written at the end
+    # (companion.places_file); None: none kept.  places_m: the file's, as read at start
+    places_file: str | None = None
+    places_m: tuple[tuple[float, float], ...] = ()
 
     @property
     def goal_enu_m(self) -> tuple[float, float, float]:
@@ -420,6 +424,24 @@ def _foxglove_port(fx: Mapping[str, Any], source: str) -> int | None:
     return p
 
 
+def _places(pt: Mapping[str, Any], source: str, room: Room) -> tuple[str | None, Any]:
+    """The ``[places]`` table: ``file`` (relative to the config file) and the places in it."""
+    from companion.places_file import load_places
+
+    _only(pt, {"file"}, f"{source} [places]")
+    if "file" not in pt:
+        return None, ()
+    f = pt["file"]
+    if not isinstance(f, str) or not f:
+        raise InputError(f"{source} [places] file: expected a path string, got {f!r}")
+    path = _relative_to(source, Path(f))
+    try:
+        places = load_places(path, room)
+    except InputError as exc:
+        raise InputError(f"{source} [places]: {exc}") from None
+    return str(path), tuple((float(x), float(y)) for x, y in places)
+
+
 def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonConfig:
     """Parsed TOML -> :class:`DaemonConfig`; the first thing wrong is one clear InputError.
     Each table is read by its own config class (``from_table``, known keys from its fields)."""
@@ -435,10 +457,12 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>") -> DaemonCon
     pipe = PipelineConfig.from_table(_table(data, "pipeline", source), source)
     log_path = _log_path(_table(data, "log", source), source)
     port = _foxglove_port(_table(data, "foxglove", source), source)
+    places_file, places = _places(_table(data, "places", source), source, scenario.room)
     return DaemonConfig(
         scenario=scenario, drone_id=drone_id, zenoh=zenoh, ros2=ros2, mavlink=mav, flight=flight,
         failsafe=failsafe, method=pipe.method, replan_period_s=pipe.replan_period_s,
         preset=pipe.preset, log_path=log_path, foxglove_port=port, source=source,
+        places_file=places_file, places_m=places,
     )  # fmt: skip
 
 

@@ -57,6 +57,7 @@ from companion.daemon_core import (
     TickResult,
     TrackItem,
 )
+from companion.errors import InputError
 from companion.flightlog import FlightLog
 from companion.intake import GoalIntake, PoseIntake
 from companion.mavlink.action import Action, CommandError, FlightMode
@@ -68,6 +69,8 @@ from companion.mavlink.params import Params
 from companion.mavlink.streams import StreamRequester, companion_streams, wait_streams
 from companion.mavlink.telemetry import LandedState, Telemetry, local_position_enu
 from companion.pipeline import PipelineSettings, hold_plan
+from companion.places import merge_places
+from companion.places_file import save_places
 from companion.planner import Plan
 from companion.ros2_cdr import Ros2Outlet
 from companion.supervision import (
@@ -236,6 +239,8 @@ class Daemon:
         self.ros2_out = Ros2Outlet(cfg.ros2, self.ros2_publisher.put)
         self._pose_lock = threading.Lock()
         self.core: CoreProcess | None = None
+        # the places people stood at: the file's at start, the core's latest after (each tick)
+        self.places_m: Any = [list(p) for p in cfg.places_m]
         self._pending: list[PoseItem] = []
         self._goal_sent = False
         self.last_status: dict[str, Any] = {}
@@ -525,6 +530,7 @@ class Daemon:
             cert.bound_m,
             start_enu_m,
             warm_goal_enu_m=self.goal_enu_m,
+            places_m=self.places_m,
         )
         self._start_core_loop()
 
@@ -739,6 +745,10 @@ class Daemon:
                                      from_core=True)  # fmt: skip
                     self.cell.put(res.plan, meta)
             self.last_status = res.status
+            self.places_m = merge_places(
+                [*self.places_m, *res.status.get("places_m", [])],
+                self.pipeline_settings.predictor.standing_goal_radius_m,
+            ).tolist()
             self._publish_plan(res)
         if not res.reached_goal_ref:
             self._ref_at_goal_since_s = None
@@ -1360,6 +1370,17 @@ class Daemon:
         self.stop_event.wait()
         return 1
 
+    def _save_places(self) -> None:
+        """Keep the places people stood at for the next flight (``[places] file``)."""
+        f = self.cfg.places_file
+        if f is None:
+            return
+        try:
+            save_places(f, self.places_m, self.cfg.scenario.room)
+            self.say(f"places: {len(self.places_m)} kept in {f}")
+        except (OSError, InputError) as exc:
+            self.say(f"places: could not keep them in {f}: {exc}")
+
     def _shutdown(self) -> None:
         """Land if flying (Ctrl-C / SIGTERM / error), then close everything and print a summary."""
         try:
@@ -1382,6 +1403,7 @@ class Daemon:
         core_summary = self.core.summary() if self.core is not None else {}
         if self.core is not None:
             self.core.close()
+        self._save_places()
         summary = self.summary()
         summary.update(core_summary)
         self.say("summary " + json.dumps(_plain(summary), sort_keys=True))

@@ -238,6 +238,7 @@ def _make(init: dict[str, Any], start_enu_m: Any) -> Pipeline:
         np.asarray(start_enu_m, dtype=np.float64),
         None,
         t0_s=0.0,
+        places_m=init.get("places_m", ()),
     )
 
 
@@ -253,6 +254,7 @@ class CoreProcess:
         start_enu_m: NDArray[np.float64],
         warm_goal_enu_m: NDArray[np.float64],
         ready_timeout_s: float = 180.0,  # a fresh machine compiles the numba kernels first
+        places_m: Any = (),  # places learned before (Pipeline(places_m=...))
     ) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
@@ -263,6 +265,7 @@ class CoreProcess:
             "bound_m": np.asarray(bound_m, dtype=np.float64),
             "start_enu_m": np.asarray(start_enu_m, dtype=np.float64),
             "warm_goal_enu_m": np.asarray(warm_goal_enu_m, dtype=np.float64),
+            "places_m": np.asarray(places_m, dtype=np.float64).reshape(-1, 2),
         }
         self.proc = ctx.Process(target=_worker, args=(child, init), name="wary-core", daemon=True)
         self.proc.start()

@@ -35,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from companion.grid import Grid, Room
 from companion.nearfield import nearfield_grids, nearfield_sat
 from companion.occupancy import Occupancy, summed_area
+from companion.places import merge_places
 from companion.planner import Plan, Planner, PlannerSettings
 from companion.predictor import Predictor
 from companion.settings import PredictorSettings
@@ -233,10 +234,14 @@ class Pipeline:
         robot_start_enu_m: ArrayLike,
         robot_goal_enu_m: ArrayLike | None = None,
         t0_s: float = 0.0,
+        places_m: ArrayLike = (),
     ) -> None:
+        """``places_m``: places learned in earlier flights (``companion.places_file``); every
+        person's belief starts with them (``Predictor``)."""
         self.settings = settings
         self.room = room
         self.goals_m = np.atleast_2d(np.asarray(goals_m, dtype=np.float64))
+        self.start_places_m = np.asarray(places_m, dtype=np.float64).reshape(-1, 2)
         self.bound_m = np.asarray(bound_m, dtype=np.float64).reshape(3)
         self._pred_settings = settings.predictor_for_method()
         self.grid = Grid.over_room(room, self._pred_settings.cell_m)
@@ -284,6 +289,15 @@ class Pipeline:
         new = self.notes_total - seen
         return list(self.notes)[-new:] if new > 0 else []
 
+    def places_m(self) -> NDArray[np.float64]:
+        """The places known now (n, 2): those it started with, then every person's, the newest
+        last, one per ``standing_goal_radius_m`` (a later one replaces an earlier one there)."""
+        seen = [
+            *self.start_places_m,
+            *(q for p in self.persons.values() for q in p.predictor.places_m),
+        ]
+        return merge_places(seen, self._pred_settings.standing_goal_radius_m)
+
     # -- inputs ---------------------------------------------------------------------------------
     def set_goal(self, goal_enu_m: ArrayLike) -> None:
         """A new goal for the robot (replans at the next step); ignored once landing."""
@@ -303,7 +317,10 @@ class Pipeline:
     def _person(self, person_id: str, t_s: float) -> _Person:
         p = self.persons.get(person_id)
         if p is None:
-            pred = Predictor(self._pred_settings, self.room, self.goals_m, grid=self.grid)
+            pred = Predictor(
+                self._pred_settings, self.room, self.goals_m, grid=self.grid,
+                places_m=self.start_places_m,
+            )  # fmt: skip
             p = _Person(self.settings, pred, t_s)
             self.persons[person_id] = p
         return p
@@ -839,6 +856,7 @@ class Pipeline:
             "guarantee_holds": self.guarantee_holds,
             "effective_bound_m": self.effective_bound_m.tolist(),
             "reactions": dict(self.reactions),
+            "places_m": self.places_m().tolist(),
         }
 
 

@@ -19,10 +19,11 @@ This module only decides *when* a place is made: a pure state machine over her s
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 
 @dataclass
@@ -75,3 +76,17 @@ class StandWatch:
         if known_m.size and float(np.hypot(*(known_m - at).T).min()) <= self.radius_m:
             return None
         return at
+
+
+def merge_places(places_m: Sequence[ArrayLike], radius_m: float) -> NDArray[np.float64]:
+    """The places (n, 2) in order, one per ``radius_m``: a later place replaces an earlier one
+    within ``radius_m`` of it (she stood there again), so the newest come last."""
+    if not (math.isfinite(radius_m) and radius_m > 0):
+        raise ValueError(f"place radius must be positive, got {radius_m}")
+    out: list[NDArray[np.float64]] = []
+    for q in places_m:
+        qa = np.asarray(q, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(qa)):
+            raise ValueError(f"a place must be a finite (x, y), got {qa.tolist()}")
+        out = [o for o in out if float(np.hypot(*(o - qa))) > radius_m] + [qa]
+    return np.array(out, dtype=np.float64).reshape(-1, 2)

@@ -102,7 +102,11 @@ class Predictor:
         goals_m: ArrayLike,
         grid: Grid | None = None,
         max_cached_stencils: int = 10,
+        places_m: ArrayLike = (),
     ) -> None:
+        """``places_m``: places learned before (an earlier flight's, ``companion.places_file``):
+        her belief starts with them, at most ``settings.places`` (the last ones), as if she had
+        been seen standing at each."""
         self.settings = settings
         self.room = room
         self.goals_m = np.atleast_2d(np.asarray(goals_m, dtype=np.float64))
@@ -134,6 +138,11 @@ class Predictor:
             if settings.places > 0
             else None
         )
+        start = np.asarray(places_m, dtype=np.float64).reshape(-1, 2)
+        if not np.all(np.isfinite(start)):
+            raise ValueError(f"places must be finite (x, y) pairs, got {start.tolist()}")
+        for place in start[len(start) - min(len(start), settings.places) :]:
+            self._add_place(place.copy())
 
     # -- belief -------------------------------------------------------------------------------
     def reset_track(self) -> None:
@@ -214,8 +223,10 @@ class Predictor:
         if self._stand is None:
             return
         place = self._stand.step(t_s, xy_m, walking, self._known_m)
-        if place is None:
-            return
+        if place is not None:
+            self._add_place(place)
+
+    def _add_place(self, place: NDArray[np.float64]) -> None:
         if len(self.places_m) >= self.settings.places:
             self.belief.drop_goal(self.fixed_goal_rows)  # the oldest place's row
             self.places_m.pop(0)

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from companion.flightlog import read_log
+from companion.places_file import load_places, save_places
 from companion.scenario import load_scenario
 from companion.tracking import TRACKING_TOL_M
 from companion.zenoh_io import ZenohSettings, open_session
@@ -28,13 +29,22 @@ pytestmark = [pytest.mark.network, pytest.mark.slow]
 WIND = "overload:4"  # four times the calibrated disturbance
 
 
-def _fly(tmp_path, *sitl_args: str) -> dict:
-    rig = Rig(load_scenario("demo-crossing"), tmp_path)
+PLACE_M = [0.5, 1.0]  # a place an earlier flight learned (the calm flight starts with it)
+
+
+def _fly(tmp_path, *sitl_args: str, places: bool = False) -> dict:
+    sc = load_scenario("demo-crossing")
+    rig = Rig(sc, tmp_path)
     zenoh_states: list[dict] = []  # wary/drones/d0/state as a Zenoh subscriber sees it
     session = None
+    places_file = tmp_path / "places.json"
+    extra = []
+    if places:
+        save_places(places_file, [PLACE_M], sc.room)
+        extra = ["--places", str(places_file)]
     try:
         rig.start_sitl(*sitl_args)
-        rig.start_companion("--wait-for-person", "0")  # nobody comes: fly at once
+        rig.start_companion("--wait-for-person", "0", *extra)  # nobody comes: fly at once
         assert rig.companion is not None
         assert rig.wait_phase("waiting_autopilot", 60.0), rig.companion.lines  # zenoh is up
         session = open_session(ZenohSettings(connect=(rig.zenoh_endpoint,)))
@@ -50,8 +60,10 @@ def _fly(tmp_path, *sitl_args: str) -> dict:
     assert rig.companion is not None
     summary = rig.companion_summary()
     states = [r.data for r in read_log(rig.log_path) if r.topic == "/state"]
+    kept = load_places(places_file, sc.room).tolist() if places else None
     return {"rc": rc, "summary": summary, "states": states, "lines": rig.companion.lines,
-            "sitl": rig.sitl_counters(), "zenoh_states": zenoh_states}  # fmt: skip
+            "sitl": rig.sitl_counters(), "zenoh_states": zenoh_states,
+            "places_kept": kept}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +71,7 @@ def flights(tmp_path_factory) -> dict:
     """The calm and the windy flight at the same time (two rigs on their own ports), so the
     module costs one flight's time."""
     with ThreadPoolExecutor(2) as pool:
-        calm = pool.submit(_fly, tmp_path_factory.mktemp("calm"))
+        calm = pool.submit(_fly, tmp_path_factory.mktemp("calm"), places=True)
         windy = pool.submit(_fly, tmp_path_factory.mktemp("wind"), "--disturbance", WIND)
         return {"calm": calm.result(), "wind": windy.result()}
 
@@ -86,6 +98,14 @@ def test_calm_flight_keeps_the_guarantee_and_its_error_under_the_tolerance(fligh
     z = f["zenoh_states"]
     assert len(z) > 20 and all(s["guarantee_holds"] is True for s in z)
     assert max(max(s["max_observed_error_m"]) for s in z) == pytest.approx(err.max(), abs=0.01)
+
+
+def test_the_places_file_is_read_at_start_and_kept_at_the_end(flights):
+    """``--places FILE`` (issue 19): the flight starts with the places in it and writes the
+    places it knows at the end (nobody came, so the same one), atomically."""
+    f = flights["calm"]
+    assert f["places_kept"] == [PLACE_M]
+    assert any("places: 1 kept in" in ln for ln in f["lines"]), f["lines"][-5:]
 
 
 def test_wind_beyond_the_bound_is_reported_lost_and_widens_or_lands(flights):
