@@ -337,19 +337,9 @@ def astar(  # type: ignore[no-untyped-def]
     tvals[slot] = 0
     tstamp[slot] = stamp
     h0 = _heuristic(
-        x_of[sx],
-        y_of[sy],
-        z_of[sz],
-        goal_x,
-        goal_y,
-        goal_z,
-        cell,
-        c0dt,
-        delta_oct,
-        0,
-        k_goal_h,
+        x_of[sx], y_of[sy], z_of[sz], goal_x, goal_y, goal_z, cell, c0dt, delta_oct, 0, k_goal_h,
         round_len[sy, sx] if use_round else 0.0,
-    )
+    )  # fmt: skip
     size = _heap_push(hkey, hg, hnode, size, _key(h0, 0.0), 0.0, 0)
 
     expansions = 0
