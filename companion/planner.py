@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy import ndimage
 
 from companion import planner_kernel as kern
 from companion.errors import InputError
@@ -402,13 +403,21 @@ def _leaf_only(prob: _Problem) -> bool:
 
 
 def _round_cost(prob: _Problem) -> FloatArray:
-    """The leaves' cost-to-go round every lattice cell whose marginal exceeds p_th at some step
-    of the window (``companion.roundabout``): her disk if she stands, her way if she walks."""
+    """The leaves' cost-to-go round where she stands (``companion.roundabout``): the lattice
+    cells above p_th at the window's last step, in the pieces that hold a cell she holds
+    through the whole window (a stand and the spread round it, not a walker's way)."""
     st = prob.settings
-    blocked = kern.blocked_in_window(
-        prob.occ.sat, prob.occ.slack, prob.off, prob.ka, prob.kb,
-        prob.xc0, prob.xc1, prob.xout, prob.yc0, prob.yc1, prob.yout, prob.n_steps, st.p_th,
+    nx, ny = prob.x_of.size, prob.y_of.size
+    pts = np.column_stack([np.tile(prob.x_of, ny), np.repeat(prob.y_of, nx), np.zeros(nx * ny)])
+    ks = np.full(nx * ny, prob.n_steps, dtype=np.int64)
+    last = (prob.marginals(ks, pts) > st.p_th).reshape(ny, nx)
+    held = kern.held_through_window(
+        prob.occ.sat, prob.occ.slack, prob.xc0, prob.xc1, prob.yc0, prob.yc1,
+        int(prob.ka[1]), int(prob.kb[prob.n_steps]), st.p_th,
     )  # fmt: skip
+    pieces, _ = ndimage.label(last, structure=np.ones((3, 3), dtype=bool))
+    stood = np.unique(pieces[held & last])
+    blocked = np.isin(pieces, stood[stood > 0])
     valid = prob.yvalid[:, None] & prob.xvalid[None, :]
     return cost_to_go(
         prob.x_of, prob.y_of, valid, blocked, prob.goal[:2], st.cell_m, st.c0_m_per_s * st.dt_s

@@ -57,34 +57,29 @@ def marginal_idx(sat, slack, off, ka, kb, k, c0, c1, r0, r1, outside):  # type: 
 
 
 @njit(cache=True)
-def blocked_in_window(sat, slack, off, ka, kb, xc0, xc1, xout, yc0, yc1, yout, n_steps, p_th):  # type: ignore[no-untyped-def]
-    """(ny, nx) lattice mask: the state's rectangle may hold more than p_th at some step 1..n.
+def held_through_window(sat, slack, xc0, xc1, yc0, yc1, f0, f1, p_th):  # type: ignore[no-untyped-def]
+    """(ny, nx) lattice mask: her forecast holds more than p_th of the state's rectangle at every
+    forecast step f0..f1 (she stays there through the window: a stand, not a walk past).
 
-    An upper bound, in one pass: each forecast cell's largest mass over the window's forecast
-    steps (ka[1] .. kb[n]) summed over the rectangle, plus the window's largest slack (and
-    off-grid mass where the rectangle leaves the grid), >= the largest marginal of the window.
-    """
-    f0 = ka[1] if n_steps >= 1 else ka[0]
-    f1 = kb[n_steps]
+    In one pass: each forecast cell's smallest mass over those steps summed over the rectangle,
+    plus the window's smallest slack, which is at most the smallest of the steps' rectangle
+    masses (the mask may miss a held cell, never marks a cell she leaves)."""
     gy = sat.shape[1] - 1
     gx = sat.shape[2] - 1
-    peak = np.zeros((gy + 1, gx + 1))  # summed-area table of the per-cell window maximum
+    low = np.zeros((gy + 1, gx + 1))  # summed-area table of the per-cell window minimum
     for r in range(gy):
         for c in range(gx):
-            best = 0.0
+            least = np.inf
             for f in range(f0, f1 + 1):
                 s = sat[f]
                 d = s[r + 1, c + 1] - s[r, c + 1] - s[r + 1, c] + s[r, c]
-                if d > best:
-                    best = d
-            peak[r + 1, c + 1] = best + peak[r, c + 1] + peak[r + 1, c] - peak[r, c]
-    slack_max = 0.0
-    off_max = 0.0
+                if d < least:
+                    least = d
+            low[r + 1, c + 1] = least + low[r, c + 1] + low[r + 1, c] - low[r, c]
+    slack_min = np.inf
     for f in range(f0, f1 + 1):
-        if slack[f] > slack_max:
-            slack_max = slack[f]
-        if off[f] > off_max:
-            off_max = off[f]
+        if slack[f] < slack_min:
+            slack_min = slack[f]
     nx = xc0.shape[0]
     ny = yc0.shape[0]
     out = np.zeros((ny, nx), dtype=np.bool_)
@@ -94,9 +89,7 @@ def blocked_in_window(sat, slack, off, ka, kb, xc0, xc1, xout, yc0, yc1, yout, n
         for ix in range(nx):
             c0 = xc0[ix]
             c1 = xc1[ix]
-            m = peak[r1, c1] - peak[r0, c1] - peak[r1, c0] + peak[r0, c0] + slack_max
-            if xout[ix] or yout[iy]:
-                m += off_max
+            m = low[r1, c1] - low[r0, c1] - low[r1, c0] + low[r0, c0] + slack_min
             out[iy, ix] = m > p_th
     return out
 

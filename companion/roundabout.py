@@ -8,14 +8,17 @@ replan waits again: the drone stalled 0.7 m from her for the rest of the flight 
 her was open (docs/montecarlo.md, "Stalls").
 
 Here the leaf's cost-to-go is that of the cheapest lattice path to the goal at full speed, where
-a move into a lattice cell whose rectangle marginal exceeds p_th at some step of the window costs
-``BLOCKED_FACTOR`` times more: the way round where she stands, or round her whole way if she
-walks (passing behind her; a way round only where she is at the window's end led the drone on
-ahead of a walker into the room's corner she was walking to, seed 65 trial 831):
+a move into a lattice cell where she stands costs ``BLOCKED_FACTOR`` times more.  Where she stands
+(``Planner``'s ``_round_cost``): the cells whose rectangle marginal exceeds p_th at the window's
+last step, in the connected pieces that hold a cell her forecast holds above p_th through the
+whole window.  A stand and the spread round it, not a walker's way: round every cell of her
+window the drone waited for a crossing walker to clear the room (a paper-room crossing took
+18.6 s instead of 12.0 s), and round where a walker is at the window's end it followed her into
+the corner she was walking to (seed 65 trial 831).
 
     C(c) = min over 8-connected lattice paths c -> goal of
            sum over their moves of w(cell entered) (move length + c0 dt),
-    w = 1 where every marginal of the window is <= p_th, BLOCKED_FACTOR where one is above,
+    w = BLOCKED_FACTOR where she stands (above), 1 elsewhere,
 
 with the planner's own step cost (``PlannerSettings.c0_m_per_s``), seeded at the cells within one
 lattice step of the goal with their free-form step to it (Dijkstra over the valid cells, moves of
@@ -84,8 +87,8 @@ def cost_to_go(
     c0dt: float,
 ) -> NDArray[np.float64]:
     """The leaves' cost-to-go C (ny, nx) (module docstring) over the lattice cells
-    (x_of[ix], y_of[iy]): ``valid`` those the drone may be at, ``blocked`` those whose marginal
-    exceeds p_th at some step of the window.  Inf where a cell is not valid."""
+    (x_of[ix], y_of[iy]): ``valid`` those the drone may be at, ``blocked`` where she stands
+    (module docstring).  Inf where a cell is not valid."""
     shape = (y_of.size, x_of.size)
     if valid.shape != shape or blocked.shape != shape:
         raise ValueError(f"masks {valid.shape}, {blocked.shape} do not match the lattice {shape}")

@@ -314,11 +314,14 @@ def test_a_person_parked_on_the_straight_line_is_gone_round_at_the_right_clearan
     clearance = core.settings.planner.keep_out_side_m / 2 + BOUND_M[0]  # 0.25 m
     assert cheb.min() >= clearance - 0.5 * core.settings.planner.cell_m
     # ... and not much more: it goes round her, not round the room (the near-field's disc round
-    # a standing person, a_max T^2 / 2 + a cell at its horizon T, is the berth it adds)
+    # a standing person, a_max T^2 / 2 + a cell at its horizon T, is the berth it adds; the way
+    # round where she stands, companion/roundabout.py, steers its progress leaves round the
+    # cells her forecast holds above P_th at the window's end, which swings it out 0.05 m
+    # further: 0.70 m, 0.65 m before)
     st = core.settings
     nf_m = 0.5 * st.nearfield_accel_mps2 * st.nearfield_horizon_s**2 + core.grid.cell_m
     assert cheb.min() <= clearance + nf_m
-    assert np.max(np.abs(pos[:, 0] - START[0])) <= clearance + nf_m + 0.1
+    assert np.max(np.abs(pos[:, 0] - START[0])) <= clearance + nf_m + 0.16
     # per-axis speed limit: side-stepping costs little time
     assert out["t"][-1] <= t_free + 3.0
 
