@@ -5,7 +5,7 @@ When the goal cannot be reached inside the forecast window, the planner's search
 straight-line distance, the line through a person counts as free after the window, so behind a
 person who stands the best leaf is to wait where she blocks the line, at P_th from her, and every
 replan waits again: the drone stalled 0.7 m from her for the rest of the flight while a way round
-her was open (docs/montecarlo.md, "Stalls").
+her was open (docs/montecarlo.md, "Seeds 65-67", "Stalls").
 
 Here the leaf's cost-to-go is that of the cheapest lattice path to the goal at full speed, where
 a move into a lattice cell where she stands costs ``BLOCKED_FACTOR`` times more.  Where she stands

@@ -14,7 +14,7 @@ from companion.settings import PredictorSettings
 
 def fourth_sitting(predictor: dict[str, Any] | None = None, **kw: Any) -> PipelineSettings:
     """The defaults of the fourth sitting (before her cruise speed, the heading spread and the
-    way round her, docs/montecarlo.md "Seed 65"), with ``predictor`` and ``kw`` on top: the
+    way round her, docs/montecarlo.md "Seeds 65-67"), with ``predictor`` and ``kw`` on top: the
     flights kept from then fail again only with all of those mechanisms taken back."""
     pred = PredictorSettings(speed_cruise_tau_s=0.0, heading_spread_quanta=0, **(predictor or {}))
     planner = replace(PlannerSettings.paper(), round_her=False)

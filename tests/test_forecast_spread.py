@@ -1,6 +1,6 @@
 """The forecast walks at her cruise speed, along a spread of headings round hers.
 
-Two mechanisms of the violating Monte-Carlo flights of seed 64 (docs/montecarlo.md, "Seed 65"):
+Two mechanisms of the violating Monte-Carlo flights of seed 64 (docs/montecarlo.md, "Seeds 65-67"):
 she slowed into a corner and stood, the speed estimate fell with her (0.34 m/s for a 0.6 m/s
 walker) and the forecast of her setting off again was 40 % short; and a confident walker whose
 heading estimate was 12 degrees off her line was forecast so narrowly that the drone, fleeing
@@ -108,7 +108,7 @@ def test_the_spread_across_the_heading_wrap_builds_no_stencil_in_flight() -> Non
 
 @pytest.mark.slow
 def test_a_walker_setting_off_from_her_corner_at_cruise_speed_does_not_catch_the_drone() -> None:
-    """Seed 64, trial 92 (docs/montecarlo.md, "Seed 65"): a triangle walker (0.48 m/s) stands at
+    """Seed 64, trial 92 (docs/montecarlo.md, "Seeds 65-67"): a triangle walker (0.48 m/s) stands at
     her last corner; the estimate has fallen to 0.34 m/s, and the drone waits at P_th 0.67 m
     from her on her way back to her start.  She sets off; the forecast, at 0.37 m/s, lets the
     min-risk motion run ahead of her along her line: 10 control steps inside, 0.15 m."""

@@ -132,7 +132,7 @@ def test_cost_to_go_refuses_bad_input(bad: dict) -> None:
 
 @pytest.mark.slow
 def test_a_drone_stalled_behind_a_person_who_stood_reaches_its_goal_round_her() -> None:
-    """Seed 65, trial 561 (docs/montecarlo.md, "Seed 65"): a straight walker stops 1.2 m from
+    """Seed 65, trial 561 (docs/montecarlo.md, "Seeds 65-67"): a straight walker stops 1.2 m from
     the drone's goal and stands for the rest of the flight; the drone, behind her, waited at
     P_th for 25 s.  Round her it reaches the goal, without entering."""
     from tests.mcflights import before_and_now
