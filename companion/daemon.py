@@ -240,7 +240,7 @@ class Daemon:
         self._pose_lock = threading.Lock()
         self.core: CoreProcess | None = None
         # the places people stood at: the file's at start, the core's latest after (each tick)
-        self.places_m: Any = [list(p) for p in cfg.places_m]
+        self.places_m: list[list[float]] = [list(p) for p in cfg.places_m]
         self._pending: list[PoseItem] = []
         self._goal_sent = False
         self.last_status: dict[str, Any] = {}

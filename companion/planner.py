@@ -80,8 +80,8 @@ class PlannerSettings:
     fallback: str = "minimax"  # min-risk motion: "minimax" | "escape" (docs/planner.md)
     free_z: bool = False  # False: z moves only stay or head to the goal altitude (see astar)
     count_off_grid_mass: bool = True  # add Occupancy.out_of_room when the rectangle leaves the grid
-    # leaf-only searches score a progress leaf by the way round where she is at the window's end,
-    # not the straight line through her (companion.roundabout); False: the straight line
+    # leaf-only searches score a progress leaf by the way round where she stands, not the
+    # straight line through her (companion.roundabout); False: the straight line
     round_her: bool = True
 
     def __post_init__(self) -> None:
@@ -258,7 +258,7 @@ class _Problem:
     zvalid: NDArray[np.bool_]
     goal_marginals: FloatArray  # (K+1,)
     k_goal: int  # first step from which holding at the goal passes to K (K+1: never)
-    # leaf-only searches: the cost-to-go round where she will be (companion.roundabout), (ny, nx)
+    # leaf-only searches: the cost-to-go round where she stands (companion.roundabout), (ny, nx)
     # on the lattice; a (1, 1) array and use_round False otherwise
     round_cost: FloatArray = field(default_factory=lambda: np.zeros((1, 1)))
     use_round: bool = False

@@ -275,7 +275,7 @@ def astar(  # type: ignore[no-untyped-def]
     c0dt,
     delta_oct,
     max_expansions,
-    round_len,
+    round_cost,
     use_round,
     # work buffers
     n_ix,
@@ -331,7 +331,7 @@ def astar(  # type: ignore[no-untyped-def]
     tstamp[slot] = stamp
     h0 = _heuristic(
         x_of[sx], y_of[sy], z_of[sz], goal_x, goal_y, goal_z, cell, c0dt, delta_oct, 0, k_goal_h,
-        round_len[sy, sx] if use_round else 0.0,
+        round_cost[sy, sx] if use_round else 0.0,
     )  # fmt: skip
     size = _heap_push(hkey, hg, hnode, size, _key(h0, 0.0), 0.0, 0)
 
@@ -471,7 +471,7 @@ def astar(  # type: ignore[no-untyped-def]
                         delta_oct,
                         k1,
                         k_goal_h,
-                        round_len[jy, jx] if use_round else 0.0,
+                        round_cost[jy, jx] if use_round else 0.0,
                     )
                     size = _heap_push(
                         hkey,

@@ -68,8 +68,10 @@ class SpeedEstimator:
             tau_c = self._s.speed_cruise_tau_s
             if tau_c > 0:
                 decay = 1.0 - math.exp(-dt_s / tau_c)
-                self.cruise_mps += decay * (self.raw_mps - self.cruise_mps)
-            self.cruise_mps = max(self.cruise_mps, self.raw_mps) if tau_c > 0 else self.raw_mps
+                peak = self.cruise_mps + decay * (self.raw_mps - self.cruise_mps)
+                self.cruise_mps = max(peak, self.raw_mps)
+            else:
+                self.cruise_mps = self.raw_mps
 
     @property
     def used_mps(self) -> float:
@@ -241,6 +243,11 @@ class Predictor:
         ``heading_goal``, the heading hypothesis; the places' rows follow them."""
         return self.goals_m.shape[0] + (1 if self.settings.heading_goal else 0)
 
+    def _heading_quantum(self) -> int:
+        """Her heading's quantum (east before she has walked)."""
+        h = self.heading_unit()
+        return self._quantum(0.0 if h is None else math.atan2(h[1], h[0]))
+
     def _quantum(self, angle_rad: float) -> int:
         """The quantised heading (of ``heading_quanta``) nearest ``angle_rad``."""
         return round(angle_rad / (2.0 * math.pi / self.settings.heading_quanta))
@@ -321,8 +328,7 @@ class Predictor:
         but at the walls).  ``quantum`` picks a quantised heading instead of hers."""
         n = self.settings.heading_quanta
         if quantum is None:
-            h = self.heading_unit()
-            quantum = self._quantum(0.0 if h is None else math.atan2(h[1], h[0]))
+            quantum = self._heading_quantum()
         aq = 2.0 * math.pi * quantum / n
         centre = np.array(
             [
@@ -343,8 +349,7 @@ class Predictor:
         if s == 0:
             return [self.heading_stencils()], probs
         n = self.settings.heading_quanta
-        h = self.heading_unit()
-        q0 = self._quantum(0.0 if h is None else math.atan2(h[1], h[0]))
+        q0 = self._heading_quantum()
         w = np.array([math.comb(2 * s, k) for k in range(2 * s + 1)], dtype=np.float64) / 4.0**s
         # wrapped into the quanta warm_stencils builds (-n/2 .. n/2)
         quanta = [((q0 + j + n // 2) % n) - n // 2 for j in range(-s, s + 1)]

@@ -1,4 +1,4 @@
-"""Cost-to-go round where she will be: the progress plan's way past a person who stays put.
+"""Cost-to-go round where she stands: the progress plan's way past a person who stays put.
 
 When the goal cannot be reached inside the forecast window, the planner's search ends at a
 "progress" leaf at the window's last step, scored g + h (``companion.planner``).  With h the

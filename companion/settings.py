@@ -49,10 +49,11 @@ class PredictorSettings:
     heading_spread_quanta: s, the heading hypothesis' forecast walks a binomial mixture of the
         2s + 1 quantised headings round hers (weights C(2s, k) / 4^s, a standard deviation of
         sqrt(s / 2) quanta: 8 degrees at s = 1 of 32 quanta); 0: her one quantum.  Her heading
-        1-3 s later differs from the estimate by a median 4-24 degrees on recorded walks (p90
-        12-58 degrees: ETH, the paper's study, the pilot walks; docs/predict.md, "Heading"), while
-        the confident heading lobe, a fresh draw of the step's heading every step, spreads her
-        about 0.08 m sideways in 2 s: the real 0.07-0.27 m median.  The belief keeps one row.
+        2 s later differs from the estimate by a median 4-18 degrees on recorded walks (p90
+        11-55 degrees: ETH/UCY, THOR, the paper's study, the pilot walks; docs/predict.md, "her
+        cruise speed and a spread of headings"), while the confident heading lobe, a fresh draw
+        of the step's heading every step, spreads her 0.09 m (std) sideways in 2 s, against the
+        recorded 0.07-0.27 m median offset.  The belief keeps one row.
     standing_is_evidence: whether a step slower than ``speed_walking_min_mps`` (she stands; what
         moves is sensor jitter and the filter's drift) is scored by the Bayes update.  The paper's
         Q ties "stay" with the best heading, so scoring a standing person drives the belief to
